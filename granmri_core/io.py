@@ -147,7 +147,8 @@ def _check_signal_attrs(attrs: dict, source: str | None) -> None:
 def write_signal(path: str | os.PathLike, signal: PFGSignal) -> Path:
     """Write a :class:`PFGSignal` to ``path`` atomically; return the path."""
     signal.validate()
-    path = Path(path)
+    path = _output_path(path)
+    _check_reserved(signal.attrs, _SIGNAL_RESERVED)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
         h5.attrs["granmri_kind"] = SIGNAL_KIND
         h5.attrs["schema_version"] = SCHEMA_VERSION
@@ -156,8 +157,7 @@ def write_signal(path: str | os.PathLike, signal: PFGSignal) -> Path:
         h5.create_dataset("position", data=signal.position).attrs["units"] = "m"
         if signal.s0 is not None:
             h5.create_dataset("s0", data=signal.s0)
-        for key, value in signal.attrs.items():
-            h5.attrs[key] = value
+        _set_attrs(h5, signal.attrs)
     return path
 
 
@@ -181,7 +181,7 @@ def read_signal(path: str | os.PathLike) -> PFGSignal:
         position = _read_dataset(h5, "position", src, ndim=1)
         _check_units(h5["position"], "m", "position", src)
         s0 = _read_dataset(h5, "s0", src, ndim=1) if "s0" in h5 else None
-        attrs = {k: _py(v) for k, v in h5.attrs.items() if k not in ("granmri_kind", "schema_version")}
+        attrs = {k: _py(v) for k, v in h5.attrs.items() if k not in _SIGNAL_RESERVED}
     try:
         return PFGSignal(signal=sig, p=p, position=position, s0=s0, attrs=attrs)
     except InputError as err:
@@ -212,7 +212,8 @@ class Geometry:
         if self.kind == "couette":
             ri, ro = self.inner_radius, self.outer_radius
             if ri is None or ro is None or not (np.isfinite(ri) and np.isfinite(ro)):
-                raise InputError("geometry radii", (ri, ro), "finite inner_radius_m and outer_radius_m")
+                raise InputError("geometry radii", (ri, ro),
+                                 "finite inner_radius_m and outer_radius_m")
             if not 0 < ri < ro:
                 raise InputError("geometry radii", (ri, ro), "0 < inner_radius_m < outer_radius_m")
         elif self.kind == "box":
@@ -220,8 +221,10 @@ class Geometry:
             if lo is None or hi is None or len(lo) != 3 or len(hi) != 3:
                 raise InputError("geometry box", (lo, hi), "box_min_m and box_max_m as 3-vectors")
             lo_a, hi_a = np.asarray(lo, float), np.asarray(hi, float)
-            if not (np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a)) and np.all(hi_a > lo_a)):
-                raise InputError("geometry box", (lo, hi), "finite corners with box_max_m > box_min_m")
+            finite = np.all(np.isfinite(lo_a)) and np.all(np.isfinite(hi_a))
+            if not (finite and np.all(hi_a > lo_a)):
+                raise InputError("geometry box", (lo, hi),
+                                 "finite corners with box_max_m > box_min_m")
             object.__setattr__(self, "box_min", tuple(float(v) for v in lo_a))
             object.__setattr__(self, "box_max", tuple(float(v) for v in hi_a))
         else:
@@ -237,19 +240,32 @@ class Geometry:
     @classmethod
     def from_attrs(cls, attrs, source: str | None = None) -> Geometry:
         kind = _py(attrs.get("geometry"))
+        if not isinstance(kind, str) or kind not in _GEOMETRY_KEYS:
+            raise FileFormatError("attrs.geometry", kind, "'couette' or 'box'", source)
+        values = {}
+        for key in _GEOMETRY_KEYS[kind]:
+            if key not in attrs:
+                raise FileFormatError(f"attrs.{key}", "missing", f"present for geometry '{kind}'",
+                                      source)
+            shape, expected = ((), "a number (m)") if kind == "couette" else ((3,), "3 numbers (m)")
+            try:
+                arr = np.asarray(attrs[key], dtype=np.float64)
+            except (TypeError, ValueError):  # strings, nested objects: not a geometry
+                arr = None
+            if arr is None or arr.shape != shape:
+                raise FileFormatError(f"attrs.{key}", _py(attrs[key]), expected, source)
+            values[key] = float(arr) if kind == "couette" else tuple(arr.tolist())
         try:
             if kind == "couette":
-                return cls("couette", inner_radius=float(attrs["inner_radius_m"]),
-                           outer_radius=float(attrs["outer_radius_m"]))
-            if kind == "box":
-                return cls("box", box_min=tuple(np.asarray(attrs["box_min_m"], float)),
-                           box_max=tuple(np.asarray(attrs["box_max_m"], float)))
-        except KeyError as err:
-            raise FileFormatError(f"attrs.{err.args[0]}", "missing",
-                                  f"present for geometry '{kind}'", source) from None
+                return cls("couette", inner_radius=values["inner_radius_m"],
+                           outer_radius=values["outer_radius_m"])
+            return cls("box", box_min=values["box_min_m"], box_max=values["box_max_m"])
         except InputError as err:
             raise FileFormatError(err.field, err.value, err.expected, source) from None
-        raise FileFormatError("attrs.geometry", kind, "'couette' or 'box'", source)
+
+
+_GEOMETRY_KEYS = {"couette": ("inner_radius_m", "outer_radius_m"),
+                  "box": ("box_min_m", "box_max_m")}
 
 
 @dataclass
@@ -345,7 +361,8 @@ def _float_array(name: str, values, ndim: int, source: str | None) -> np.ndarray
     if np.iscomplexobj(arr) or not np.issubdtype(arr.dtype, np.number):
         raise InputError(name, f"dtype {arr.dtype}", "real numbers (float64)", source)
     if arr.ndim != ndim:
-        raise InputError(name, f"{arr.ndim}-D array of shape {arr.shape}", f"a {ndim}-D array", source)
+        raise InputError(name, f"{arr.ndim}-D array of shape {arr.shape}", f"a {ndim}-D array",
+                         source)
     return arr.astype(np.float64, copy=False)
 
 
@@ -353,7 +370,8 @@ def write_trajectories(path: str | os.PathLike, traj: Trajectories, *,
                        compression: str | None = "gzip") -> Path:
     """Write :class:`Trajectories` atomically (chunked per sample, compressed)."""
     traj.validate()
-    path = Path(path)
+    path = _output_path(path)
+    _check_reserved(traj.attrs, _TRAJECTORY_RESERVED)
     n_s, n_f, n_pt, _ = traj.position.shape
     chunks = (1, n_f, min(n_pt, 4096), 3)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
@@ -361,8 +379,7 @@ def write_trajectories(path: str | os.PathLike, traj: Trajectories, *,
         h5.attrs["schema_version"] = SCHEMA_VERSION
         for key, value in traj.geometry.to_attrs().items():
             h5.attrs[key] = value
-        for key, value in traj.attrs.items():
-            h5.attrs[key] = value
+        _set_attrs(h5, traj.attrs)
         h5.create_dataset("time", data=traj.time).attrs["units"] = "s"
         for name, units in (("position", "m"), ("omega", "rad/s"), ("velocity", "m/s")):
             arr = getattr(traj, name)
@@ -400,17 +417,26 @@ def read_trajectories(path: str | os.PathLike, samples: slice | None = None) -> 
         On any deviation from the trajectory format.
     """
     src = str(path)
+    if samples is not None and not isinstance(samples, slice):
+        raise InputError("samples", samples, "a slice of sample indices, or None for all")
     sel = samples if samples is not None else slice(None)
     with _open_h5(path) as h5:
         _check_kind(h5, TRAJECTORY_KIND, src)
         geometry = Geometry.from_attrs(h5.attrs, src)
+        n_sample = _shape(h5, "position", src, 4)[0]
+        if len(range(n_sample)[sel]) == 0:
+            raise InputError("samples", sel, f"a slice selecting at least one of the {n_sample} "
+                             "samples", src)
         data = {}
         for name, ndim in (("time", 2), ("position", 4), ("omega", 4), ("velocity", 4)):
             if name == "velocity" and name not in h5:
                 data[name] = None
                 continue
             _shape(h5, name, src, ndim)
-            data[name] = np.asarray(h5[name][sel])
+            try:
+                data[name] = np.asarray(h5[name][sel])
+            except OSError:  # e.g. a corrupt compressed chunk
+                _fail(src, name, "unreadable data", "a readable dataset (file corrupt?)")
         data["radius"] = _read_dataset(h5, "radius", src, ndim=1)
         data["fixed"] = _read_dataset(h5, "fixed", src, ndim=1) if "fixed" in h5 else None
         attrs = {k: _py(v) for k, v in h5.attrs.items()
@@ -427,6 +453,34 @@ def read_trajectories(path: str | os.PathLike, samples: slice | None = None) -> 
 
 
 # --------------------------------------------------------------------------- helpers
+_SIGNAL_RESERVED = ("granmri_kind", "schema_version")
+_TRAJECTORY_RESERVED = _SIGNAL_RESERVED + ("geometry",) + sum(_GEOMETRY_KEYS.values(), ())
+
+
+def _output_path(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir() or path.is_dir():
+        raise InputError("path", str(path), "a file path in an existing directory")
+    return path
+
+
+def _check_reserved(attrs: dict, reserved: tuple[str, ...]) -> None:
+    for key in attrs:
+        if key in reserved:
+            raise InputError(f"attrs.{key}", attrs[key], "no such key: it is set by the file "
+                             "format itself")
+
+
+def _set_attrs(h5: h5py.File, attrs: dict) -> None:
+    for key, value in attrs.items():
+        try:
+            h5.attrs[key] = value
+        except (TypeError, ValueError):  # None, dicts, objects: no HDF5 equivalent
+            raise InputError(f"attrs.{key}", value, "a number, string, bool or numeric array "
+                             "(storable as an HDF5 attribute)") from None
+
+
 class _open_h5:
     """Open an HDF5 file read-only, turning every failure into FileFormatError."""
 

@@ -22,6 +22,8 @@ from functools import lru_cache
 import numpy as np
 from scipy import special
 
+from .errors import InputError
+
 __all__ = [
     "GAMMA_PROTON",
     "DEFAULT_ANISOTROPIC_NODES",
@@ -37,37 +39,76 @@ __all__ = [
 GAMMA_PROTON = 2.6752218708e8
 
 #: Gauss-Legendre nodes of the anisotropic azimuthal integral (speed against error:
-#: see benchmarks/models.py; 168 nodes meet 2e-12 relative error up to x^2 = 1e8,
+#: see benchmarks/models.py; 168 nodes meet 1e-11 relative error up to x^2 = 1e8,
 #: including one variance zero).
 DEFAULT_ANISOTROPIC_NODES = 168
 
 # Below this x^2 the Taylor series of the isotropic factor is used: 1 - D(x)/x
 # cancels catastrophically as x -> 0, while the series converges fast here.
 _SERIES_LIMIT = 0.5
-_SERIES_TERMS = 24
+# Taylor coefficients of 1F1(1; 5/2; -c): a_n = (-1)^n / prod_{k<n} (k + 5/2).
+_SERIES_COEFFS = tuple((-1.0) ** n / math.prod(k + 2.5 for k in range(n)) for n in range(24))
 # The anisotropic azimuthal integral is mapped logarithmically: the rotational
 # decay of a strongly anisotropic voxel sits in a sliver of width ~ 1/x around one
 # axis, and panels of Gauss-Legendre in log-azimuth resolve every scale.
 _NODES_PER_PANEL = 12
 
 
+def _series_terms(c_max: float) -> int:
+    """Number of Taylor terms whose remainder is below 1e-17 for 0 <= c <= c_max."""
+    n = 1
+    while n < len(_SERIES_COEFFS) and abs(_SERIES_COEFFS[n]) * c_max**n >= 1e-17:
+        n += 1
+    return n
+
+
+def _isotropic_series(c: np.ndarray) -> np.ndarray:
+    """Taylor series of 1F1(1; 5/2; -c), for 0 <= c < _SERIES_LIMIT (new array)."""
+    n = _series_terms(float(c.max())) if c.size else 1
+    if n == 1:
+        return np.ones_like(c)
+    # Horner, in place: only as many terms as the largest c needs (3 at c ~ 1e-6).
+    acc = c * _SERIES_COEFFS[n - 1]
+    for coeff in _SERIES_COEFFS[n - 2:0:-1]:
+        acc += coeff
+        acc *= c
+    acc += 1.0
+    return acc
+
+
+def _isotropic_closed(c: np.ndarray) -> np.ndarray:
+    """3/(2c) (1 - D(x)/x), x = sqrt(c), for c >= _SERIES_LIMIT (new array)."""
+    x = np.sqrt(c)
+    d = special.dawsn(x)
+    d /= x
+    np.subtract(1.0, d, out=d)
+    d *= 1.5
+    d /= c
+    return d
+
+
 def _isotropic_factor(c: np.ndarray) -> np.ndarray:
-    """Exact isotropic factor 1F1(1; 5/2; -c) for c = x^2 >= 0 (any shape)."""
+    """Exact isotropic factor 1F1(1; 5/2; -c) for c = x^2 >= 0 (any shape).
+
+    Most arrays lie on one branch (a p grid of one voxel rarely straddles
+    x^2 = 0.5 for every voxel at once), so the branch masks and the gather and
+    scatter copies they cost are skipped whenever all elements share a branch.
+    """
     c = np.asarray(c, dtype=np.float64)
-    out = np.empty_like(c)
+    if c.ndim == 0:  # ufuncs return scalars for 0-d input; the in-place steps need arrays
+        return _isotropic_factor(c.reshape(1)).reshape(())
+    if c.size == 0:
+        return np.empty_like(c)
     small = c < _SERIES_LIMIT
-    if np.any(small):
-        cs = c[small]
-        # term_{n+1} / term_n = -c / (n + 5/2); Horner from the highest term.
-        acc = np.ones_like(cs)
-        for n in range(_SERIES_TERMS - 1, -1, -1):
-            acc = 1.0 - cs * acc / (n + 2.5)
-        out[small] = acc
+    n_small = np.count_nonzero(small)
+    if n_small == c.size:
+        return _isotropic_series(c)
+    if n_small == 0:
+        return _isotropic_closed(c)
+    out = np.empty_like(c)
+    out[small] = _isotropic_series(c[small])
     big = ~small
-    if np.any(big):
-        cb = c[big]
-        x = np.sqrt(cb)
-        out[big] = 1.5 / cb * (1.0 - special.dawsn(x) / x)
+    out[big] = _isotropic_closed(c[big])
     return out
 
 
@@ -93,6 +134,12 @@ def _anisotropic_factor(c_big: np.ndarray, c_small: np.ndarray, n_nodes: int) ->
     with composite Gauss-Legendre in tau down to psi_lo, 1e-6 of that scale;
     below psi_lo the integrand equals F(c_small) to ~1e-12.
     """
+    infinite = np.isinf(c_big)
+    if infinite.any():  # Rot -> 0 as x -> oo; the quadrature map would form 0 * inf
+        out = np.zeros(c_big.shape)
+        finite = ~infinite
+        out[finite] = _anisotropic_factor(c_big[finite], c_small[finite], n_nodes)
+        return out
     nodes, weights = _panel_nodes(n_nodes)
     spread = (c_big - c_small)[:, None]
     psi_lo = np.minimum(1e-6 / np.sqrt(1.0 + spread), 0.5)
@@ -102,6 +149,12 @@ def _anisotropic_factor(c_big: np.ndarray, c_small: np.ndarray, n_nodes: int) ->
     total = np.sum(values * psi * weights, axis=1) * tau_max[:, 0]
     total += psi_lo[:, 0] * _isotropic_factor(c_small)
     return (2.0 / math.pi) * total
+
+
+def _check_variance(name: str, var: np.ndarray) -> None:
+    # A negative x^2 would silently evaluate the series far outside its range.
+    if np.any(var < 0):
+        raise InputError(name, f"min {var.min():g}", "non-negative variances (rad^2/s^2)")
 
 
 def rotation_attenuation(p, radius, omega_var_y, omega_var_z=None, *,
@@ -126,6 +179,11 @@ def rotation_attenuation(p, radius, omega_var_y, omega_var_z=None, *,
     ndarray
         Real factor in (0, 1], broadcast shape of the inputs.
 
+    Raises
+    ------
+    InputError
+        If a variance is negative (NaN propagates to the output).
+
     Notes
     -----
     Averaging exp(i p (z w_y + y w_z)) over Gaussian angular velocities and over
@@ -141,21 +199,25 @@ def rotation_attenuation(p, radius, omega_var_y, omega_var_z=None, *,
     logarithmic map of the azimuth), which needs no Bessel function and never
     overflows.
     """
-    p, radius, var_y = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
-                                              for v in (p, radius, omega_var_y)))
+    p, radius, var_y = (np.asarray(v, dtype=np.float64) for v in (p, radius, omega_var_y))
+    _check_variance("omega_var_y", var_y)
+    # Broadcast only in the last product: a scalar p or R must not cost full-size passes.
     scale = 0.5 * (p * radius) ** 2
     c_y = scale * var_y
     if omega_var_z is None:
         return _isotropic_factor(c_y)
-    c_y, c_z = np.broadcast_arrays(c_y, scale * np.asarray(omega_var_z, dtype=np.float64))
+    var_z = np.asarray(omega_var_z, dtype=np.float64)
+    _check_variance("omega_var_z", var_z)
+    c_z = scale * var_z
     c_big = np.maximum(c_y, c_z)
     c_small = np.minimum(c_y, c_z)
+    iso = c_small >= c_big * (1.0 - 1e-14)  # no inf - inf when both are infinite
+    if np.all(iso):
+        return _isotropic_factor(c_big)
     out = np.empty(c_big.shape)
-    iso = c_big - c_small <= 1e-14 * c_big
     out[iso] = _isotropic_factor(c_big[iso])
-    if not np.all(iso):
-        aniso = ~iso
-        out[aniso] = _anisotropic_factor(c_big[aniso].ravel(), c_small[aniso].ravel(), n_nodes)
+    aniso = ~iso
+    out[aniso] = _anisotropic_factor(c_big[aniso], c_small[aniso], n_nodes)
     return out
 
 

@@ -1,7 +1,86 @@
-"""`granmri process` (not yet available)."""
+"""`granmri process`: velocity and variance profiles from a PFG signal file."""
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
+from ..errors import InputError
+
+__all__ = ["register", "run"]
+
 
 def register(subparsers) -> None:
-    """Add nothing until the command is implemented."""
+    """Add the ``process`` sub-command."""
+    parser = subparsers.add_parser(
+        "process", help="velocity, variance and rotation profiles from a PFG signal file",
+        description="Fit every voxel of SIGNAL.h5: mean velocity (slope of the unwrapped "
+        "phase), velocity variance with an automatic or fixed fit window, uncertainties, "
+        "flags, and optionally the rotational decomposition. Writes PROFILE.csv and the "
+        "settings as PROFILE.csv.json.")
+    parser.add_argument("signal", metavar="SIGNAL.h5", help="PFG signal file (granmri format)")
+    parser.add_argument("-o", "--output", metavar="PROFILE.csv", required=True,
+                        help="output CSV (one header row; settings in PROFILE.csv.json)")
+    parser.add_argument("--p-max", metavar="S_PER_M", default=None,
+                        help="fixed fit window |p| <= p_max in s/m (default: automatic plateau)")
+    parser.add_argument("--model", choices=("gaussian", "parabola", "rotation"),
+                        default="gaussian", help="attenuation model (default: gaussian)")
+    parser.add_argument("--radius-mm", metavar="R", default=None,
+                        help="particle radius in mm (default: the file's particle_radius_m)")
+    parser.add_argument("--translational", metavar="FILE", default=None,
+                        help="independent translational variance: CSV (position_mm, "
+                        "variance_mm2_per_s2[, variance_err_mm2_per_s2]) or a translational "
+                        "signal .h5 (S_total/S_trans isolates rotation)")
+    parser.add_argument("--fit-on", choices=("real", "magnitude"), default="real",
+                        help="fit the phase-corrected real part (default, no Rician bias) "
+                        "or |S| (as the paper)")
+    parser.add_argument("--joint", action="store_true",
+                        help="rotation model: fit <u^2> and <omega^2> jointly from this signal "
+                        "(the p^4 signature; also the default for --model rotation without "
+                        "--translational unless the file's case is 'rotation', then <u^2> = 0)")
+    parser.add_argument("--noise-sigma", metavar="SIGMA", default=None,
+                        help="known noise per real/imaginary component, signal units "
+                        "(default: estimated from the data)")
+    parser.set_defaults(func=run)
+
+
+def _number(flag: str, text: str | None, positive: bool) -> float | None:
+    """Parse a numeric flag here (not in argparse) so bad input is one InputError line."""
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value < 0 or (positive and value == 0):
+        raise InputError(flag, text, "a finite positive number" if positive
+                         else "a finite number >= 0")
+    return value
+
+
+def run(args) -> int:
+    """Process the signal file and write the profile; returns the exit status."""
+    from ..io import read_signal
+    from ..process import process
+
+    out = Path(args.output)
+    if not out.parent.resolve().is_dir():
+        raise InputError("--output", str(out), "a path in an existing directory")
+    if out.resolve() == Path(args.signal).resolve():
+        raise InputError("--output", str(out), "a different file than the input signal")
+    if args.joint and args.model != "rotation":
+        raise InputError("--joint", True, "--model rotation")
+    p_max = _number("--p-max", args.p_max, positive=True)
+    radius_mm = _number("--radius-mm", args.radius_mm, positive=True)
+    noise = _number("--noise-sigma", args.noise_sigma, positive=False)
+    sig = read_signal(args.signal)
+    profile = process(
+        sig, p_max=p_max, model=args.model,
+        radius=None if radius_mm is None else radius_mm * 1e-3,
+        translational=args.translational, fit_on=args.fit_on, noise_sigma=noise,
+        joint=True if args.joint else None)
+    profile.settings["source"] = str(args.signal)
+    profile.to_csv(out)
+    n_flag = int(sum(f != "ok" for f in profile.flag))
+    print(f"wrote {out} ({profile.n_voxel} voxels, {n_flag} flagged; settings in {out}.json)")
+    return 0

@@ -1,0 +1,177 @@
+"""Processing: vectorised fits against a per-voxel lmfit loop; variance bias and scatter.
+
+Speed: voxels of 64 p values per second for the vectorised Levenberg-Marquardt
+(:func:`granmri_core.fitting.fit_curves`, Gaussian model, one window) against
+the per-voxel lmfit loop (:func:`granmri_core.lmfit_models.reference_fit`) on
+the same data, checking that both give the same numbers; and the whole
+:func:`granmri_core.process.process` (automatic window scan included) on the
+app's 512 x 64 problem. Targets: >= 100x the lmfit loop, >= 1e5 voxels/s,
+process(512 x 64) <= 150 ms.
+
+Accuracy: bias and scatter of the fitted variance against the fit window p_max
+and the signal-to-noise ratio S0/sigma, for the phase-corrected real part and for
+|S| (Rician bias), Gaussian model on Gaussian data (<u^2> = 20 mm^2/s^2), and
+the z-score calibration of process() with its automatic window.
+
+Run alone with ``python -m benchmarks.processing [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from granmri_core import fitting, models
+from granmri_core.io import PFGSignal
+from granmri_core.lmfit_models import reference_fit
+from granmri_core.process import process
+
+from ._common import best_time, best_times, fmt, markdown_table, pyplot, save_figure
+
+__all__ = ["run"]
+
+P64 = np.linspace(-318.0, 318.0, 64)
+VARIANCE = 2e-5
+SPEEDUP_TARGET, RATE_TARGET, APP_TARGET_S = 100.0, 1e5, 0.150
+P_MAX_GRID = (50.0, 100.0, 150.0, 200.0, 250.0, 318.0)
+SNR_GRID = (10.0, 30.0, 100.0, 300.0)
+
+
+def _curves(n, sigma, rng, variance=VARIANCE):
+    return models.signal(P64, 0.0, variance).real + rng.normal(0, sigma, (n, 64))
+
+
+def _speed(quick: bool) -> dict:
+    rng = np.random.default_rng(0)
+    n_vec, n_ref = (20_000, 40) if quick else (100_000, 300)
+    sigma = 0.01
+    y = _curves(n_vec, sigma, rng)
+    w = np.full(y.shape, sigma**-2)
+    t_vec = best_time(lambda: fitting.fit_curves("gaussian", P64, y, w), repeat=3, min_time=0.0)
+    ys, ws = y[:n_ref], w[:n_ref]
+    t_small, t_ref = best_times([lambda: fitting.fit_curves("gaussian", P64, ys, ws),
+                                 lambda: reference_fit("gaussian", P64, ys, ws)], repeat=2)
+    vec = fitting.fit_curves("gaussian", P64, ys, ws)
+    ref = reference_fit("gaussian", P64, ys, ws)
+    dv = np.max(np.abs(vec.params[:, 1] - ref["params"][:, 1]) / ref["errors"][:, 1])
+    de = np.max(np.abs(vec.errors[:, 1] / ref["errors"][:, 1] - 1))
+    sig = PFGSignal(signal=models.signal(P64, np.linspace(0, 0.041, 512)[:, None],
+                                         np.linspace(1e-6, 4e-5, 512)[:, None]) * 50
+                    + rng.normal(size=(512, 64)) + 1j * rng.normal(size=(512, 64)),
+                    p=P64, position=np.arange(512) * 1.5e-5)
+    t_app = best_time(lambda: process(sig), repeat=5, min_time=0.0)
+    t_rot = best_time(lambda: process(sig, model="rotation", radius=2.2e-4, joint=True),
+                      repeat=1, min_time=0.0)
+    return {"rate_vec": n_vec / t_vec, "rate_vec_small": n_ref / t_small,
+            "rate_ref": n_ref / t_ref, "n_vec": n_vec, "n_ref": n_ref, "dv": dv, "de": de,
+            "t_app": t_app, "t_rot": t_rot}
+
+
+def _accuracy(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(1)
+    n = 400 if quick else 2000
+    rows = []
+    for snr in SNR_GRID:
+        s = models.signal(P64, 0.02, VARIANCE) * snr
+        s = s + rng.normal(size=(n, 64)) + 1j * rng.normal(size=(n, 64))
+        sig = PFGSignal(signal=s, p=P64, position=np.arange(n) * 1e-5)
+        for fit_on in ("real", "magnitude"):
+            for p_max in P_MAX_GRID:
+                prof = process(sig, p_max=p_max, fit_on=fit_on)
+                rel = prof.variance / VARIANCE - 1
+                z = (prof.variance - VARIANCE) / prof.variance_err
+                rows.append({"snr": snr, "fit_on": fit_on, "p_max": p_max,
+                             "bias": float(np.mean(rel)), "scatter": float(np.std(rel)),
+                             "z_std": float(np.std(z)), "z_mean": float(np.mean(z))})
+    return rows
+
+
+def _calibration(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(2)
+    n = 500 if quick else 3000
+    v = rng.uniform(-0.041, 0.041, n)
+    var = rng.uniform(1e-6, 4e-5, n)
+    out = []
+    for snr in (20.0, 100.0):
+        s = models.signal(P64, v[:, None], var[:, None]) * snr * np.exp(0.5j)
+        s = s + rng.normal(size=s.shape) + 1j * rng.normal(size=s.shape)
+        prof = process(PFGSignal(signal=s, p=P64, position=np.arange(n) * 1e-5))
+        zv = (prof.velocity - v) / prof.velocity_err
+        zvar = (prof.variance - var) / prof.variance_err
+        out.append({"snr": snr, "n": n, "zv": (zv.mean(), zv.std()),
+                    "zvar": (zvar.mean(), zvar.std()), "ok": float(np.mean(prof.flag == "ok"))})
+    return out
+
+
+def _plot(rows):
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    colors = plt.cm.viridis(np.linspace(0, 0.85, len(SNR_GRID)))
+    for snr, color in zip(SNR_GRID, colors, strict=True):
+        for fit_on, style in (("real", "-o"), ("magnitude", "--s")):
+            sel = [r for r in rows if r["snr"] == snr and r["fit_on"] == fit_on]
+            x = [r["p_max"] for r in sel]
+            axes[0].plot(x, [100 * r["bias"] for r in sel], style, color=color, ms=4,
+                         label=f"S0/σ={snr:g}, {fit_on}")
+            axes[1].plot(x, [100 * r["scatter"] for r in sel], style, color=color, ms=4)
+    axes[0].axhline(0, color="k", lw=0.8)
+    axes[0].set(xlabel="p_max (s/m)", ylabel="bias of ⟨u²⟩ (%)",
+                title="Gaussian fit, ⟨u²⟩ = 20 mm²/s²")
+    axes[1].set(xlabel="p_max (s/m)", ylabel="scatter of ⟨u²⟩ (%)", yscale="log")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    return save_figure(fig, "processing.png")
+
+
+def run(quick: bool = False) -> str:
+    """Measure, print the tables, write ``results/processing.png``; return Markdown."""
+    sp = _speed(quick)
+    acc = _accuracy(quick)
+    cal = _calibration(quick)
+    image = _plot(acc)
+    speedup = sp["rate_vec_small"] / sp["rate_ref"]
+    speed_table = markdown_table(
+        ["method", "voxels (64 p)", "voxels/s", "target", "meets"],
+        [["vectorised LM (fit_curves)", sp["n_vec"], fmt(sp["rate_vec"]),
+          f">= {RATE_TARGET:.0e}/s", "yes" if sp["rate_vec"] >= RATE_TARGET else "no"],
+         ["vectorised LM, same voxels as lmfit", sp["n_ref"], fmt(sp["rate_vec_small"]), "", ""],
+         ["per-voxel lmfit loop (baseline)", sp["n_ref"], fmt(sp["rate_ref"]), "", ""],
+         ["speed-up on the same voxels", "", f"{speedup:.0f}x", f">= {SPEEDUP_TARGET:.0f}x",
+          "yes" if speedup >= SPEEDUP_TARGET else "no"],
+         ["process() 512 x 64, auto window (16 windows)", 512, f"{1e3 * sp['t_app']:.0f} ms",
+          f"<= {1e3 * APP_TARGET_S:.0f} ms", "yes" if sp["t_app"] <= APP_TARGET_S else "no"],
+         ["process() 512 x 64, rotation joint fit", 512, f"{1e3 * sp['t_rot']:.0f} ms", "", ""]],
+        align="lrrrc")
+    agree = (f"Vectorised vs lmfit on the same {sp['n_ref']} voxels: max |Δ⟨u²⟩| = "
+             f"{fmt(sp['dv'])} standard errors, max relative difference of the errors "
+             f"{fmt(sp['de'])}.")
+    acc_rows = []
+    for snr in SNR_GRID:
+        for fit_on in ("real", "magnitude"):
+            sel = [r for r in acc if r["snr"] == snr and r["fit_on"] == fit_on]
+            cells = [f"{100 * r['bias']:+.2f} / {100 * r['scatter']:.2f}" for r in sel]
+            acc_rows.append([f"{snr:g}", fit_on] + cells)
+    acc_table = markdown_table(["S0/σ", "fit on"] + [f"p_max {p:g}" for p in P_MAX_GRID],
+                               acc_rows, align="ll" + "r" * len(P_MAX_GRID))
+    z_rows = [[f"{r['snr']:g}", r["n"], f"{r['zv'][0]:+.3f} / {r['zv'][1]:.3f}",
+               f"{r['zvar'][0]:+.3f} / {r['zvar'][1]:.3f}", f"{100 * r['ok']:.1f} %"] for r in cal]
+    z_table = markdown_table(["S0/σ", "voxels", "velocity z mean / std",
+                              "variance z mean / std", "flag ok"], z_rows, align="lrrrr")
+    print(speed_table, agree, "", acc_table, "", z_table, sep="\n")
+    return "\n\n".join([
+        "## Processing",
+        "Gaussian-model fits of 64-point curves; baselines measured in the same run.",
+        speed_table, agree,
+        "Variance bias / scatter (% of the true 20 mm²/s²) against the fit window and "
+        "S0/σ (noise per component), Gaussian data and model, fixed windows:",
+        acc_table,
+        "z-score calibration of process() (automatic window), v uniform in ±41 mm/s, "
+        "⟨u²⟩ uniform in 1-40 mm²/s²:",
+        z_table, f"![processing]({image.name})"])
+
+
+if __name__ == "__main__":  # pragma: no cover
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    run(quick=parser.parse_args().quick)
