@@ -46,12 +46,17 @@ class TranslationalProfile:
         Standard error, m^2/s^2 (``None``: treated as exact).
     source : str
         Where it came from (recorded in the profile settings).
+    excluded : ndarray, shape (m,), optional
+        Positions, m, of rows the source flagged as having no usable variance
+        (empty, single-particle or glued-only voxels of ``granmri average``);
+        voxels there are left uncovered rather than interpolated across.
     """
 
     position: np.ndarray
     variance: np.ndarray
     variance_err: np.ndarray | None = None
     source: str = "in memory"
+    excluded: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.position, dtype=np.float64)
@@ -114,21 +119,36 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
         raise FileFormatError("columns", cols[:6],
                               "a variance column such as 'variance_mm2_per_s2'", source=src)
     err_col = var_col.replace("variance", "variance_err", 1)
+    excluded = None
+    if "flag" in cols and len(df):
+        # Rows the producer flagged (e.g. 'empty', 'single') may carry NaN: they are
+        # gaps, not errors. A NaN in a row flagged 'ok' is still an error below.
+        flagged = df["flag"].astype(str).str.strip().ne("ok").to_numpy()
+        var_num = pd.to_numeric(df[var_col], errors="coerce").to_numpy(dtype=np.float64)
+        err_num = (pd.to_numeric(df[err_col], errors="coerce").to_numpy(dtype=np.float64)
+                   if err_col in cols else np.zeros(len(df)))
+        gap = flagged & ~(np.isfinite(var_num) & np.isfinite(err_num))
+        if gap.any():
+            pos_num = pd.to_numeric(df[pos_col], errors="coerce").to_numpy(dtype=np.float64)
+            excluded = pos_num[gap & np.isfinite(pos_num)] * 1e-3
+            df = df.loc[~gap]
     values = {}
     for name in (pos_col, var_col) + ((err_col,) if err_col in cols else ()):
         col = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=np.float64)
         if len(col) == 0:
-            raise FileFormatError(name, "no rows", "at least one data row", source=src)
+            raise FileFormatError(name, "no usable rows", "at least one data row", source=src)
         bad = ~np.isfinite(col)
         if bad.any():
-            row = int(np.flatnonzero(bad)[0]) + 2
-            raise FileFormatError(name, df[name].iloc[row - 2],
+            first = int(np.flatnonzero(bad)[0])
+            row = int(df.index[first]) + 2  # header is line 1
+            raise FileFormatError(name, df[name].iloc[first],
                                   "finite numbers in every row", source=f"{src}:{row}")
         values[name] = col
     try:
         return TranslationalProfile(
             position=values[pos_col] * 1e-3, variance=values[var_col] * 1e-6,
-            variance_err=values[err_col] * 1e-6 if err_col in values else None, source=src)
+            variance_err=values[err_col] * 1e-6 if err_col in values else None, source=src,
+            excluded=excluded)
     except InputError as err:
         raise FileFormatError(err.field, err.value, err.expected, source=src) from None
 
@@ -168,6 +188,11 @@ def interpolate_translational(profile: TranslationalProfile, position, *,
     if tol is None:
         tol = 0.5 * float(np.median(np.diff(xp))) if len(xp) > 1 else 1e-6
     covered = (pos >= xp[0] - tol) & (pos <= xp[-1] + tol)
+    if profile.excluded is not None and len(profile.excluded):
+        # A voxel whose nearest source row is a flagged gap has no translational value.
+        d_gap = np.abs(pos[:, None] - np.asarray(profile.excluded)[None, :]).min(axis=1)
+        d_valid = np.abs(pos[:, None] - xp[None, :]).min(axis=1)
+        covered &= ~(d_gap < d_valid)
     var = np.where(covered, np.interp(pos, xp, profile.variance), np.nan)
     err_src = profile.variance_err if profile.variance_err is not None else np.zeros_like(xp)
     err = np.where(covered, np.interp(pos, xp, err_src), np.nan)

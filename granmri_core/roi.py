@@ -27,6 +27,14 @@ ROI kinds
     cylindrical shells; the profile coordinate is r - R_i.
 ``box``
     ``geometry = "box"``: the whole box, no rotation, q = y - box_min[1].
+
+Volume fractions
+----------------
+:func:`voxel_overlaps` gives sphere-slab fractions along q (closed form). :func:`roi_overlaps`
+gives the fraction of each sphere in each voxel of the ROI itself: sphere-box for the paper
+bar (its x and z faces included), sphere-shell for annulus voxels, sphere-slab for a box.
+The 3D volumes (:mod:`granmri_core.volume`) are 1D integrals of closed-form section areas by
+adaptive Gauss-Kronrod, exact to :data:`QUADRATURE_TOL`.
 """
 
 from __future__ import annotations
@@ -38,6 +46,14 @@ import numpy as np
 
 from .errors import InputError
 from .io import Geometry
+from .volume import (
+    QUADRATURE_TOL,
+    cylinder_volume,
+    disk_rectangle_area,
+    prism_slices,
+    sphere_box_volume_fraction,
+    sphere_shell_volume_fraction,
+)
 
 __all__ = [
     "ROI_KINDS",
@@ -49,6 +65,12 @@ __all__ = [
     "profile_coordinate",
     "slab_volume_fraction",
     "voxel_overlaps",
+    "QUADRATURE_TOL",
+    "disk_rectangle_area",
+    "sphere_box_volume_fraction",
+    "sphere_shell_volume_fraction",
+    "roi_overlaps",
+    "voxel_volumes",
 ]
 
 ROI_KINDS = ("paper", "annulus", "box")
@@ -251,3 +273,106 @@ def voxel_overlaps(q_centre: np.ndarray, radius: np.ndarray, edges: np.ndarray,
     frac = slab_volume_fraction(q_centre[:, None], radius[:, None],
                                 edges[clipped], edges[clipped + 1])
     return clipped, np.where(valid, frac, 0.0)
+
+
+# --------------------------------------------------------------------------- ROI voxels
+# spheres per block of roi_overlaps (bounds the quadrature's temporaries to ~100 MB)
+_ROI_BLOCK = 4096
+
+
+def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
+                 tol: float = QUADRATURE_TOL) -> tuple[np.ndarray, np.ndarray]:
+    """Voxels each sphere overlaps and the exact fraction of its volume in each.
+
+    Unlike :func:`voxel_overlaps` (slabs along q only), the voxel here is the ROI's own:
+    ``paper`` a box (bar width x bar height x voxel size; sphere-box volumes), ``annulus`` a
+    full-height cylindrical shell (sphere-shell volumes), ``box`` a slab across the whole box
+    (sphere-slab, closed form).
+
+    Parameters
+    ----------
+    local_position : ndarray, shape (n, 3)
+        Sphere centres already in the canonical frame (see :func:`frame_angles`), m.
+    radius : ndarray, shape (n,) or scalar
+        Radii, m.
+    roi : ROI
+    tol : float
+        Absolute error target of each fraction (quadrature; ``box`` is closed form).
+
+    Returns
+    -------
+    index : ndarray of int, shape (n, k)
+        Candidate voxel indices (clipped into range; check ``fraction > 0``).
+    fraction : ndarray, shape (n, k)
+        Volume fraction of each sphere in each candidate voxel, zero outside the grid.
+        Rows sum to the fraction of the sphere inside the ROI.
+    """
+    pos = np.atleast_2d(np.asarray(local_position, dtype=np.float64))
+    n = pos.shape[0]
+    radius = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)))
+    q = profile_coordinate(pos, roi)
+    if roi.kind == "box":
+        return voxel_overlaps(q, radius, roi.edges)
+    edges = roi.edges
+    n_voxel = roi.n_voxel
+    width = float(edges[1] - edges[0])
+    k = int(math.ceil(2.0 * float(radius.max(initial=0.0)) / width)) + 1
+    first = np.floor((q - radius - edges[0]) / width).astype(np.int64)
+    index = first[:, None] + np.arange(k)[None, :]
+    valid = (index >= 0) & (index < n_voxel)
+    fraction = np.zeros((n, k))
+    reach = (q + radius > edges[0]) & (q - radius < edges[-1])
+    if roi.kind == "paper":
+        hx, hz = 0.5 * roi.bar_width, 0.5 * roi.bar_height
+        reach &= np.abs(pos[:, 0]) < hx + radius
+        reach &= np.abs(pos[:, 2] - roi.z_center) < hz + radius
+    cand = np.flatnonzero(reach)
+    edge_at = edges[np.clip(index[cand][:, :, None] + np.array([0, 1]), 0, n_voxel)]  # (m, k, 2)
+    for s in range(0, cand.size, _ROI_BLOCK):
+        b = cand[s:s + _ROI_BLOCK]
+        e = edge_at[s:s + _ROI_BLOCK]
+        r, qc = radius[b], q[b]
+        if roi.kind == "paper":
+            cuts = np.concatenate([e[:, :, 0], e[:, -1:, 1]], axis=1) - qc[:, None]
+            row, z_mid, vol = prism_slices(pos[b, 0], pos[b, 2], r, -hx, hx, roi.z_center - hz,
+                                           roi.z_center + hz, cuts, tol)
+            where = qc[row] + z_mid
+            vox = np.searchsorted(edges, where, side="right") - 1
+            inside = (vox >= 0) & (vox < n_voxel)
+            slot = vox - first[b][row]
+            inside &= (slot >= 0) & (slot < k)
+            frac = np.zeros((b.size, k))
+            np.add.at(frac, (row[inside], slot[inside]),
+                      vol[inside] / ((4.0 / 3.0) * math.pi * r[row[inside]] ** 3))
+        else:  # annulus: differences of the volume inside consecutive edge cylinders
+            g = roi.geometry
+            d = np.hypot(pos[b, 0], pos[b, 1])
+            radii = g.inner_radius + np.concatenate([e[:, :, 0], e[:, -1:, 1]], axis=1)
+            inside = np.where(radii >= (d + r)[:, None], 1.0, 0.0)
+            cut = np.abs(radii - d[:, None]) < r[:, None]
+            rows, cols = np.nonzero(cut)
+            if rows.size:
+                inside[rows, cols] = cylinder_volume(d[rows], r[rows], radii[rows, cols], tol) / (
+                    (4.0 / 3.0) * math.pi * r[rows] ** 3)
+            frac = np.diff(inside, axis=1)
+        fraction[b] = np.clip(frac, 0.0, 1.0)
+    return np.clip(index, 0, n_voxel - 1), np.where(valid, fraction, 0.0)
+
+
+def voxel_volumes(roi: ROI, height: float | None = None) -> np.ndarray:
+    """Volume of each voxel of ``roi``, m^3, shape (n_voxel,).
+
+    ``paper``: bar width x bar height x voxel thickness; ``box``: the box's x and z extents x
+    thickness; ``annulus``: shell cross-section x ``height`` (the extent of the bed along z,
+    required).
+    """
+    dq = np.diff(roi.edges)
+    g = roi.geometry
+    if roi.kind == "paper":
+        return roi.bar_width * roi.bar_height * dq
+    if roi.kind == "box":
+        return (g.box_max[0] - g.box_min[0]) * (g.box_max[2] - g.box_min[2]) * dq
+    if height is None or not (np.isfinite(height) and height > 0):
+        raise InputError("height", height, "the bed height along z in m (annulus voxel volume)")
+    r = g.inner_radius + roi.edges
+    return math.pi * (r[1:] ** 2 - r[:-1] ** 2) * height

@@ -329,3 +329,33 @@ def test_app_sized_problem_is_fast():
     process(sig)
     # target 150 ms on an idle core; generous bound for a loaded CI machine
     assert time.perf_counter() - t0 < 1.5
+
+
+def test_translational_csv_with_flagged_gaps_is_read_and_not_bridged(tmp_path):
+    """An average CSV with NaN in flagged rows is accepted; the gap stays uncovered."""
+    from granmri_core.decompose import interpolate_translational, read_translational_profile
+
+    path = tmp_path / "dem.csv"
+    path.write_text(
+        "position_mm,variance_mm2_per_s2,variance_err_mm2_per_s2,flag\n"
+        "0.0,nan,nan,empty\n"
+        "1.0,4.0,0.4,ok\n"
+        "2.0,nan,nan,single\n"
+        "3.0,2.0,0.2,ok\n"
+    )
+    prof = read_translational_profile(path)
+    np.testing.assert_allclose(prof.position, [1e-3, 3e-3])
+    var, _, covered = interpolate_translational(prof, np.array([1e-3, 2e-3, 3e-3]))
+    assert covered.tolist() == [True, False, True]
+    np.testing.assert_allclose(var[[0, 2]], [4e-6, 2e-6])
+    assert np.isnan(var[1])
+
+
+def test_translational_csv_nan_in_ok_row_is_an_error(tmp_path):
+    from granmri_core.decompose import read_translational_profile
+    from granmri_core.errors import FileFormatError
+
+    path = tmp_path / "dem.csv"
+    path.write_text("position_mm,variance_mm2_per_s2,flag\n0.0,1.0,ok\n1.0,nan,ok\n")
+    with pytest.raises(FileFormatError, match=r"dem.csv:3"):
+        read_translational_profile(path)

@@ -1,7 +1,43 @@
-"""`granmri average` (not yet available)."""
+"""``granmri average``: DEM direct averages per voxel with exact volume fractions."""
 
 from __future__ import annotations
 
+__all__ = ["register"]
+
 
 def register(subparsers) -> None:
-    """Add nothing until the command is implemented."""
+    p = subparsers.add_parser(
+        "average", help="DEM direct averages with exact volume fractions",
+        description="Direct averages of a trajectory file per voxel (Eqs. 15-17, 20-22): mean "
+        "velocity, translational and angular-velocity variances, apparent rotational variance, "
+        "volume fraction, effective counts and standard errors, weighted by the exact volume "
+        "fraction of each sphere in each voxel. Writes a CSV and its settings in CSV.json.")
+    p.add_argument("trajectories", metavar="TRAJ.h5")
+    p.add_argument("-o", "--output", required=True, metavar="DEM_PROFILE.csv")
+    p.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+                   help="region of interest (default: paper for a Couette cell, box for a box)")
+    p.add_argument("--voxel-mm", type=float, default=0.127, help="voxel size (default 0.127)")
+    p.add_argument("--include-fixed", action="store_true",
+                   help="include wall-glued particles in the velocity statistics")
+    p.add_argument("--z-center-mm", type=float, default=None,
+                   help="paper bar centre along z (default: middle of the particles' z range)")
+    p.add_argument("--height-mm", type=float, default=None,
+                   help="bed height for annulus voxel volumes (default: from the dump box)")
+    p.add_argument("--finite-only", action="store_true",
+                   help="leave out voxels without a finite variance and error (empty, glued-only, "
+                   "single-particle), e.g. for 'granmri process --translational'")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ..average import average
+
+    profile = average(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
+                      include_fixed=args.include_fixed,
+                      z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
+                      height=None if args.height_mm is None else args.height_mm * 1e-3)
+    path = profile.to_csv(args.output, finite_only=args.finite_only)
+    n_ok = int(sum(f == "ok" for f in profile.flag))
+    print(f"wrote {path} (+ .json): {profile.n_voxel} voxels ({n_ok} ok), "
+          f"{profile.settings['n_sample']} samples, roi {profile.settings['roi']}")
+    return 0
