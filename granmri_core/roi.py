@@ -362,14 +362,15 @@ def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
 def voxel_volumes(roi: ROI, height: float | None = None) -> np.ndarray:
     """Volume of each voxel of ``roi``, m^3, shape (n_voxel,).
 
-    ``paper``: bar width x bar height x voxel thickness; ``box``: the box's x and z extents x
+    ``paper``: two bars (one each side of the cell) of bar width x bar height x voxel
+    thickness; ``box``: the box's x and z extents x
     thickness; ``annulus``: shell cross-section x ``height`` (the extent of the bed along z,
     required).
     """
     dq = np.diff(roi.edges)
     g = roi.geometry
     if roi.kind == "paper":
-        return roi.bar_width * roi.bar_height * dq
+        return 2.0 * roi.bar_width * roi.bar_height * dq
     if roi.kind == "box":
         return (g.box_max[0] - g.box_min[0]) * (g.box_max[2] - g.box_min[2]) * dq
     if height is None or not (np.isfinite(height) and height > 0):

@@ -276,3 +276,30 @@ def test_input_errors():
         avg.average(traj, chunk_samples=0)
     with pytest.raises(InputError, match="voxel_size"):
         avg.average(traj, voxel_size=-1.0)
+
+
+def test_paper_and_annulus_volume_fractions_agree_for_uniform_spheres():
+    """Spheres placed uniformly at random fill both ROIs to the same mean solid fraction.
+
+    The paper ROI is two 1 mm x 1 mm bars (one each side); its voxel volume must count both.
+    Expected: n V_p / V_annulus, Monte-Carlo tolerance from the count per paper voxel.
+    """
+    from granmri_core.io import Geometry, Trajectories
+
+    rng = np.random.default_rng(11)
+    ri, ro, height, r_p, n = 0.016, 0.02365, 2e-3, 2e-4, 60000
+    r = np.sqrt(rng.uniform((ri + r_p) ** 2, (ro - r_p) ** 2, n))
+    th = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0, height, n)
+    pos = np.stack([r * np.cos(th), r * np.sin(th), z], axis=-1)
+    frames = np.broadcast_to(pos, (1, 2, n, 3)).copy()
+    traj = Trajectories(time=np.array([[0.0, 1e-3]]), position=frames,
+                        omega=np.zeros_like(frames), radius=np.full(n, r_p),
+                        geometry=Geometry("couette", inner_radius=ri, outer_radius=ro))
+    expected = n * (4 / 3) * np.pi * r_p**3 / (np.pi * (ro**2 - ri**2) * height)
+    paper = avg.average(traj, roi="paper", voxel_size=1e-3, z_center=height / 2)
+    inner = slice(1, 6)  # away from the walls, where no sphere centre may sit
+    # ~ expected * 2 mm^3 / V_p spheres per paper voxel: relative scatter ~ 1/sqrt(count)
+    count = expected * 2e-9 / ((4 / 3) * np.pi * r_p**3)
+    tol = 4 / np.sqrt(count * 5)
+    assert np.mean(paper.volume_fraction[inner]) == pytest.approx(expected, rel=tol)
