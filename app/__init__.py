@@ -1,0 +1,13 @@
+"""The granmri dashboard (Panel): ``granmri serve``.
+
+- :mod:`app.data` - served files, uploads, data sets (no Panel)
+- :mod:`app.state` - session state and fitting through the core (no Panel)
+- :mod:`app.export` - matplotlib PNG of the profiles (no Panel)
+- :mod:`app.elements` - HoloViews elements of every panel
+- :mod:`app.views` - Panel viewers (widgets from the state's parameters, DynamicMaps)
+- :mod:`app.main` - :func:`app.main.create_app` and :func:`app.main.serve`
+
+Importing this package imports nothing heavy; Panel loads with ``app.views``/``app.main``.
+"""
+
+__all__: list[str] = []

@@ -1,7 +1,60 @@
-"""`granmri serve` (not yet available)."""
+"""`granmri serve`: the dashboard (Panel), on this machine only by default.
+
+Panel and HoloViews are imported only when the command runs, so the rest of
+the CLI (and ``granmri_core``) never loads them.
+"""
 
 from __future__ import annotations
 
+import argparse
+from pathlib import Path
+
+from ..errors import InputError
+
+__all__ = ["register", "run"]
+
+DEFAULT_PORT = 5006
+DEFAULT_MAX_UPLOAD_MB = 200.0
+
 
 def register(subparsers) -> None:
-    """Add nothing until the command is implemented."""
+    """Add the ``serve`` parser."""
+    parser = subparsers.add_parser(
+        "serve", help="the dashboard: load signals, fit them live, overlay DEM profiles",
+        description="Serve the granmri dashboard on 127.0.0.1 (this machine only). Without "
+        "PATHs it serves the bundled example_experiments folder. Folders are listed in the "
+        "file picker (files inside them only: no '..', no links pointing out); files named "
+        "directly are also loaded at start.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("paths", nargs="*", metavar="PATH",
+                        help="signal/trajectory .h5 files, profile .csv files, or folders")
+    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (0: any free)")
+    parser.add_argument("--address", default="127.0.0.1",
+                        help="interface to bind (anything but 127.0.0.1 exposes your files)")
+    parser.add_argument("--show", action="store_true", help="open a browser tab")
+    parser.add_argument("--max-upload-mb", type=float, default=DEFAULT_MAX_UPLOAD_MB,
+                        help="upload size cap, MB (2^20 bytes)")
+    parser.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Validate the arguments, print the URL and serve until interrupted."""
+    if not 0 <= args.port <= 65535:
+        raise InputError("--port", args.port, "an integer 0..65535")
+    if not args.max_upload_mb > 0:
+        raise InputError("--max-upload-mb", args.max_upload_mb, "a positive size in MB")
+    for raw in args.paths:
+        if not Path(raw).exists():
+            raise InputError("PATH", raw, "an existing file or folder to serve")
+    from app.main import serve  # lazy: Panel is heavy and optional for the other commands
+    from app.state import EXAMPLE_DIR
+
+    if not args.paths and not EXAMPLE_DIR.is_dir():
+        print(f"granmri serve: no example folder at {EXAMPLE_DIR}; "
+              "upload files in the page or pass PATHs")
+    if args.port:  # with port 0 Panel prints the URL it picked
+        print(f"granmri dashboard: http://{args.address}:{args.port}/  (Ctrl+C to stop)",
+              flush=True)
+    serve(args.paths, port=args.port, address=args.address, show=args.show,
+          max_upload_bytes=int(args.max_upload_mb * 2**20))
+    return 0

@@ -1,0 +1,393 @@
+"""Files the dashboard may open, uploads, and the data sets read from them (no Panel).
+
+- :class:`FileCatalog` lists the data files of the served folders and resolves
+  a picked name to a path that cannot leave them (no ``..``, no absolute
+  paths, no symlinks pointing out).
+- :func:`save_upload` validates an uploaded file (size cap, name, content
+  signature) and stores it in a private folder.
+- :func:`load_dataset` reads a signal file, a trajectory file or a profile CSV
+  into a :class:`DataSet`; every failure is a
+  :class:`~granmri_core.errors.FileFormatError` naming the file and field.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pandas as pd
+
+from granmri_core import io as gio
+from granmri_core._atomic import atomic_path
+from granmri_core.errors import FileFormatError, InputError
+
+__all__ = [
+    "DATA_SUFFIXES",
+    "DEFAULT_MAX_UPLOAD_BYTES",
+    "CASE_ROLES",
+    "ROLES",
+    "PROFILE_COLUMNS",
+    "FileCatalog",
+    "DataSet",
+    "signal_role",
+    "load_dataset",
+    "read_profile_csv",
+    "save_upload",
+    "safe_name",
+]
+
+#: Suffixes of the files the dashboard can load.
+DATA_SUFFIXES = (".h5", ".hdf5", ".csv")
+#: Default upload cap, bytes (200 MiB).
+DEFAULT_MAX_UPLOAD_BYTES = 200 * 1024 * 1024
+#: Simulated case -> legend role (the paper's cases 1-3).
+CASE_ROLES = {"translation": "case 1 (translation)", "rotation": "case 2 (rotation)",
+              "both": "case 3 (both)"}
+ROLES = ("experiment", *CASE_ROLES.values(), "simulation", "DEM average", "profile")
+#: Profile columns the dashboard plots (display units, as in the CSVs).
+PROFILE_COLUMNS = ("position_mm", "velocity_mm_per_s", "velocity_err_mm_per_s",
+                   "variance_mm2_per_s2", "variance_err_mm2_per_s2",
+                   "omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2")
+
+#: Files listed per served folder at most (a huge tree must not stall the page).
+_MAX_LISTED = 5000
+_MAX_CSV_ROWS = 1_000_000
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
+_VERSIONS = itertools.count(1)
+
+
+def safe_name(text: str, default: str = "granmri") -> str:
+    """``text`` reduced to a harmless file-name stem."""
+    return _UNSAFE.sub("_", str(text)).strip("._") or default
+
+
+# --------------------------------------------------------------------------- catalog
+class FileCatalog:
+    """The data files the dashboard may open: served folders and named files.
+
+    Parameters
+    ----------
+    paths : iterable of path-like
+        Folders (searched recursively, symlinked folders not followed) and
+        single files. A missing path raises :class:`InputError`.
+
+    Notes
+    -----
+    Files are addressed by *keys*: ``<folder name>/<relative path>`` for files
+    under a served folder, the bare file name for files given one by one.
+    :meth:`resolve` accepts only such keys and re-checks on every call that the
+    real path (symlinks resolved) lies inside its served folder, so a key cannot
+    reach anything else even if the folder changes after listing.
+    """
+
+    def __init__(self, paths: Iterable[str | os.PathLike] = ()):
+        self.roots: dict[str, Path] = {}
+        self.files: dict[str, Path] = {}
+        for raw in paths:
+            path = Path(raw).expanduser()
+            if not path.exists():
+                raise InputError("path", str(raw), "an existing file or folder to serve")
+            real = path.resolve()
+            if real.is_dir():
+                self.roots[self._unique(real.name or "root", self.roots)] = real
+            elif real.suffix.lower() in DATA_SUFFIXES:
+                self.files[self._unique(real.name, self.files)] = real
+            else:
+                raise InputError("path", str(raw), f"a folder or a {'/'.join(DATA_SUFFIXES)} file")
+
+    @staticmethod
+    def _unique(name: str, taken: dict) -> str:
+        key, n = name, 2
+        while key in taken:
+            key, n = f"{name}~{n}", n + 1
+        return key
+
+    @property
+    def description(self) -> str:
+        """Human-readable list of what is served."""
+        parts = [str(p) for p in self.roots.values()] + [str(p) for p in self.files.values()]
+        return ", ".join(parts) if parts else "nothing"
+
+    def keys(self) -> list[str]:
+        """Keys of every loadable file, sorted (folders scanned now)."""
+        out = [k for k, p in self.files.items() if p.is_file()]
+        for label, root in self.roots.items():
+            found = []
+            for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+                dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+                for fname in sorted(filenames):
+                    if fname.startswith(".") or Path(fname).suffix.lower() not in DATA_SUFFIXES:
+                        continue
+                    full = Path(dirpath) / fname
+                    if _inside(full, root) and full.resolve().is_file():
+                        found.append(f"{label}/{full.relative_to(root).as_posix()}")
+                if len(found) >= _MAX_LISTED:
+                    break
+            out.extend(found[:_MAX_LISTED])
+        return sorted(out)
+
+    def resolve(self, key: str) -> Path:
+        """Real path of a listed file.
+
+        Raises
+        ------
+        InputError
+            For an absolute path, a ``..`` component, a key outside every served
+            folder, a symlink resolving outside its folder, a missing file or an
+            unsupported suffix.
+        """
+        expected = "a file inside the served folders"
+        if not isinstance(key, str) or not key or "\x00" in key:
+            raise InputError("file", key, expected)
+        if key.startswith(("/", "\\", "~")) or re.match(r"^[A-Za-z]:", key):
+            raise InputError("file", key, f"{expected} (absolute paths are refused)")
+        parts = key.replace("\\", "/").split("/")
+        if ".." in parts:
+            raise InputError("file", key, f"{expected} ('..' is refused)")
+        if key in self.files:
+            path = self.files[key]
+            if not path.is_file():
+                raise InputError("file", key, "an existing file (it was removed)")
+            return path
+        label, rel = parts[0], [p for p in parts[1:] if p not in ("", ".")]
+        if label not in self.roots or not rel:
+            raise InputError("file", key, expected)
+        root = self.roots[label]
+        candidate = root.joinpath(*rel)
+        if not _inside(candidate, root):
+            raise InputError("file", key, f"{expected} (a link points outside)")
+        real = candidate.resolve()
+        if not real.is_file():
+            raise InputError("file", key, "an existing file")
+        if real.suffix.lower() not in DATA_SUFFIXES:
+            raise InputError("file", key, f"a {'/'.join(DATA_SUFFIXES)} file")
+        return real
+
+
+def _inside(path: Path, root: Path) -> bool:
+    """True if ``path`` with every symlink resolved lies inside ``root`` (resolved)."""
+    try:
+        return path.resolve().is_relative_to(root)
+    except (OSError, RuntimeError):  # symlink loop
+        return False
+
+
+# --------------------------------------------------------------------------- data sets
+@dataclass
+class DataSet:
+    """One loaded file (or a product computed from one).
+
+    Attributes
+    ----------
+    name : str
+        Unique display name.
+    kind : {"signal", "trajectories", "profile"}
+    role : str
+        Legend role: one of :data:`ROLES`.
+    path : Path or None
+        Where it was read from (``None`` for computed products).
+    signal : PFGSignal, optional
+        ``kind == "signal"``.
+    frame : pandas.DataFrame, optional
+        ``kind == "profile"``: the CSV, columns in display units (``position_mm``, ...).
+    info : dict, optional
+        ``kind == "trajectories"``: :func:`granmri_core.io.trajectory_info`.
+    """
+
+    name: str
+    kind: str
+    role: str
+    path: Path | None = None
+    signal: gio.PFGSignal | None = None
+    frame: pd.DataFrame | None = None
+    info: dict[str, Any] | None = None
+    version: int = field(default_factory=lambda: next(_VERSIONS))
+
+    @property
+    def radius_m(self) -> float | None:
+        """Particle radius recorded with the data, m (``None`` if unknown)."""
+        if self.signal is not None:
+            r = self.signal.attrs.get("particle_radius_m")
+            return float(r) if r else None
+        if self.info is not None:
+            radius = self.info.get("attrs", {}).get("particle_radius_m")
+            return float(radius) if radius else None
+        return None
+
+
+def signal_role(signal: gio.PFGSignal) -> str:
+    """Legend role of a signal from its ``source``/``case`` attributes."""
+    if signal.attrs.get("source") == "simulation":
+        return CASE_ROLES.get(signal.attrs.get("case"), "simulation")
+    return "experiment"
+
+
+def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
+    """Read a signal file, a trajectory file or a profile CSV.
+
+    Raises
+    ------
+    FileFormatError
+        The file is not one of the supported kinds or fails its reader's validation.
+    """
+    path = Path(path)
+    src = str(path)
+    name = name or path.stem
+    suffix = path.suffix.lower()
+    if suffix in (".h5", ".hdf5"):
+        kind = _hdf5_kind(path)
+        if kind == gio.SIGNAL_KIND:
+            sig = gio.read_signal(path)
+            return DataSet(name=name, kind="signal", role=signal_role(sig), path=path, signal=sig)
+        info = gio.trajectory_info(path)
+        return DataSet(name=name, kind="trajectories", role="simulation", path=path, info=info)
+    if suffix == ".csv":
+        frame = read_profile_csv(path)
+        return DataSet(name=name, kind="profile", role=_profile_role(frame), path=path, frame=frame)
+    raise FileFormatError("file", path.name, f"a {'/'.join(DATA_SUFFIXES)} file", source=src)
+
+
+def _hdf5_kind(path: Path) -> str:
+    src = str(path)
+    if not path.is_file():
+        raise FileFormatError("file", "not found", "an existing HDF5 file", source=src)
+    try:
+        with h5py.File(path, "r") as h5:
+            kind = gio._py(h5.attrs.get("granmri_kind"))
+    except OSError:
+        raise FileFormatError("file", "unreadable", "an HDF5 file (it is truncated or "
+                              "another format)", source=src) from None
+    if kind not in (gio.SIGNAL_KIND, gio.TRAJECTORY_KIND):
+        raise FileFormatError("attrs.granmri_kind", kind,
+                              f"'{gio.SIGNAL_KIND}' (signal) or '{gio.TRAJECTORY_KIND}' "
+                              "(trajectories)", source=src)
+    return kind
+
+
+def read_profile_csv(path: str | os.PathLike) -> pd.DataFrame:
+    """Read a profile CSV (``granmri process`` or ``granmri average`` output).
+
+    Needs a ``position_mm`` column and at least one of ``velocity_mm_per_s``,
+    ``variance_mm2_per_s2``, ``omega_variance_rad2_per_s2``; every column the
+    dashboard plots must be numeric and finite (NaN allowed: a voxel without a
+    value).
+
+    Raises
+    ------
+    FileFormatError
+    """
+    src = str(path)
+    try:
+        frame = pd.read_csv(path, comment="#", nrows=_MAX_CSV_ROWS + 1)
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as err:
+        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
+                              source=src) from None
+    frame.columns = [str(c).strip() for c in frame.columns]
+    if len(frame) > _MAX_CSV_ROWS:
+        raise FileFormatError("rows", f"> {_MAX_CSV_ROWS}", f"at most {_MAX_CSV_ROWS} rows", src)
+    if "position_mm" not in frame.columns:
+        raise FileFormatError("columns", list(frame.columns)[:6], "a 'position_mm' column", src)
+    plotted = [c for c in _READ_COLUMNS if c in frame.columns]
+    if len(plotted) < 2:
+        raise FileFormatError("columns", list(frame.columns)[:6],
+                              "velocity_mm_per_s, variance_mm2_per_s2 or "
+                              "omega_variance_rad2_per_s2 besides position_mm", src)
+    if len(frame) == 0:
+        raise FileFormatError("rows", 0, "at least one data row", src)
+    for col in plotted:
+        values = pd.to_numeric(frame[col], errors="coerce")
+        bad = values.isna() & frame[col].notna() | np.isinf(values.fillna(0.0))
+        if col == "position_mm":
+            bad |= values.isna()
+        if bad.any():
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise FileFormatError(col, frame[col].iloc[row], "finite numbers",
+                                  source=f"{src}:{row + 2}")
+        frame[col] = values.astype(np.float64)
+    return frame
+
+
+_READ_COLUMNS = (*PROFILE_COLUMNS, "rotational_variance_mm2_per_s2",
+                 "rotational_variance_err_mm2_per_s2")
+
+
+def _profile_role(frame: pd.DataFrame) -> str:
+    # A fitted profile records its window; a direct average has none.
+    return "profile" if "p_max_s_per_m" in frame.columns else "DEM average"
+
+
+def save_upload(filename: str, data: bytes | str, directory: str | os.PathLike, *,
+                max_bytes: int = DEFAULT_MAX_UPLOAD_BYTES) -> Path:
+    """Validate an uploaded file and store it in ``directory``; return its path.
+
+    Parameters
+    ----------
+    filename : str
+        The name the browser sent (only its final component is used).
+    data : bytes or str
+        File content (browsers deliver text files as ``str``).
+    directory : path-like
+        Private upload folder (created if needed).
+    max_bytes : int
+        Size cap.
+
+    Raises
+    ------
+    InputError
+        Empty or over-size content, a name without a supported suffix, an HDF5
+        name whose content has no HDF5 signature, or a CSV that is not UTF-8 text.
+    """
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InputError("upload", type(data).__name__, "file content (bytes)")
+    data = bytes(data)
+    if len(data) > max_bytes:
+        raise InputError("upload size", f"{len(data)} bytes",
+                         f"at most {max_bytes} bytes ({max_bytes / 2**20:g} MB)", source=filename)
+    if len(data) == 0:
+        raise InputError("upload size", "0 bytes", "a non-empty file", source=filename)
+    base = Path(str(filename).replace("\\", "/")).name
+    stem, suffix = Path(base).stem, Path(base).suffix.lower()
+    if suffix not in DATA_SUFFIXES:
+        raise InputError("upload name", base or filename,
+                         f"a {'/'.join(DATA_SUFFIXES)} file", source=filename)
+    if suffix in (".h5", ".hdf5") and not _has_hdf5_signature(data):
+        raise FileFormatError("file", "no HDF5 signature", "an HDF5 file (signal or trajectories)",
+                              source=base)
+    if suffix == ".csv":
+        try:
+            data[:65536].decode("utf-8")
+        except UnicodeDecodeError as err:
+            if err.start < 65536 - 4:  # not just a character cut at the boundary
+                raise FileFormatError("file", "binary content", "a UTF-8 text CSV",
+                                      source=base) from None
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    safe = safe_name(stem, "upload")
+    target = directory / f"{safe}{suffix}"
+    n = 2
+    while target.exists():
+        target = directory / f"{safe}-{n}{suffix}"
+        n += 1
+    with atomic_path(target) as tmp:
+        tmp.write_bytes(data)
+    return target
+
+
+def _has_hdf5_signature(data: bytes) -> bool:
+    # The superblock sits at 0, 512, 1024, 2048, ... (after an optional user block).
+    offset = 0
+    while offset + 8 <= len(data):
+        if data[offset:offset + 8] == _HDF5_SIGNATURE:
+            return True
+        offset = 512 if offset == 0 else 2 * offset
+    return False

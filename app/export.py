@@ -1,0 +1,65 @@
+"""Static exports of the dashboard's profiles (no Panel): a matplotlib PNG.
+
+Bokeh's own PNG export needs a browser driver (selenium + a webdriver); the
+dashboard instead offers (1) the interactive figure as a self-contained HTML
+file (``holoviews.save``, inline resources) and (2) this PNG of the profile
+panels rendered with matplotlib (Agg), which needs no browser. Every plot's
+toolbar also has Bokeh's client-side "save" tool (PNG of that plot).
+"""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+
+from granmri_core.errors import InputError
+
+__all__ = ["profiles_png"]
+
+_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "mean velocity (mm/s)"),
+           ("variance_mm2_per_s2", "variance_err_mm2_per_s2", "velocity variance ⟨u²⟩ (mm²/s²)"),
+           ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2", "⟨ω²⟩ (rad²/s²)"))
+
+
+def profiles_png(state, dpi: int = 120) -> bytes:
+    """PNG of the velocity, variance (and, if any, <omega^2>) profiles of ``state``.
+
+    Parameters
+    ----------
+    state : app.state.AppState
+    dpi : int
+
+    Raises
+    ------
+    InputError
+        matplotlib is not installed (it is an optional extra), or nothing to plot.
+    """
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as err:
+        raise InputError("PNG export", "matplotlib not installed",
+                         "`pip install matplotlib` (or use the HTML export)") from err
+    table = state.profile_table()
+    if table.empty:
+        raise InputError("PNG export", "no profiles", "a fitted signal or a loaded profile")
+    has_omega = bool(table["omega_variance_rad2_per_s2"].notna().any())
+    panels = _PANELS if has_omega else _PANELS[:2]
+    fig = Figure(figsize=(4.4 * len(panels), 3.8), dpi=dpi, layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(panels)))
+    for ax, (col, err, label) in zip(axes, panels, strict=True):
+        for name, part in table.groupby("dataset", sort=False):
+            if part[col].notna().any():
+                role = part["role"].iloc[0]
+                ax.errorbar(part["position_mm"], part[col], yerr=part[err].fillna(0.0),
+                            marker="o", ms=2.5, lw=1, capsize=1.5,
+                            ls="--" if role == "DEM average" else "-",
+                            label=f"{name} ({role})")
+        ax.set_xlabel("distance from inner wall (mm)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(f"{state.dataset}: {state.describe_settings()}", fontsize=9)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()

@@ -1,0 +1,143 @@
+"""The granmri dashboard: :func:`create_app` builds one session, :func:`serve` serves it.
+
+``granmri serve [PATH ...] [--port N] [--show]`` calls :func:`serve`. Each
+browser session gets its own :class:`~app.state.AppState` (its own loaded
+data and settings); files named on the command line are loaded at start,
+folders are listed in the file picker.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import holoviews as hv
+import panel as pn
+import param
+
+from .data import DEFAULT_MAX_UPLOAD_BYTES
+from .state import AppState
+from .views import DataControls, ExportControls, FitControls, Plots, StatusBar
+
+__all__ = ["Dashboard", "create_app", "serve", "DEFAULT_PORT"]
+
+DEFAULT_PORT = 5006
+#: Headroom of the websocket message size over one upload chunk (bytes).
+_WS_HEADROOM = 4 * 2**20
+
+_CSS = """
+.granmri-error .alert { white-space: pre-wrap; word-break: break-word; }
+"""
+_extension_loaded = False
+
+
+def _extension() -> None:
+    global _extension_loaded
+    if not _extension_loaded:
+        hv.extension("bokeh", logo=False)
+        pn.extension("filedropper", raw_css=[_CSS], notifications=False)
+        _extension_loaded = True
+
+
+class Dashboard(pn.viewable.Viewer):
+    """Sidebar (data, fit, export) and the six plot panels of one session."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        self.data = DataControls(state=s)
+        self.fit = FitControls(state=s)
+        self.export = ExportControls(state=s)
+        self.status = StatusBar(state=s)
+        self.plots = Plots(state=s)
+
+    def close(self) -> None:
+        """Release the session's resources: worker thread, private upload folder."""
+        self.data.close()
+        self.state.close()
+
+    def __panel__(self):
+        header = pn.pane.Markdown(
+            "## granmri — rheo-NMR velocimetry of granular flows\n"
+            f"Serving {self.state.catalog.description}.", sizing_mode="stretch_width")
+        sidebar = pn.Column(self.data, self.fit, self.export, width=330,
+                            styles={"background": "#f6f6f6", "padding": "4px"})
+        main = pn.Column(header, self.status, self.plots, sizing_mode="stretch_width")
+        return pn.Row(sidebar, main, sizing_mode="stretch_width")
+
+
+def create_app(paths: Iterable[str | os.PathLike] | None = None, *,
+               max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+               load: Sequence[str] | bool | None = None) -> Dashboard:
+    """Build one dashboard session.
+
+    Parameters
+    ----------
+    paths : iterable of path-like, optional
+        Folders and files to serve (default: the bundled ``example_experiments``).
+    max_upload_bytes : int
+        Upload size cap.
+    load : sequence of str or bool, optional
+        Served-file keys to load at start; ``True`` loads every served file;
+        default: the files named directly in ``paths``.
+
+    Returns
+    -------
+    Dashboard
+        A Panel viewer; ``dashboard.state`` is its :class:`AppState`.
+    """
+    _extension()
+    state = AppState(paths, max_upload_bytes=max_upload_bytes)
+    if load is None:
+        load = list(state.catalog.files)
+    elif load is True:
+        load = state.catalog.keys()
+    for key in load or ():
+        state.load_file(key)
+    return Dashboard(state=state)
+
+
+def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_PORT,
+          address: str = "127.0.0.1", show: bool = False, *,
+          max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES, threaded: bool = False,
+          **kwargs):
+    """Serve the dashboard (blocking unless ``threaded``); return the server.
+
+    Parameters
+    ----------
+    paths : iterable of path-like, optional
+        Folders and files to serve (checked now, so a typo fails before serving).
+    port : int
+        TCP port (0: a free one, chosen here and printed by Panel).
+    address : str
+        Interface to bind; the default serves this machine only.
+    show : bool
+        Open a browser tab.
+    threaded : bool
+        Run the server in a background thread and return it (``server.stop()``).
+    """
+    paths = [Path(p) for p in (paths or [])]
+    AppState(paths).close()  # validate the paths (raises InputError) before binding
+    _extension()
+    if port == 0:  # pick the port now: the websocket origin check needs it
+        with socket.socket() as sock:
+            sock.bind((address, 0))
+            port = sock.getsockname()[1]
+    chunk = pn.widgets.FileDropper.chunk_size
+    ws_max = max(chunk, 2**20) + _WS_HEADROOM
+    origins = [f"{address}:{port}"]
+    if address in ("127.0.0.1", "localhost"):
+        origins = [f"127.0.0.1:{port}", f"localhost:{port}"]
+
+    def session():
+        app = create_app(paths, max_upload_bytes=max_upload_bytes)
+        pn.state.on_session_destroyed(lambda ctx: app.close())
+        return app
+
+    return pn.serve({"/": session}, port=port, address=address, show=show, threaded=threaded,
+                    title="granmri dashboard", websocket_max_message_size=ws_max,
+                    allow_websocket_origin=origins, **kwargs)

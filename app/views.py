@@ -1,0 +1,394 @@
+"""Layout of the granmri dashboard: Panel viewers over :class:`app.state.AppState`.
+
+Plots are HoloViews ``DynamicMap`` objects fed from the state's plot data: a
+setting change updates the Bokeh data sources in place, and a panel whose data
+did not change is not touched at all. Widgets are made from the state's
+parameters (``from_param``). The elements themselves come from
+:mod:`app.elements`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import holoviews as hv
+import numpy as np
+import panel as pn
+import param
+
+from .elements import (
+    PROFILE_PANELS,
+    heatmap_element,
+    profile_data,
+    profile_element,
+    scan_element,
+    signature,
+    static_figure,
+    voxel_marker,
+    voxel_phase_element,
+    voxel_signal_element,
+    voxel_summary,
+)
+from .state import AppState
+
+__all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
+
+
+# --------------------------------------------------------------------------- viewers
+class _Live:
+    """One DynamicMap whose element is rebuilt only when its data change.
+
+    :meth:`push` hashes the new data; an unchanged panel is not re-rendered at
+    all, a changed one is updated in place (same element structure).
+    """
+
+    def __init__(self, build, data=None):
+        self.build = build
+        self.data = data
+        self.signature = None if data is None else signature(data)
+        self.stream = hv.streams.Stream.define("Revision", rev=0)()
+        self.dmap = hv.DynamicMap(self._callback, streams=[self.stream])
+
+    def _callback(self, rev=0):
+        return self.build(self.data)
+
+    def push(self, data) -> bool:
+        new = signature(data)
+        if new == self.signature:
+            return False
+        self.data, self.signature = data, new
+        self.stream.event(rev=self.stream.rev + 1)
+        return True
+
+
+class Plots(pn.viewable.Viewer):
+    """The seven plot panels, updated in place (and only when their data change)."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        self.heatmap = _Live(heatmap_element)
+        self.marker = _Live(lambda d: voxel_marker(math.nan if d is None else d))
+        self.signal = _Live(lambda d: voxel_signal_element(*(d or (None, True))))
+        self.phase = _Live(voxel_phase_element)
+        self.scan = _Live(scan_element)
+        self.tap = hv.streams.Tap(source=self.heatmap.dmap, x=None, y=None)
+        self.tap.add_subscriber(self._on_tap)
+        self._inventory = None
+        self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
+        self._heat_key, self._heat = None, None
+        self._voxel_pending = False
+        self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                        css_classes=["granmri-voxel"])
+        self.last_profiles_s = self.last_render_s = 0.0
+        s.param.watch(self.update, ["revision", "voxel"])  # fit_on changes re-fit: revision
+        self.update()
+
+    def update(self, *events) -> None:
+        """Push the state's current plot data to every panel (changed ones re-render).
+
+        The profiles go first; in a served session the per-voxel panels follow
+        on the next tick, so the profiles reach the browser without waiting for them.
+        """
+        start = time.perf_counter()
+        self._update_profiles()
+        self.last_profiles_s = time.perf_counter() - start
+        doc = pn.state.curdoc
+        if doc is not None and doc.session_context is not None:
+            if not self._voxel_pending:
+                self._voxel_pending = True
+                doc.add_next_tick_callback(self._update_voxel)
+        else:
+            self._update_voxel()
+        self.last_render_s = time.perf_counter() - start
+
+    def _update_voxel(self) -> None:
+        self._voxel_pending = False
+        s = self.state
+        ds, prof = s.current()
+        key = None if ds is None else (ds.version, prof is None)
+        if key != self._heat_key:  # |S/S0| depends on the data set only, not the fit
+            self._heat_key, self._heat = key, s.heatmap()
+        v = s.voxel_data()
+        self.heatmap.push(self._heat)
+        self.marker.push(v["position_mm"] if v else math.nan)
+        self.signal.push((v, s.fit_on == "real"))
+        self.phase.push(v)
+        self.scan.push(s.scan_data())
+        self.summary.object = voxel_summary(v)
+
+    def _update_profiles(self) -> None:
+        s = self.state
+        inventory = tuple((n, d.role) for n, d in s.datasets.items()
+                          if (d.kind == "signal" and n in s.results) or d.kind == "profile")
+        table = s.profile_table()
+        names = [n for n, _ in inventory]
+        data = [profile_data(table, names, col, err) for col, err, _ in PROFILE_PANELS]
+        if inventory == self._inventory:
+            for live, panel_data in zip(self._profile_live, data, strict=True):
+                live.push(panel_data)
+            return
+        # New layers: new DynamicMaps, born with their data so that the first
+        # render already has the final structure (legend included).
+        self._inventory = inventory
+        roles = dict(inventory)
+        cache: dict = {}
+        self._profile_live = [_Live(lambda d, k=k: profile_element(d or [], roles, k, cache),
+                                    data=panel_data) for k, panel_data in enumerate(data)]
+        for pane, live in zip(self.profiles, self._profile_live, strict=True):
+            pane.object = live.dmap
+
+    def _on_tap(self, x=None, y=None) -> None:
+        ds, _ = self.state.current()
+        if ds is None or y is None:
+            return
+        pos = ds.signal.position * 1e3
+        self.state.voxel = int(np.argmin(np.abs(pos - y)))
+
+    def __panel__(self):
+        def pane(live):
+            return pn.pane.HoloViews(live.dmap, linked_axes=False)
+
+        return pn.Column(
+            self.summary,
+            pn.Row(pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False),
+                   pane(self.signal), pane(self.phase)),
+            pn.Row(pane(self.scan), self.profiles[0]),
+            pn.Row(self.profiles[1], self.profiles[2]),
+        )
+
+
+class DataControls(pn.viewable.Viewer):
+    """Served-file picker, upload, loaded data sets, simulate/average trajectories."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        self.picker = pn.widgets.Select.from_param(s.param.file, sizing_mode="stretch_width")
+        self.load_button = pn.widgets.Button(label="Load", color="primary", width=80)
+        self.load_button.on_click(lambda e: s.load_file())
+        self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
+        self.rescan_button.on_click(lambda e: s.refresh_files())
+        cap = s.max_upload_bytes / 2**20
+        # No accepted_filetypes: browsers report HDF5 under varying MIME types (or
+        # none), so the dropper would refuse good files; the server checks names
+        # and content (app.data.save_upload). The size cap is checked on both sides.
+        self.uploader = pn.widgets.FileDropper(
+            max_file_size=f"{cap:g}MB", multiple=False, sizing_mode="stretch_width")
+        self.uploader.param.watch(self._on_upload, "value")
+        self.trajectory = pn.widgets.Select(label="Trajectory data set", options=[],
+                                            sizing_mode="stretch_width")
+        self.simulate_button = pn.widgets.Button(label="Simulate cases 1–3", width=140)
+        self.average_button = pn.widgets.Button(label="DEM average", width=110)
+        self.simulate_button.on_click(self._simulate)
+        self.average_button.on_click(self._average)
+        self.progress = pn.widgets.Progress(value=0, max=100, sizing_mode="stretch_width",
+                                            visible=False)
+        self.progress_text = pn.pane.Str("", visible=False)
+        self.inventory = pn.pane.Markdown("", sizing_mode="stretch_width")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="granmri-task")
+        s.param.watch(self._on_revision, ["revision"])
+        self._on_revision()
+        self._upload_limit = cap
+
+    def close(self) -> None:
+        """Stop the worker thread (a running task finishes first, in the background)."""
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def _on_upload(self, event) -> None:
+        for filename, data in (event.new or {}).items():
+            self.state.upload(filename, data)
+
+    def _on_revision(self, *events) -> None:
+        s = self.state
+        trajs = s.names("trajectories")
+        self.trajectory.options = trajs
+        if self.trajectory.value not in trajs:
+            self.trajectory.value = trajs[0] if trajs else None
+        disabled = not trajs or s.busy
+        self.simulate_button.disabled = self.average_button.disabled = disabled
+        lines = []
+        for name, ds in s.datasets.items():
+            note = f" — fit failed: {s.fit_errors[name]}" if name in s.fit_errors else ""
+            lines.append(f"- **{name}** ({ds.kind}, {ds.role}){note}")
+        self.inventory.object = "\n".join(lines) if lines else "_No data loaded yet._"
+
+    async def _simulate(self, event) -> None:
+        await self._run("simulate")
+
+    async def _average(self, event) -> None:
+        await self._run("average")
+
+    async def _run(self, what: str) -> None:
+        """Run a long computation in a worker thread, polling its progress into the page."""
+        s, name = self.state, self.trajectory.value
+        if not name:
+            return
+        shared = {"fraction": 0.0, "text": "starting"}
+
+        def report(fraction, text):  # worker thread: plain data only
+            shared.update(fraction=fraction, text=text)
+
+        func = s.simulate_products if what == "simulate" else s.average_products
+        s.busy = True
+        self.simulate_button.disabled = self.average_button.disabled = True
+        self.progress.visible = self.progress_text.visible = True
+        future = self._executor.submit(func, name, report)
+        try:
+            while not future.done():
+                fraction = shared["fraction"]
+                # None: the core is running, length unknown -> indeterminate bar
+                self.progress.value = -1 if fraction is None else int(100 * fraction)
+                self.progress.active = fraction is None
+                self.progress_text.object = shared["text"]
+                await asyncio.sleep(0.2)
+            products = future.result()
+        except Exception as err:  # noqa: BLE001 - any failure must reach the page
+            s.error = f"{what.capitalize()} of {name} failed: {err}"
+            products = []
+        finally:
+            s.busy = False
+            self.progress.visible = self.progress_text.visible = False
+        if products:
+            s.add_products(products)
+        self._on_revision()
+
+    def __panel__(self):
+        cap = f"{self._upload_limit:g} MB"
+        return pn.Column(
+            pn.pane.Markdown("### Data"),
+            self.picker,
+            pn.Row(self.load_button, self.rescan_button),
+            pn.pane.Markdown(f"Upload a signal / trajectory `.h5` or a profile `.csv` "
+                             f"(≤ {cap}):"),
+            self.uploader,
+            self.inventory,
+            self.trajectory,
+            pn.Row(self.simulate_button, self.average_button),
+            self.progress, self.progress_text,
+            sizing_mode="stretch_width",
+        )
+
+
+class FitControls(pn.viewable.Viewer):
+    """Window, model, fit target, radius, translational reference, voxel."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        wide = dict(sizing_mode="stretch_width")
+        self.dataset = pn.widgets.Select.from_param(s.param.dataset, **wide)
+        self.auto = pn.widgets.Checkbox.from_param(s.param.auto_window)
+        self.p_max = pn.widgets.FloatSlider.from_param(s.param.p_max, format="0.[0]",
+                                                       throttled=True, **wide)
+        self.p_max_input = pn.widgets.FloatInput.from_param(s.param.p_max,
+                                                            label="p_max (s/m)", **wide)
+        self.model = pn.widgets.RadioButtonGroup.from_param(s.param.model, **wide)
+        self.fit_on = pn.widgets.RadioButtonGroup.from_param(s.param.fit_on, **wide)
+        self.radius = pn.widgets.FloatInput.from_param(s.param.radius_mm, **wide)
+        self.reference = pn.widgets.Select.from_param(s.param.translational, **wide)
+        self.voxel = pn.widgets.IntSlider.from_param(s.param.voxel, **wide)
+
+    def __panel__(self):
+        return pn.Column(
+            pn.pane.Markdown("### Fit"), self.dataset, self.auto, self.p_max, self.p_max_input,
+            pn.pane.Markdown("Model"), self.model, pn.pane.Markdown("Fit on"), self.fit_on,
+            self.radius, self.reference, self.voxel, sizing_mode="stretch_width")
+
+
+class ExportControls(pn.viewable.Viewer):
+    """Downloads: profile CSV (``granmri process`` format), figure HTML, profiles PNG."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        common = dict(embed=False, auto=True, sizing_mode="stretch_width")
+        self.csv = pn.widgets.FileDownload(callback=self._csv, filename="profile.csv",
+                                           label="Profile CSV", color="success", **common)
+        self.html = pn.widgets.FileDownload(callback=self._html, filename="figure.html",
+                                            label="Figure HTML", **common)
+        self.png = pn.widgets.FileDownload(callback=self._png, filename="profiles.png",
+                                           label="Profiles PNG", **common)
+        s.param.watch(self._names, ["dataset", "revision"])
+        self._names()
+
+    def _names(self, *events) -> None:
+        s = self.state
+        self.csv.filename = s.export_name(".csv")
+        self.html.filename = s.export_name(".html")
+        self.png.filename = s.export_name(".png")
+        _, prof = s.current()
+        self.csv.disabled = prof is None
+        self.html.disabled = self.png.disabled = not s.datasets
+
+    def _csv(self):
+        try:
+            return io.BytesIO(self.state.export_csv())
+        except Exception as err:  # noqa: BLE001 - shown in the page
+            self.state.error = f"CSV export failed: {err}"
+            return io.BytesIO(b"")
+
+    def _html(self):
+        try:
+            buf = io.StringIO()
+            hv.save(static_figure(self.state), buf, fmt="html", backend="bokeh",
+                    resources="inline", title="granmri figure")
+            return io.BytesIO(buf.getvalue().encode("utf-8"))
+        except Exception as err:  # noqa: BLE001
+            self.state.error = f"HTML export failed: {err}"
+            return io.BytesIO(b"")
+
+    def _png(self):
+        from .export import profiles_png
+
+        try:
+            return io.BytesIO(profiles_png(self.state))
+        except Exception as err:  # noqa: BLE001
+            self.state.error = f"PNG export failed: {err}"
+            return io.BytesIO(b"")
+
+    def __panel__(self):
+        return pn.Column(pn.pane.Markdown("### Export"), self.csv, self.html, self.png,
+                         sizing_mode="stretch_width")
+
+
+class StatusBar(pn.viewable.Viewer):
+    """Errors (red, persistent until the next success), messages and the last update time."""
+
+    state = param.ClassSelector(class_=AppState)
+
+    def __init__(self, **params):
+        super().__init__(**params)
+        s = self.state
+        self.alert = pn.pane.Alert("", alert_type="danger", visible=False,
+                                   sizing_mode="stretch_width", css_classes=["granmri-error"])
+        self.info = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                     css_classes=["granmri-message"])
+        self.timing = pn.pane.Str("", css_classes=["granmri-timing"])
+        s.param.watch(self._update, ["error", "message", "revision"])
+        self._update()
+
+    def _update(self, *events) -> None:
+        s = self.state
+        self.alert.object = s.error
+        self.alert.visible = bool(s.error)
+        self.info.object = s.message
+        n_vox = sum(d.signal.n_voxel for n, d in s.datasets.items() if n in s.results)
+        self.timing.object = (f"last fit: {s.last_update_s * 1e3:.0f} ms "
+                              f"({len(s.results)} signal(s), {n_vox} voxels); "
+                              f"{s.describe_settings()}")
+
+    def __panel__(self):
+        return pn.Column(self.alert, self.info, self.timing, sizing_mode="stretch_width")

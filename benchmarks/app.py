@@ -1,0 +1,209 @@
+"""Dashboard update latency: one setting change -> re-fit and plot update, 512 voxels.
+
+What a user waits for after moving the window slider (or changing the model, the
+fit target, the radius with the rotation model, the translational reference, or
+the selected voxel), measured server-side on the real layout: the Panel app is
+rendered into a Bokeh document (as ``granmri serve`` does for a browser) and each
+change goes through the same parameter watchers. Split into the re-fit
+(``AppState.refit``: :func:`granmri_core.process.process` for every loaded signal),
+the profile panels, and the per-voxel panels (heat map, signal, phase, p_max scan;
+a served session sends these one tick after the profiles). The baseline is the core
+alone, ``process()`` with the same settings, timed in the same run. Browser-side
+drawing is not included (it runs in parallel on the client).
+
+Every timed change uses settings not seen before (the state caches fits), except the
+"revisit" row, which returns to cached settings. The target is 150 ms per change.
+
+Run alone with ``python -m benchmarks.app [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+
+import numpy as np
+import pandas as pd
+
+from ._common import fmt, markdown_table, pyplot, save_figure
+
+__all__ = ["run"]
+
+N_VOXEL, N_P = 512, 64
+TARGET_S = 0.150
+RADIUS = 0.22e-3
+
+
+def _signal():
+    from granmri_core.io import PFGSignal
+    from granmri_core.models import signal as model_signal
+
+    gen = np.random.default_rng(2019)
+    p = np.linspace(-330.0, 330.0, N_P)
+    y = np.linspace(0.06e-3, 7.6e-3, N_VOXEL)
+    v = 0.041 * np.exp(-y / 1.5e-3)
+    var = 40e-6 * np.exp(-y / 1.2e-3) + 0.5e-6
+    s = 1000.0 * model_signal(p[None, :], v[:, None], var[:, None], RADIUS,
+                              (500.0 * np.exp(-y / 1.2e-3))[:, None])
+    s = s + 3.0 * (gen.standard_normal(s.shape) + 1j * gen.standard_normal(s.shape))
+    return PFGSignal(signal=s * np.exp(0.3j), p=p, position=y,
+                     attrs={"source": "experiment", "particle_radius_m": RADIUS})
+
+
+def _dem() -> pd.DataFrame:
+    y = np.linspace(0.1, 7.5, 60)
+    trans = 28.0 * np.exp(-y / 1.2) + 0.35
+    return pd.DataFrame({"position_mm": y, "velocity_mm_per_s": 41.0 * np.exp(-y / 1.5),
+                         "variance_mm2_per_s2": trans, "variance_err_mm2_per_s2": 0.03 * trans,
+                         "omega_variance_rad2_per_s2": 500.0 * np.exp(-y / 1.2)})
+
+
+def _app():
+    import panel as pn
+    from bokeh.document import Document
+
+    from app.data import DataSet
+    from app.main import create_app
+
+    app = create_app([])
+    state = app.state
+    state.add(DataSet(name="experiment", kind="signal", role="experiment", signal=_signal()))
+    state.add(DataSet(name="dem", kind="profile", role="DEM average", frame=_dem()))
+    pn.panel(app).get_root(Document())
+    return app
+
+
+def _changes(n: int):
+    """(label, list of n parameter updates, core kwargs of each or None) per change kind."""
+    windows = np.linspace(90.0, 300.0, 4 * n + 4)
+    it = iter(windows)
+    rows = []
+    rows.append(("window p_max (fixed)",
+                 [{"auto_window": False, "p_max": float(next(it))} for _ in range(n)], "window"))
+    rows.append(("model gaussian → parabola",
+                 [[{"model": "gaussian", "p_max": float(next(it))}, {"model": "parabola"}]
+                  for _ in range(n)], "model"))
+    rows.append(("fit on real → magnitude",
+                 [[{"fit_on": "real", "p_max": float(next(it))}, {"fit_on": "magnitude"}]
+                  for _ in range(n)], "fit_on"))
+    rows.append(("radius (rotation model)",
+                 [[{"model": "rotation", "fit_on": "real", "p_max": 150.0},
+                   {"radius_mm": 0.20 + 0.004 * i}] for i in range(n)], "radius"))
+    rows.append(("translational reference (DEM)",
+                 [[{"model": "rotation", "translational": "none", "p_max": float(next(it))},
+                   {"translational": "dem"}] for _ in range(n)], "reference"))
+    rows.append(("automatic window", [[{"model": "gaussian", "fit_on": "real",
+                                        "translational": "none", "auto_window": False,
+                                        "p_max": 120.0 + i}, {"auto_window": True}]
+                                      for i in range(n)], "auto"))
+    rows.append(("voxel selection (no re-fit)", [{"voxel": 40 + 7 * i} for i in range(n)],
+                 "voxel"))
+    return rows
+
+
+def _time_change(app, steps) -> tuple[float, float, float, float]:
+    """Apply the set-up steps, then time the last one: (total, fit, profiles, voxel panels)."""
+    state, plots = app.state, app.plots
+    steps = steps if isinstance(steps, list) else [steps]
+    for setup in steps[:-1]:
+        state.param.update(**setup)
+    state._cache.clear()  # an unseen setting: the fit is really computed
+    state.last_update_s = 0.0
+    start = time.perf_counter()
+    state.param.update(**steps[-1])
+    total = time.perf_counter() - start
+    fit = state.last_update_s
+    profiles = plots.last_profiles_s
+    return total, fit, profiles, max(plots.last_render_s - profiles, 0.0)
+
+
+def _core_time(app) -> float:
+    from app.state import compute_profile
+
+    state = app.state
+    ds = state.datasets[state.dataset]
+    start = time.perf_counter()
+    compute_profile(ds.signal, translational=state.reference_for(ds.name), **state.settings())
+    return time.perf_counter() - start
+
+
+def run(quick: bool = False) -> str:
+    """Time every kind of setting change; print and return the table, write the PNG."""
+    n = 3 if quick else 9
+    app = _app()
+    state = app.state
+    rows, bars = [], []
+    for label, steps_list, _kind in _changes(n):
+        samples, cores = [], []
+        for steps in steps_list:
+            samples.append(_time_change(app, steps))
+            cores.append(_core_time(app) if label != "voxel selection (no re-fit)" else 0.0)
+        med = [statistics.median(s[k] for s in samples) for k in range(4)]
+        best = min(s[0] for s in samples)
+        core = statistics.median(cores)
+        rows.append((label, fmt(1e3 * med[0]), fmt(1e3 * best), fmt(1e3 * med[1]),
+                     fmt(1e3 * med[2]), fmt(1e3 * med[3]), fmt(1e3 * core),
+                     "yes" if med[1] + med[2] <= TARGET_S else "no"))
+        bars.append((label, med[1], med[2], med[3]))
+    # revisiting cached settings: no fit, only the plots
+    state.param.update(model="gaussian", fit_on="real", translational="none",
+                       auto_window=False, p_max=150.0)
+    state.p_max = 151.0
+    samples = []
+    for i in range(n):
+        start = time.perf_counter()
+        state.p_max = 150.0 if i % 2 == 0 else 151.0
+        samples.append((time.perf_counter() - start, state.last_update_s,
+                        app.plots.last_profiles_s))
+    med = [statistics.median(s[k] for s in samples) for k in range(3)]
+    rows.append(("revisit cached window", fmt(1e3 * med[0]),
+                 fmt(1e3 * min(s[0] for s in samples)), fmt(1e3 * med[1]), fmt(1e3 * med[2]),
+                 fmt(1e3 * max(med[0] - med[1] - med[2], 0.0)), "0",
+                 "yes" if med[1] + med[2] <= TARGET_S else "no"))
+    bars.append(("revisit cached window", med[1], med[2], max(med[0] - med[1] - med[2], 0.0)))
+    state.close()
+
+    headers = ["change (512 voxels × 64 p)", "total median (ms)", "total best (ms)",
+               "re-fit (ms)", "profile panels (ms)", "voxel panels (ms)", "core alone (ms)",
+               "profiles ≤ 150 ms"]
+    table = markdown_table(headers, rows, align="lrrrrrrl")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(table)
+    print(f"load average (1 min) during the run: {load:.2f}")
+
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(8.5, 4.2))
+    labels = [b[0] for b in bars]
+    y = np.arange(len(bars))
+    left = np.zeros(len(bars))
+    for k, (name, color) in enumerate((("re-fit (core)", "#1f77b4"),
+                                       ("profile panels", "#2ca02c"),
+                                       ("voxel panels (next tick)", "#bbbbbb")), start=1):
+        width = np.array([1e3 * b[k] for b in bars])
+        ax.barh(y, width, left=left, color=color, label=name)
+        left += width
+    ax.axvline(1e3 * TARGET_S, color="#d62728", ls="--", label="150 ms target")
+    ax.set_yticks(y, labels)
+    ax.invert_yaxis()
+    ax.set_xlabel("median server-side latency per change (ms)")
+    ax.set_title(f"Dashboard update latency, {N_VOXEL} voxels × {N_P} p (load {load:.1f})")
+    ax.legend(fontsize=8, loc="lower right")
+    path = save_figure(fig, "app.png")
+    print(f"wrote {path}")
+    return (
+        "## app: dashboard update latency\n\n"
+        f"One setting change on {N_VOXEL} voxels × {N_P} p values (plus one DEM profile), "
+        "server-side on the rendered layout; medians of "
+        f"{n} changes to unseen settings (fit cache cleared). The profiles are what the target "
+        "covers (re-fit + profile panels); the per-voxel panels follow one tick later in a "
+        "served session. 'core alone' is `process()` with the same settings. Load average "
+        f"during the run: {load:.2f} on {os.cpu_count()} CPUs.\n\n"
+        f"{table}\n\n![app latency](app.png)\n")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true")
+    run(quick=parser.parse_args().quick)
