@@ -1,0 +1,259 @@
+"""Build the bundled example data sets from finished LAMMPS scenes.
+
+For each scene made by ``make_dem_scenes.py`` (dumps in ``RUNS/<scene>/``) this script
+
+1. imports the dumps into a full trajectory file (``granmri import-dump``; kept in RUNS, not here),
+2. computes the DEM direct averages (``granmri average``, annulus ROI),
+3. simulates the MRI signal of cases 1-3 (``granmri simulate``, exact method, annulus ROI,
+   the paper's simulated sequence: delta 1 ms, Delta 3.5 ms, 64 steps to 0.34 T/m),
+4. makes a *synthetic* experiment: the case-3 signal acquired as the experiment was
+   (Delta = 3 ms, 127 um pixels, 64 gradient steps that miss p = 0) with complex Gaussian noise,
+   labelled ``source = "experiment"`` and saying plainly in ``description`` that it is synthetic,
+5. writes a trimmed trajectory file (<= 10 MB) a newcomer can simulate/average in seconds,
+6. fits everything with ``granmri process`` and plots the profiles (``profiles.png``),
+7. records provenance (engine, parameters, runtimes, commands, file hashes) in ``provenance.json``.
+
+Never run in CI. Usage::
+
+    .venv/bin/python example_experiments/build_examples.py --runs /work/dem_runs \
+        --scene d060_U41_mu05 --scene d044_U17_mu01
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from granmri_core.average import average
+from granmri_core.dump import import_dump
+from granmri_core.io import (
+    Geometry,
+    Trajectories,
+    read_trajectories,
+    write_signal,
+    write_trajectories,
+)
+from granmri_core.process import process
+from granmri_core.roi import frame_angles, make_roi, rotate_about_z
+from granmri_core.sequence import Sequence
+from granmri_core.simulate import simulate
+
+HERE = Path(__file__).resolve().parent
+RI, RO = 0.016, 0.02365
+ROI_KIND = "annulus"
+EXPERIMENT_SNR = 150.0
+TRIM_BUDGET_BYTES = 10 * 2**20
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _import(scene_dir: Path, prov: dict) -> tuple[Path, float]:
+    traj_path = scene_dir / "traj.h5"
+    if traj_path.exists():
+        return traj_path, 0.0
+    dt = float(prov["parameters"]["dt"])
+    t0 = time.perf_counter()
+    import_dump(sorted(scene_dir.glob("window_*.dump*")), traj_path, window_s=4.5e-3,
+                geometry=Geometry("couette", inner_radius=RI, outer_radius=RO),
+                timestep_s=dt, fixed_types=(2, 3), compression="lzf")
+    return traj_path, time.perf_counter() - t0
+
+
+def _trim(traj: Trajectories, n_sample: int) -> Trajectories:
+    """Particles that end a window near either paper bar, over the first ``n_sample`` windows."""
+    roi = make_roi(traj.geometry, "paper", z_range=(traj.position[..., 2].min(),
+                                                    traj.position[..., 2].max()))
+    end = traj.position[:n_sample, -1]
+    local = rotate_about_z(end, frame_angles(end, roi))
+    margin = 2.0 * traj.radius.max()
+    near = ((np.abs(local[..., 0]) < 0.5 * roi.bar_width + margin)
+            & (np.abs(local[..., 2] - roi.z_center) < 0.5 * roi.bar_height + margin))
+    keep = np.flatnonzero(near.any(axis=0))
+    attrs = dict(traj.attrs)
+    attrs["trimmed"] = (f"first {n_sample} windows; {keep.size} of {traj.n_particle} particles: "
+                        "those ending a window within 2 radii of a paper ROI bar")
+    return Trajectories(time=traj.time[:n_sample], position=traj.position[:n_sample][:, :, keep],
+                        omega=traj.omega[:n_sample][:, :, keep], radius=traj.radius[keep],
+                        geometry=traj.geometry, velocity=None,
+                        fixed=None if traj.fixed is None else traj.fixed[keep], attrs=attrs)
+
+
+def _write_trimmed(traj: Trajectories, path: Path) -> int:
+    for n_sample in range(traj.n_sample, 0, -1):
+        write_trajectories(path, _trim(traj, n_sample))
+        if path.stat().st_size <= TRIM_BUDGET_BYTES:
+            return n_sample
+    raise RuntimeError("cannot trim the trajectory file below the size budget")
+
+
+def _experiment_sequence() -> Sequence:
+    return Sequence.bipolar(delta=1e-3, Delta=3e-3, g_max=0.34, n_steps=64)
+
+
+def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
+    scene_dir = runs / scene
+    dem_prov = json.loads((scene_dir / "provenance.json").read_text())
+    out = out_root / scene
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    traj_path, timings["import_s"] = _import(scene_dir, dem_prov)
+    traj = read_trajectories(traj_path)
+    radius = float(np.mean(traj.radius[~traj.fixed])) if traj.fixed is not None else float(
+        np.mean(traj.radius))
+
+    t0 = time.perf_counter()
+    dem = average(traj, roi=ROI_KIND)
+    dem.to_csv(out / "dem_profile.csv")
+    timings["average_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    cases = simulate(traj, case="all", roi=ROI_KIND)
+    timings["simulate_3_cases_s"] = time.perf_counter() - t0
+    for case, sig in cases.items():
+        sig.attrs["description"] = (f"simulated MRI signal, case {case}, of LAMMPS scene {scene} "
+                                    f"({ROI_KIND} ROI, exact sphere method)")
+        write_signal(out / f"simulated_{case}.h5", sig)
+
+    t0 = time.perf_counter()
+    exp = simulate(traj, sequence=_experiment_sequence(), case="both", roi=ROI_KIND,
+                   snr=EXPERIMENT_SNR, rng=seed)
+    timings["synthetic_experiment_s"] = time.perf_counter() - t0
+    exp.attrs.update(
+        source="experiment",
+        description=(
+            "SYNTHETIC experiment, not measured data: the case-3 (translation + rotation) signal "
+            f"of LAMMPS scene {scene}, acquired as in the experiment (delta 1 ms, Delta 3 ms, "
+            "64 gradient steps over +-0.34 T/m that miss p = 0, 127 um voxels, annulus ROI), "
+            f"with complex Gaussian noise sigma = max(s0)/{EXPERIMENT_SNR:g} per channel "
+            f"(seed {seed}). No real measured data ship with granmri."),
+    )
+    exp.attrs.pop("case", None)
+    write_signal(out / "experiment.h5", exp)
+
+    n_trim = _write_trimmed(traj, out / "trajectories_trimmed.h5")
+
+    t0 = time.perf_counter()
+    fits = {"experiment": process(exp)}
+    for case, sig in cases.items():
+        fits[case] = process(sig)
+    timings["process_4_signals_s"] = time.perf_counter() - t0
+    for name, prof in fits.items():
+        prof.to_csv(out / f"profile_{name}.csv")
+    fractions = _plot(scene, out / "profiles.png", fits, dem, radius)
+
+    files = sorted(p for p in out.iterdir() if p.is_file() and p.name != "provenance.json")
+    prov = {
+        "scene": scene,
+        "made_by": "example_experiments/build_examples.py",
+        "dem": {k: dem_prov[k] for k in ("engine", "lammps_version", "parameters", "atoms",
+                                         "runtime_s", "started_utc", "finished_utc", "rotation")
+                if k in dem_prov},
+        "dem_input_script": "example_experiments/dem/couette_scene.in",
+        "windows": len(dem_prov.get("windows", [])),
+        "window_repeat_s": dem_prov["parameters"].get("wevery"),
+        "roi": ROI_KIND,
+        "simulated_sequence": "delta 1 ms, Delta 3.5 ms, 64 steps over +-0.34 T/m (the paper's)",
+        "experiment_sequence": "delta 1 ms, Delta 3 ms, 64 steps over +-0.34 T/m (synthetic)",
+        "experiment_snr": EXPERIMENT_SNR,
+        "seed": seed,
+        "trimmed_trajectory_windows": n_trim,
+        "particle_radius_mean_m": radius,
+        "timings_s": timings,
+        "rotation_fraction": fractions,
+        "commands": [
+            "granmri import-dump window_*.dump.gz -o traj.h5 --window-ms 4.5 --geometry couette "
+            f"--inner-radius-mm 16 --outer-radius-mm 23.65 --fixed-types 2 3 "
+            f"--timestep-s {dem_prov['parameters']['dt']}",
+            f"granmri average traj.h5 -o dem_profile.csv --roi {ROI_KIND}",
+            f"granmri simulate traj.h5 -o simulated.h5 --case all --roi {ROI_KIND}",
+            f"granmri simulate traj.h5 -o experiment.h5 --case both --roi {ROI_KIND} "
+            f"--Delta-ms 3 --snr {EXPERIMENT_SNR:g} --seed {seed}",
+            "granmri process <signal>.h5 -o profile_<name>.csv",
+        ],
+        "files": {p.name: {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files},
+    }
+    (out / "provenance.json").write_text(json.dumps(prov, indent=2, default=float) + "\n")
+    return prov
+
+
+def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    style = {"experiment": ("k", "o", "synthetic experiment"),
+             "translation": ("C0", "s", "simulated case 1 (translation)"),
+             "rotation": ("C1", "^", "simulated case 2 (rotation)"),
+             "both": ("C2", "D", "simulated case 3 (both)")}
+    x_dem = dem.position * 1e3
+    for name, prof in fits.items():
+        color, marker, label = style[name]
+        x = prof.position * 1e3
+        axes[0].errorbar(x, prof.velocity * 1e3, prof.velocity_err * 1e3, color=color,
+                         marker=marker, ms=3, lw=0.8, ls="none", label=label)
+        axes[1].errorbar(x, prof.variance * 1e6, prof.variance_err * 1e6, color=color,
+                         marker=marker, ms=3, lw=0.8, ls="none", label=label)
+    axes[0].plot(x_dem, dem.velocity * 1e3, "r-", label="DEM direct average")
+    axes[1].plot(x_dem, dem.variance * 1e6, "r-", label="DEM ⟨u²⟩ (translation)")
+    axes[1].plot(x_dem, dem.rotational_variance * 1e6, "m--", label="DEM (2/5)R²⟨ω²⟩ (rotation)")
+    axes[1].plot(x_dem, (dem.variance + dem.rotational_variance) * 1e6, "k:",
+                 label="DEM sum")
+    frac_dem = dem.rotational_variance / (dem.variance + dem.rotational_variance)
+    frac_sim = fits["rotation"].variance / fits["both"].variance
+    axes[2].plot(x_dem, 100 * frac_dem, "r-", label="DEM direct averages")
+    # Only where the DEM has free particles: next to the walls the glued layers make
+    # both variances ~0 and their ratio meaningless.
+    x_sim = fits["both"].position * 1e3
+    finite_dem = x_dem[np.isfinite(frac_dem)]
+    inside = (x_sim >= finite_dem.min()) & (x_sim <= finite_dem.max())
+    axes[2].plot(x_sim[inside], 100 * frac_sim[inside], "C2D", ms=3,
+                 label="simulated: case 2 / case 3 fitted variance")
+    for ax, ylabel in zip(axes, ("mean velocity (mm/s)", "velocity variance (mm²/s²)",
+                                 "rotational share of variance (%)"), strict=True):
+        ax.set_xlabel("distance from inner wall (mm)")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[2].set_ylim(0, 100)
+    fig.suptitle(f"{scene}: DEM (LAMMPS) direct averages, simulated MRI cases 1-3 and the "
+                 "synthetic experiment (annulus ROI)")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    good = np.isfinite(frac_dem) & (dem.n_eff > 10)
+    bands = {}
+    for lo, hi in ((0.5, 1.5), (1.5, 3.0), (3.0, 5.0), (5.0, 7.0)):
+        sel = good & (x_dem >= lo) & (x_dem < hi)
+        sel_sim = (fits["both"].position * 1e3 >= lo) & (fits["both"].position * 1e3 < hi)
+        bands[f"{lo}-{hi} mm"] = {
+            "dem_percent": float(100 * np.nanmean(frac_dem[sel])) if sel.any() else None,
+            "simulated_percent": float(100 * np.nanmedian(frac_sim[sel_sim])),
+        }
+    return bands
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", type=Path, default=Path("/work/dem_runs"))
+    parser.add_argument("--scene", action="append", required=True)
+    parser.add_argument("--out", type=Path, default=HERE)
+    parser.add_argument("--seed", type=int, default=20191)
+    args = parser.parse_args(argv)
+    for scene in args.scene:
+        t0 = time.perf_counter()
+        prov = build_scene(args.runs, scene, args.out, args.seed)
+        print(f"{scene}: {time.perf_counter() - t0:.1f} s; rotation share {prov['rotation_fraction']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
