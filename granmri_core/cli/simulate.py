@@ -1,7 +1,132 @@
-"""`granmri simulate` (not yet available)."""
+"""`granmri simulate`: simulated PFG acquisition from a DEM trajectory file."""
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
+from ..errors import InputError
+
+__all__ = ["register", "run", "case_paths"]
+
 
 def register(subparsers) -> None:
-    """Add nothing until the command is implemented."""
+    """Add the ``simulate`` sub-command."""
+    parser = subparsers.add_parser(
+        "simulate", help="simulated MRI acquisition (PFG signal) from DEM trajectories",
+        description="Simulate the 1D-resolved PFG signal an MRI experiment would record from "
+        "TRAJ.h5 (granmri trajectory format): exact sphere integrals (default) or the paper's "
+        "satellite points. With --case all, writes OUT_translation.h5, OUT_rotation.h5 and "
+        "OUT_both.h5 next to -o OUT.h5.")
+    parser.add_argument("trajectories", metavar="TRAJ.h5", help="trajectory file")
+    parser.add_argument("-o", "--output", metavar="SIGNAL.h5", required=True,
+                        help="output signal file (for --case all: the name the three case "
+                        "files are derived from)")
+    parser.add_argument("--case", choices=("both", "translation", "rotation", "all"),
+                        default="both", help="motion simulated (default: both)")
+    parser.add_argument("--method", choices=("exact", "satellites"), default="exact",
+                        help="exact sphere integrals (default) or satellite points")
+    parser.add_argument("--satellites", metavar="N", default="3500",
+                        help="satellite points per sphere (--method satellites; default 3500)")
+    parser.add_argument("--voxel-mm", metavar="V", default="0.127",
+                        help="voxel size along the profile axis, mm (default 0.127)")
+    parser.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+                        help="region of interest (default: paper for a Couette cell, box for "
+                        "a box)")
+    parser.add_argument("--snr", metavar="X", default=None,
+                        help="add complex Gaussian noise, sigma per channel = max(s0)/X")
+    parser.add_argument("--seed", metavar="S", default=None,
+                        help="random seed (satellites and noise)")
+    parser.add_argument("--delta-ms", metavar="MS", default="1.0",
+                        help="gradient lobe duration delta, ms (default 1)")
+    parser.add_argument("--Delta-ms", metavar="MS", default="3.5",
+                        help="start of the second lobe Delta, ms (default 3.5)")
+    parser.add_argument("--g-max", metavar="T_PER_M", default="0.34",
+                        help="largest gradient amplitude, T/m (default 0.34)")
+    parser.add_argument("--steps", metavar="N", default="64",
+                        help="number of gradient amplitudes, linspace(-g_max, g_max, N) "
+                        "(default 64)")
+    parser.add_argument("--omega-model", choices=("mean", "left"), default="mean",
+                        help="exact method: omega between frames, mean of the two frames "
+                        "(default) or the earlier one")
+    parser.add_argument("--time-model", choices=("continuous", "paper"), default="continuous",
+                        help="exact method: continuous-time integrals (default) or the exact "
+                        "limit of the paper's discretisation (the satellites' N -> infinity)")
+    parser.add_argument("--faces", choices=("exact", "volume"), default="exact",
+                        help="exact method, paper ROI: spheres cut by the bar's x/z faces "
+                        "integrated exactly (default) or weighted by their volume inside "
+                        "(faster, approximate)")
+    parser.add_argument("--quad-nodes", metavar="M", default=None,
+                        help="exact method: fixed even Gauss-Legendre node count of the "
+                        "ball-slab integrals (default: automatic per sphere, error < 1e-10)")
+    parser.set_defaults(func=run)
+
+
+def _number(flag: str, text: str | None, *, integer: bool = False) -> float | None:
+    """Parse a positive numeric flag here so bad input is one InputError line."""
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value) or value <= 0 or (integer and value != int(value)):
+        raise InputError(flag, text, "a positive integer" if integer
+                         else "a finite positive number")
+    return int(value) if integer else value
+
+
+def case_paths(output: str | Path) -> dict[str, Path]:
+    """Output files of ``--case all``: OUT_translation.h5, OUT_rotation.h5, OUT_both.h5."""
+    out = Path(output)
+    suffix = out.suffix or ".h5"
+    return {c: out.with_name(f"{out.stem if out.suffix else out.name}_{c}{suffix}")
+            for c in ("translation", "rotation", "both")}
+
+
+def run(args) -> int:
+    """Simulate and write the signal file(s); returns the exit status."""
+    from ..io import read_trajectories, write_signal
+    from ..sequence import Sequence
+    from ..simulate import simulate
+
+    out = Path(args.output)
+    if not out.parent.resolve().is_dir():
+        raise InputError("--output", str(out), "a path in an existing directory")
+    targets = case_paths(out) if args.case == "all" else {args.case: out}
+    src = Path(args.trajectories).resolve()
+    if any(p.resolve() == src for p in targets.values()):
+        raise InputError("--output", str(out), "a different file than the trajectories")
+    n_sat = _number("--satellites", args.satellites, integer=True)
+    voxel_mm = _number("--voxel-mm", args.voxel_mm)
+    snr = _number("--snr", args.snr)
+    seed = None
+    if args.seed is not None:
+        try:
+            seed = int(args.seed)
+        except ValueError:
+            raise InputError("--seed", args.seed, "an integer >= 0") from None
+        if seed < 0:
+            raise InputError("--seed", args.seed, "an integer >= 0")
+    quad = _number("--quad-nodes", args.quad_nodes, integer=True)
+    if quad is not None and quad % 2:
+        raise InputError("--quad-nodes", args.quad_nodes, "an even positive integer")
+    seq = Sequence.bipolar(delta=_number("--delta-ms", args.delta_ms) * 1e-3,
+                           Delta=_number("--Delta-ms", args.Delta_ms) * 1e-3,
+                           g_max=_number("--g-max", args.g_max),
+                           n_steps=_number("--steps", args.steps, integer=True))
+    traj = read_trajectories(args.trajectories)
+    result = simulate(traj, seq, case=args.case, method=args.method, n_satellites=n_sat,
+                      voxel_size=voxel_mm * 1e-3, roi=args.roi, snr=snr, rng=seed,
+                      quad_nodes=quad, omega_model=args.omega_model, time_model=args.time_model,
+                      faces=args.faces)
+    signals = result if args.case == "all" else {args.case: result}
+    for case, path in targets.items():
+        sig = signals[case]
+        sig.attrs["trajectory_file"] = str(args.trajectories)
+        if seed is not None:
+            sig.attrs["seed"] = seed
+        write_signal(path, sig)
+        print(f"wrote {path} ({case}, {args.method}: {sig.n_voxel} voxels x {sig.n_p} p, "
+              f"{sig.attrs['n_particle_samples']} particle-samples in the ROI)")
+    return 0

@@ -1,7 +1,92 @@
-"""`granmri synth` (not yet available)."""
+"""`granmri synth`: synthetic trajectory scenes (the paper's idealised test)."""
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
+from ..errors import InputError
+
+__all__ = ["register", "run"]
+
 
 def register(subparsers) -> None:
-    """Add nothing until the command is implemented."""
+    """Add the ``synth`` sub-command."""
+    parser = subparsers.add_parser(
+        "synth", help="synthetic trajectory scenes (the paper's idealised test)",
+        description="Write a synthetic trajectory file. 'idealised': non-interacting spheres in "
+        "a box with Gaussian translational (u_x) and angular (omega_y, omega_z) velocities, "
+        "constant during encoding, frames every 0.1 ms over 4.5 ms (Clarke et al. 2019, "
+        "Section 4.1); simulate it with 'granmri simulate' and compare with the models.")
+    parser.add_argument("scene", choices=("idealised",), help="scene kind")
+    parser.add_argument("-o", "--output", metavar="SCENE.h5", required=True,
+                        help="output trajectory file")
+    parser.add_argument("--particles", metavar="N", default="10000",
+                        help="spheres per sample (default 10000)")
+    parser.add_argument("--variance-mm2", metavar="V", default="0",
+                        help="translational velocity variance <u_x^2>, mm^2/s^2 (default 0)")
+    parser.add_argument("--omega-var", metavar="W", default="0",
+                        help="angular-velocity variance <w_y^2> (and <w_z^2>), rad^2/s^2 "
+                        "(default 0)")
+    parser.add_argument("--omega-var-z", metavar="W", default=None,
+                        help="<w_z^2>, rad^2/s^2, for an anisotropic scene (default: --omega-var)")
+    parser.add_argument("--omega-var-x", metavar="W", default="0",
+                        help="<w_x^2>, rad^2/s^2 (default 0, as in the paper)")
+    parser.add_argument("--correlated", action="store_true",
+                        help="omega_z follows omega_y (the paper's failing, correlated case)")
+    parser.add_argument("--radius-mm", metavar="R", default="0.3",
+                        help="sphere radius, mm (default 0.3)")
+    parser.add_argument("--box-mm", metavar="L", default="10",
+                        help="edge of the cubic box, mm (default 10)")
+    parser.add_argument("--samples", metavar="N", default="1",
+                        help="independent samples (default 1)")
+    parser.add_argument("--seed", metavar="S", default=None, help="random seed")
+    parser.set_defaults(func=run)
+
+
+def _number(flag: str, text: str | None, *, positive: bool = False,
+            integer: bool = False) -> float | None:
+    if text is None:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    bad = (not math.isfinite(value) or value < 0 or (positive and value == 0)
+           or (integer and value != int(value)))
+    if bad:
+        expected = ("a positive integer" if integer else
+                    "a finite positive number" if positive else "a finite number >= 0")
+        raise InputError(flag, text, expected)
+    return int(value) if integer else value
+
+
+def run(args) -> int:
+    """Generate the scene and write it; returns the exit status."""
+    from ..io import write_trajectories
+    from ..synth import idealised_scene
+
+    out = Path(args.output)
+    if not out.parent.resolve().is_dir():
+        raise InputError("--output", str(out), "a path in an existing directory")
+    seed = None
+    if args.seed is not None:
+        try:
+            seed = int(args.seed)
+        except ValueError:
+            raise InputError("--seed", args.seed, "an integer >= 0") from None
+        if seed < 0:
+            raise InputError("--seed", args.seed, "an integer >= 0")
+    var_z = _number("--omega-var-z", args.omega_var_z)
+    traj = idealised_scene(
+        n_particles=_number("--particles", args.particles, positive=True, integer=True),
+        variance=_number("--variance-mm2", args.variance_mm2) * 1e-6,
+        omega_var=_number("--omega-var", args.omega_var), omega_var_z=var_z,
+        omega_var_x=_number("--omega-var-x", args.omega_var_x), correlated=args.correlated,
+        radius=_number("--radius-mm", args.radius_mm, positive=True) * 1e-3,
+        box_size=_number("--box-mm", args.box_mm, positive=True) * 1e-3,
+        n_samples=_number("--samples", args.samples, positive=True, integer=True), rng=seed)
+    write_trajectories(out, traj)
+    print(f"wrote {out} (idealised: {traj.n_sample} x {traj.n_particle} spheres, "
+          f"{traj.n_frame} frames)")
+    return 0
