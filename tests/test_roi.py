@@ -306,8 +306,9 @@ def test_box_overlaps_are_slabs():
 def test_voxel_volumes():
     paper = roi.make_roi(COUETTE, "paper", 1e-3)
     vols = roi.voxel_volumes(paper)
-    assert vols[0] == pytest.approx(1e-9)
-    assert vols[-1] == pytest.approx(1e-6 * (7.65e-3 - 7e-3))
+    # two 1 mm x 1 mm bars, one each side of the cell
+    assert vols[0] == pytest.approx(2e-9)
+    assert vols[-1] == pytest.approx(2e-6 * (7.65e-3 - 7e-3))
     ann = roi.make_roi(COUETTE, "annulus", 1e-3)
     v = roi.voxel_volumes(ann, height=2e-3)
     assert v.sum() == pytest.approx(math.pi * (0.02365**2 - 0.016**2) * 2e-3)
