@@ -5,7 +5,10 @@ processing of measured signals, simulated acquisition from DEM trajectories
 and direct averaging of DEM data.
 """
 
+from .average import DEMProfile, average
+from .dump import import_dump, read_dump
 from .errors import FileFormatError, GranmriError, InputError
+from .import_signal import read_signal_export
 from .io import (
     Geometry,
     PFGSignal,
@@ -25,8 +28,26 @@ from .models import (
     signal,
     translation_attenuation,
 )
+from .process import Profile, process, read_profile_csv
+from .roi import ROI, make_roi
+from .sequence import Sequence
+from .simulate import simulate
+from .synth import idealised_scene
 
 __all__ = [
+    "process",
+    "Profile",
+    "read_profile_csv",
+    "simulate",
+    "Sequence",
+    "idealised_scene",
+    "average",
+    "DEMProfile",
+    "import_dump",
+    "read_dump",
+    "read_signal_export",
+    "ROI",
+    "make_roi",
     "FileFormatError",
     "GranmriError",
     "InputError",
