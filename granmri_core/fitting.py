@@ -43,7 +43,7 @@ MODELS = ("parabola", "gaussian", "rotation")
 PARAMS = ("amplitude", "variance", "omega_variance")
 
 _SERIES_LIMIT = 0.5   # |c| below which the Taylor series of Rot is used (no cancellation)
-_SERIES_TERMS = 28
+_SERIES_TERMS = 18  # |c| < 0.5: the last term is < 1e-21
 _C_MIN = -50.0        # Rot(c) grows like e^|c| for c < 0: clamp unphysical trial steps
 _EXP_MAX = 600.0
 
