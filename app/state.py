@@ -93,9 +93,9 @@ def compute_profile(signal: gio.PFGSignal, *, p_max: float | None, model: str,
     -------
     granmri_core.process.Profile
     """
-    from granmri_core import process as proc
+    from granmri_core.process import process
 
-    return proc.process(signal, p_max=p_max, model=model, radius=radius,
+    return process(signal, p_max=p_max, model=model, radius=radius,
                         translational=translational, fit_on=fit_on)
 
 
@@ -105,13 +105,13 @@ def simulate_cases(trajectories, cases: Iterable[str] = SIM_CASES,
 
     All three cases come from one pass (``simulate(case="all")``) when all are wanted.
     """
-    from granmri_core import simulate as sim
+    from granmri_core.simulate import simulate
 
     cases = list(cases)
     if sorted(cases) == sorted(SIM_CASES):
-        out = sim.simulate(trajectories, case="all", progress=False, **options)
+        out = simulate(trajectories, case="all", progress=False, **options)
         return {c: out[c] for c in cases}
-    return {c: sim.simulate(trajectories, case=c, progress=False, **options) for c in cases}
+    return {c: simulate(trajectories, case=c, progress=False, **options) for c in cases}
 
 
 def average_trajectories(trajectories, **options) -> pd.DataFrame:
@@ -120,9 +120,9 @@ def average_trajectories(trajectories, **options) -> pd.DataFrame:
     ``trajectories`` may be a trajectory file path: the core then reads it in
     chunks of samples instead of loading it whole.
     """
-    from granmri_core import average as avg
+    from granmri_core.average import average
 
-    out = avg.average(trajectories, progress=False, **options)
+    out = average(trajectories, progress=False, **options)
     if hasattr(out, "to_dataframe"):
         out = out.to_dataframe()
     if not isinstance(out, pd.DataFrame) or "position_mm" not in out.columns:

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from granmri_core import average as avg
+from granmri_core.average import average
 from granmri_core.io import Geometry, Trajectories
 from granmri_core.roi import (
     frame_angles,
@@ -102,7 +102,7 @@ def run(quick: bool = False) -> str:
     rows = []
     profiles = {}
     for kind in ("paper", "annulus"):
-        t, prof = _timed(lambda k=kind: avg.average(traj, k, z_center=1.5e-3, progress=False))
+        t, prof = _timed(lambda k=kind: average(traj, k, z_center=1.5e-3, progress=False))
         region = make_roi(GEOMETRY, kind, z_center=1.5e-3)
         t_base, base = _timed(lambda r=region: _centre_binning(traj, r))
         in_roi = int(np.sum(prof.n_contributions > 0))

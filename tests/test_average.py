@@ -15,7 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from granmri_core import average as avg
+from granmri_core.average import _finalise, _merge, _partial_sums, average
 from granmri_core.errors import InputError
 from granmri_core.io import Geometry, Trajectories, write_trajectories
 from granmri_core.roi import make_roi
@@ -51,7 +51,7 @@ def _hand_scene(fixed=None):
 
 
 def test_hand_computed_three_and_a_half_particles():
-    prof = avg.average(_hand_scene(), voxel_size=2e-3)
+    prof = average(_hand_scene(), voxel_size=2e-3)
     # voxel 0: weights A 1, B 1, D 1/2; velocities 1, 3, 7 mm/s
     assert prof.velocity[0] == pytest.approx((1 + 3 + 3.5) / 2.5 * 1e-3, rel=1e-9)
     assert prof.variance[0] == pytest.approx((4 + 0 + 0.5 * 16) / 2.5 * 1e-6, rel=1e-9)
@@ -83,13 +83,13 @@ def test_hand_computed_three_and_a_half_particles():
 
 def test_fixed_particles_excluded_by_default():
     fixed = np.array([False, True, False, False])  # B is glued
-    prof = avg.average(_hand_scene(fixed), voxel_size=2e-3)
+    prof = average(_hand_scene(fixed), voxel_size=2e-3)
     assert prof.velocity[0] == pytest.approx((1 + 3.5) / 1.5 * 1e-3, rel=1e-9)
     assert prof.n_eff[0] == pytest.approx(1.5**2 / 1.25, rel=1e-12)
     np.testing.assert_allclose(prof.volume_fraction, np.array([2.5, 1.5]) * V_P / 32e-9, rtol=1e-12)
     np.testing.assert_allclose(prof.volume_fraction_fixed, [V_P / 32e-9, 0.0], atol=1e-18)
     assert "excluded" in prof.settings["fixed_particles"]
-    incl = avg.average(_hand_scene(fixed), voxel_size=2e-3, include_fixed=True)
+    incl = average(_hand_scene(fixed), voxel_size=2e-3, include_fixed=True)
     assert incl.velocity[0] == pytest.approx(3e-3, rel=1e-9)
     assert incl.settings["include_fixed"] is True
 
@@ -101,7 +101,7 @@ def test_flags_empty_single_fixed_only_and_zero_variance():
     end = start + np.c_[np.full(4, 2e-3 * T), np.zeros(4), np.zeros(4)]
     om = np.zeros((4, 3))
     traj = _traj(start, end, om, om, fixed=np.array([False, True, False, False]))
-    prof = avg.average(traj, voxel_size=1e-3)
+    prof = average(traj, voxel_size=1e-3)
     assert list(prof.flag) == ["empty", "single|zero_variance|zero_omega_variance",
                                "fixed_only", "zero_variance|zero_omega_variance"]
     assert np.isnan(prof.velocity[0]) and prof.n_eff[0] == 0.0
@@ -129,7 +129,7 @@ def test_both_sides_fold_with_the_same_sign(omega_wall):
     r = 0.0185
     # one particle on each side of the cell, on the bar
     traj = _rigid(omega_wall, r, [-0.5 * math.pi, 0.5 * math.pi], spin=(0.3, 2.0, 5.0))
-    prof = avg.average(traj, "paper", voxel_size=127e-6, z_center=0.0)
+    prof = average(traj, "paper", voxel_size=127e-6, z_center=0.0)
     want = r * math.sin(omega_wall * T) / T  # chord velocity, + for counter-clockwise
     used = prof.n_eff > 0
     np.testing.assert_allclose(prof.velocity[used], want, rtol=1e-9)
@@ -143,7 +143,7 @@ def test_both_sides_fold_with_the_same_sign(omega_wall):
         one = Trajectories(time=traj.time, position=traj.position[:, :, side:side + 1],
                            omega=traj.omega[:, :, side:side + 1], radius=traj.radius[:1],
                            geometry=COUETTE)
-        p1 = avg.average(one, "paper", z_center=0.0)
+        p1 = average(one, "paper", z_center=0.0)
         np.testing.assert_allclose(p1.velocity[used], want, rtol=1e-9)
 
 
@@ -151,7 +151,7 @@ def test_annulus_rotates_every_particle_onto_the_bar():
     rng = np.random.default_rng(0)
     r, omega_wall = 0.0190, 1.7
     traj = _rigid(omega_wall, r, rng.uniform(0, 2 * np.pi, 400))
-    prof = avg.average(traj, "annulus", height=1e-3)
+    prof = average(traj, "annulus", height=1e-3)
     used = prof.n_eff > 0
     assert used.sum() >= 5
     np.testing.assert_allclose(prof.velocity[used], r * math.sin(omega_wall * T) / T, rtol=1e-9)
@@ -182,7 +182,7 @@ def test_uniformly_sheared_bed_gives_the_imposed_profile_and_variance():
     rng = np.random.default_rng(1)
     rate, sigma, dq = 10.0, 2e-3, 0.5e-3
     traj = _sheared_bed(rng, 8000, 4, rate, sigma)
-    prof = avg.average(traj, voxel_size=dq)
+    prof = average(traj, voxel_size=dq)
     inner = (prof.edges[:-1] >= R) & (prof.edges[1:] <= 4e-3 - R)
     # phi spreads the centres of a voxel over Delta^2/12 (box) + R^2/5 (sphere kernel)
     want_var = sigma**2 + rate**2 * (dq**2 / 12 + R**2 / 5)
@@ -199,20 +199,20 @@ def test_uniformly_sheared_bed_gives_the_imposed_profile_and_variance():
 def test_chunked_partial_sums_merge_exactly():
     rng = np.random.default_rng(2)
     traj = _sheared_bed(rng, 500, 5, 20.0, 1e-3)
-    whole = avg.average(traj, voxel_size=0.4e-3)
-    chunked = avg.average(traj, voxel_size=0.4e-3, chunk_samples=2)
+    whole = average(traj, voxel_size=0.4e-3)
+    chunked = average(traj, voxel_size=0.4e-3, chunk_samples=2)
     for name in ("velocity", "variance", "omega_y_variance", "n_eff", "volume_fraction"):
         np.testing.assert_allclose(getattr(chunked, name), getattr(whole, name), rtol=1e-11)
     # a sample by itself, merged in another order, gives the same sums
     region = make_roi(BOX, "box", 0.4e-3)
-    parts = [avg._partial_sums(Trajectories(time=traj.time[i:i + 1],
+    parts = [_partial_sums(Trajectories(time=traj.time[i:i + 1],
                                             position=traj.position[i:i + 1],
                                             omega=traj.omega[i:i + 1], radius=traj.radius,
                                             geometry=BOX), region, False) for i in range(5)]
     merged = parts[4]
     for p in parts[3::-1]:
-        merged = avg._merge(merged, p)
-    again = avg._finalise(merged, region, {})
+        merged = _merge(merged, p)
+    again = _finalise(merged, region, {})
     np.testing.assert_allclose(again.variance, whole.variance, rtol=1e-11)
 
 
@@ -226,7 +226,7 @@ def test_wall_layers_do_not_alternate_like_centre_binning():
     om = np.zeros_like(c)
     traj = Trajectories(time=np.array([[0.0, T]]), position=np.stack([c, c])[None],
                         omega=np.stack([om, om])[None], radius=np.full(len(c), R), geometry=g)
-    prof = avg.average(traj, voxel_size=R)  # half-diameter bins
+    prof = average(traj, voxel_size=R)  # half-diameter bins
     np.testing.assert_allclose(prof.volume_fraction, math.pi / 6, rtol=1e-12)
     # centre binning puts each layer in one bin: pi/3 and 0 alternate
     counts = np.bincount(np.floor(c[:, 1] / R + 1e-9).astype(int), minlength=2 * layers)
@@ -236,7 +236,7 @@ def test_wall_layers_do_not_alternate_like_centre_binning():
 
 # --------------------------------------------------------------------------- I/O
 def test_to_csv_columns_and_sidecar(tmp_path):
-    prof = avg.average(_hand_scene(), voxel_size=1e-3)
+    prof = average(_hand_scene(), voxel_size=1e-3)
     path = prof.to_csv(tmp_path / "p.csv")
     df = pd.read_csv(path)
     for col in ("position_mm", "n_particles_eff", "volume_fraction", "velocity_mm_per_s",
@@ -258,8 +258,8 @@ def test_file_input_is_chunked_like_memory(tmp_path):
     rng = np.random.default_rng(3)
     traj = _sheared_bed(rng, 300, 3, 5.0, 1e-3)
     write_trajectories(tmp_path / "t.h5", traj)
-    a = avg.average(tmp_path / "t.h5", voxel_size=0.5e-3, chunk_samples=1)
-    b = avg.average(traj, voxel_size=0.5e-3)
+    a = average(tmp_path / "t.h5", voxel_size=0.5e-3, chunk_samples=1)
+    b = average(traj, voxel_size=0.5e-3)
     np.testing.assert_allclose(a.variance, b.variance, rtol=1e-11)
     assert a.settings["source"] == str(tmp_path / "t.h5")
 
@@ -267,15 +267,15 @@ def test_file_input_is_chunked_like_memory(tmp_path):
 def test_input_errors():
     traj = _hand_scene()
     with pytest.raises(InputError, match="roi"):
-        avg.average(traj, "paper")
+        average(traj, "paper")
     with pytest.raises(InputError, match="roi"):
-        avg.average(traj, make_roi(COUETTE, "paper"))
+        average(traj, make_roi(COUETTE, "paper"))
     with pytest.raises(InputError, match="trajectories"):
-        avg.average(42)
+        average(42)
     with pytest.raises(InputError, match="chunk_samples"):
-        avg.average(traj, chunk_samples=0)
+        average(traj, chunk_samples=0)
     with pytest.raises(InputError, match="voxel_size"):
-        avg.average(traj, voxel_size=-1.0)
+        average(traj, voxel_size=-1.0)
 
 
 def test_paper_and_annulus_volume_fractions_agree_for_uniform_spheres():
@@ -297,7 +297,7 @@ def test_paper_and_annulus_volume_fractions_agree_for_uniform_spheres():
                         omega=np.zeros_like(frames), radius=np.full(n, r_p),
                         geometry=Geometry("couette", inner_radius=ri, outer_radius=ro))
     expected = n * (4 / 3) * np.pi * r_p**3 / (np.pi * (ro**2 - ri**2) * height)
-    paper = avg.average(traj, roi="paper", voxel_size=1e-3, z_center=height / 2)
+    paper = average(traj, roi="paper", voxel_size=1e-3, z_center=height / 2)
     inner = slice(1, 6)  # away from the walls, where no sphere centre may sit
     # ~ expected * 2 mm^3 / V_p spheres per paper voxel: relative scatter ~ 1/sqrt(count)
     count = expected * 2e-9 / ((4 / 3) * np.pi * r_p**3)
