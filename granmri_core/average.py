@@ -31,6 +31,9 @@ The work is chunked over samples: each chunk gives mergeable per-voxel partial s
 (:func:`_partial_sums`: weights, squared weights, and per quantity a weighted mean and sum of
 squared deviations, combined exactly by :func:`_merge`), so memory is bounded and chunks
 could be processed anywhere; :func:`_finalise` turns the sums into a :class:`DEMProfile`.
+The public seam: :func:`plan_average` (ROI, height, settings), :func:`average_partial` per
+chunk of samples and particles, :func:`merge`, :func:`finalise`; :func:`average` runs it in
+one process, :mod:`granmri_core.scale` chunk-wise from a file, serially or on Dask.
 """
 
 from __future__ import annotations
@@ -46,9 +49,9 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from ._atomic import atomic_path
+from ._atomic import atomic_paths
 from .errors import InputError
-from .io import Trajectories, read_trajectories, trajectory_info
+from .io import Geometry, Trajectories, read_trajectories, trajectory_info
 from .roi import (
     DEFAULT_VOXEL_SIZE,
     QUADRATURE_TOL,
@@ -60,7 +63,8 @@ from .roi import (
     voxel_volumes,
 )
 
-__all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS"]
+__all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AveragePlan", "plan_average",
+           "average_partial", "merge", "finalise"]
 
 #: Voxel flags (joined with "|" when several apply).
 FLAGS = {
@@ -186,10 +190,10 @@ class DEMProfile:
         meta["columns"] = {name: _column_doc(name) for name, _, _ in CSV_COLUMNS}
         meta["columns"]["flag"] = "voxel flags, '|'-joined: " + "; ".join(
             f"{k}: {v}" for k, v in FLAGS.items())
-        with atomic_path(sidecar) as tmp:
-            tmp.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
-        with atomic_path(path) as tmp:
-            frame.to_csv(tmp, index=False, na_rep="nan", float_format="%.10g")
+        text = json.dumps(meta, indent=2, default=_json_default) + "\n"
+        with atomic_paths(path, sidecar) as (tmp_csv, tmp_json):  # both or neither
+            frame.to_csv(tmp_csv, index=False, na_rep="nan", float_format="%.10g")
+            tmp_json.write_text(text)
         return path
 
 
@@ -412,12 +416,101 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
                                     3 if info["has_velocity"] else 2)
     if not (isinstance(chunk_samples, (int, np.integer)) and chunk_samples >= 1):
         raise InputError("chunk_samples", chunk_samples, "a positive integer")
-    if not (isinstance(tol, float) and 0 < tol < 1e-2):
-        raise InputError("tol", tol, "a quadrature tolerance in (0, 0.01)")
-    geometry = info["geometry"]
+    _check_tol(tol)
     n_s = info["n_sample"]
     first = load(slice(0, min(chunk_samples, n_s)))
     z_end = first.position[0, -1, :, 2]
+    plan = plan_average(info["geometry"], first.radius, (float(z_end.min()), float(z_end.max())),
+                        roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
+                        z_center=z_center, height=height, tol=tol, fixed=first.fixed,
+                        attrs=info["attrs"], source=source)
+    sums = None
+    bar = tqdm(total=n_s, desc="average", unit="sample",
+               disable=None if progress is None else not progress)
+    try:
+        start = 0
+        chunk = first
+        while start < n_s:
+            part = average_partial(chunk, plan)
+            sums = part if sums is None else merge(sums, part)
+            start += chunk.n_sample
+            bar.update(chunk.n_sample)
+            if start < n_s:
+                chunk = load(slice(start, min(start + chunk_samples, n_s)))
+    finally:
+        bar.close()
+    return finalise(sums, plan)
+
+
+# --------------------------------------------------------------------------- map-reduce seam
+@dataclass
+class AveragePlan:
+    """What every chunk of an average shares, fixed before any chunk runs.
+
+    Built by :func:`plan_average`; small and picklable (shipped to Dask workers by
+    :mod:`granmri_core.scale`).
+
+    Attributes
+    ----------
+    roi : ROI
+    include_fixed : bool
+    tol : float
+        Volume-fraction quadrature tolerance.
+    height : float or None
+        Bed height for annulus voxel volumes, m.
+    settings : dict
+        What the profile records (``n_sample`` is filled in by :func:`finalise`).
+    """
+
+    roi: ROI
+    include_fixed: bool
+    tol: float
+    height: float | None
+    settings: dict[str, Any]
+
+
+def _check_tol(tol) -> None:
+    if not (isinstance(tol, float) and 0 < tol < 1e-2):
+        raise InputError("tol", tol, "a quadrature tolerance in (0, 0.01)")
+
+
+def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, float], *,
+                 roi: str | ROI | None = None, voxel_size: float = DEFAULT_VOXEL_SIZE,
+                 include_fixed: bool = False, z_center: float | None = None,
+                 height: float | None = None, tol: float = QUADRATURE_TOL,
+                 fixed: np.ndarray | None = None, attrs: dict[str, Any] | None = None,
+                 source: str = "in-memory Trajectories") -> AveragePlan:
+    """Validate the settings of an average and fix its ROI and bed height.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    radius : ndarray, shape (n_particle,)
+        Radii of all particles, m.
+    z_range : (float, float)
+        Extent along z of the particle centres in the first sample's end frame, m: its middle
+        is the default paper-bar centre, its extent + one mean diameter the default height.
+    fixed : ndarray of bool, shape (n_particle,), optional
+        Wall-glued particles (counted in the settings).
+    attrs : dict, optional
+        The trajectories' attributes (``box_height_m``, ``fixed_rule``, provenance).
+    source : str
+        Recorded in the settings (the file name).
+    roi, voxel_size, include_fixed, z_center, height, tol
+        As in :func:`average`.
+
+    Returns
+    -------
+    AveragePlan
+
+    Raises
+    ------
+    InputError
+        Bad arguments (ROI kind, voxel size, tolerance), geometry/ROI mismatch.
+    """
+    _check_tol(tol)
+    attrs = {} if attrs is None else attrs
+    radius = np.asarray(radius, dtype=np.float64)
     z_source = "argument"
     if isinstance(roi, ROI):
         if roi.geometry != geometry:
@@ -428,39 +521,21 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
     else:
         if z_center is None:
             z_source = "middle of the first sample's particle z range"
-        region = make_roi(geometry, roi, voxel_size, z_center=z_center,
-                          z_range=(float(z_end.min()), float(z_end.max())))
+        region = make_roi(geometry, roi, voxel_size, z_center=z_center, z_range=z_range)
     height_source = "not used"
     if region.kind == "annulus":
         if height is not None:
             height_source = "argument"
-        elif "box_height_m" in info["attrs"]:
-            height = float(info["attrs"]["box_height_m"])
+        elif "box_height_m" in attrs:
+            height = float(attrs["box_height_m"])
             height_source = "trajectory attribute box_height_m (dump box)"
         else:
-            height = float(np.ptp(z_end) + 2.0 * np.mean(first.radius))
+            height = float((z_range[1] - z_range[0]) + 2.0 * np.mean(radius))
             height_source = "first sample's z range of particle centres + one mean diameter"
-    sums = None
-    bar = tqdm(total=n_s, desc="average", unit="sample",
-               disable=None if progress is None else not progress)
-    try:
-        start = 0
-        chunk = first
-        while start < n_s:
-            part = _partial_sums(chunk, region, include_fixed, tol)
-            sums = part if sums is None else _merge(sums, part)
-            start += chunk.n_sample
-            bar.update(chunk.n_sample)
-            if start < n_s:
-                chunk = load(slice(start, min(start + chunk_samples, n_s)))
-    finally:
-        bar.close()
-    fixed = first.fixed
-    attrs = info["attrs"]
     settings = {
         "created_by": "granmri average", "source": source, **region.describe(),
         "z_center_source": z_source, "height_m": height, "height_source": height_source,
-        "n_sample": int(sums["n_sample"]), "n_particle": int(info["n_particle"]),
+        "n_sample": None, "n_particle": int(radius.size),
         "n_fixed": int(fixed.sum()) if fixed is not None else 0,
         "include_fixed": bool(include_fixed),
         "fixed_particles": ("included in all statistics" if include_fixed else
@@ -475,4 +550,42 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
         "quadrature_tol": tol, "equations": "Eqs. 14-17, 20-22 of Clarke et al. (2019)",
         "trajectory_attrs": {k: v for k, v in attrs.items() if isinstance(v, (str, int, float))},
     }
-    return _finalise(sums, region, settings, height)
+    return AveragePlan(roi=region, include_fixed=bool(include_fixed), tol=tol, height=height,
+                       settings=settings)
+
+
+def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bool = True
+                    ) -> dict[str, Any]:
+    """Mergeable per-voxel sums of one chunk of samples and particles.
+
+    Parameters
+    ----------
+    chunk : Trajectories
+        Any subset of samples and particles of the plan's data set.
+    plan : AveragePlan
+    count_samples : bool
+        Whether the chunk's samples count in ``n_sample`` (the volume-fraction denominator):
+        when one sample range is split into several particle chunks, only one of them counts.
+
+    Returns
+    -------
+    dict
+        Sums (see :func:`_partial_sums`); combine with :func:`merge`, then :func:`finalise`.
+    """
+    if chunk.geometry != plan.roi.geometry:
+        raise InputError("chunk", chunk.geometry, f"the plan's geometry {plan.roi.geometry}")
+    sums = _partial_sums(chunk, plan.roi, plan.include_fixed, plan.tol)
+    if not count_samples:
+        sums["n_sample"] = 0
+    return sums
+
+
+def merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Combine two partial sums exactly (weighted means and squared deviations: Chan et al.)."""
+    return _merge(a, b)
+
+
+def finalise(sums: dict[str, Any], plan: AveragePlan) -> DEMProfile:
+    """The :class:`DEMProfile` of merged partial sums (statistics, errors, flags)."""
+    settings = dict(plan.settings, n_sample=int(sums["n_sample"]))
+    return _finalise(sums, plan.roi, settings, plan.height)

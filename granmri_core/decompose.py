@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,8 +104,16 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
     if not Path(path).is_file():
         raise FileFormatError("file", "not found", "an existing CSV file", source=src)
     try:
-        df = pd.read_csv(path)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        with warnings.catch_warnings():
+            # index_col=False: rows longer than the header must not silently turn their first
+            # field into an index and shift every column; pandas warns instead, an error here.
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            df = pd.read_csv(path, index_col=False)
+    except pd.errors.ParserWarning:
+        raise FileFormatError("file", "rows with more fields than the header",
+                              "a CSV table with one value per header column", source=src) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
+            ValueError) as err:
         raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
                               source=src) from None
     cols = [str(c).strip() for c in df.columns]

@@ -334,9 +334,18 @@ def iter_windows(paths, window_s: float, every_s: float | None = None, *,
         radius_column=layout.radius_name if layout else "",
     )
     if not spans:
-        raise InputError("window_s", window_s, f"a window covered by the frames of {ordered}: no "
-                         f"run of {n_read} frame(s) spans it (check window/every and the dump "
-                         "interval)")
+        raise InputError("window_s", window_s, f"a window covered by the frames: no run of "
+                         f"{n_read} frame(s) spans it (check window/every and the dump "
+                         "interval)", source=", ".join(ordered))
+
+
+def _integers(name: str, values: np.ndarray, where: str) -> np.ndarray:
+    """An integer column (parsed as float64) as int64; non-integers are an error, not a cast."""
+    bad = ~(np.isfinite(values) & (values == np.round(values)) & (np.abs(values) < 2.0**53))
+    if bad.any():
+        raise FileFormatError(name, float(values[np.argmax(bad)]),
+                              f"integer atom {name}s (below 2^53)", source=where)
+    return values.astype(np.int64)
 
 
 class _Atoms:
@@ -358,7 +367,7 @@ class _Atoms:
         lay = self.layout
         order = np.argsort(fr.data[:, lay.id], kind="stable")
         data = fr.data[order]
-        ids = data[:, lay.id].astype(np.int64)
+        ids = _integers("id", data[:, lay.id], where)
         if self.ids is None:
             dup = np.flatnonzero(np.diff(ids) == 0)
             if dup.size:
@@ -379,7 +388,7 @@ class _Atoms:
                                   f"the first frame's {self.radius[i]:g} (radii must be "
                                   "constant)", source=where)
         if lay.type is not None:
-            types = data[:, lay.type].astype(np.int64)
+            types = _integers("type", data[:, lay.type], where)
             if self.types is None:
                 self.types = types
             elif not np.array_equal(types, self.types):
@@ -651,6 +660,11 @@ def import_dump(paths, output: str | os.PathLike, *, window_s: float, geometry: 
     if compression not in ("gzip", "lzf", None):
         raise InputError("compression", compression, "'gzip', 'lzf' or None")
     output = Path(output)
+    paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    for src in paths:
+        if output.exists() and Path(src).exists() and os.path.samefile(output, src):
+            raise InputError("output", str(output), f"a path other than the input {src} "
+                             "(inputs are never modified)")
     with atomic_path(output) as tmp:
         with h5py.File(tmp, "w") as h5:
             app = _TrajectoryAppender(h5, geometry, compression)

@@ -16,6 +16,15 @@ def _short(value: object, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def _oneline(text: str) -> str:
+    """``text`` with control characters (newlines in file names or file content) escaped,
+    so that a message is always exactly one line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii")
+                   for c in text)
+
+
 class GranmriError(Exception):
     """Base class of every exception granmri raises on purpose."""
 
@@ -40,8 +49,14 @@ class InputError(GranmriError, ValueError):
         self.value = value
         self.expected = expected
         self.source = source
-        where = f"{source}: " if source else ""
-        super().__init__(f"{where}{field} = {_short(value)}: expected {expected}")
+        where = f"{_oneline(str(source))}: " if source else ""
+        super().__init__(f"{where}{_oneline(str(field))} = {_short(value)}: "
+                         f"expected {_oneline(str(expected))}")
+
+    def __reduce__(self):
+        # Rebuild from the fields, not the message: errors raised in Dask worker processes
+        # must unpickle on the client as the same InputError / FileFormatError.
+        return type(self), (self.field, self.value, self.expected, self.source)
 
 
 class FileFormatError(InputError):

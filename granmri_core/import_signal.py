@@ -26,7 +26,11 @@ check.
 
 from __future__ import annotations
 
+import math
 import os
+import struct
+import warnings
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -161,9 +165,108 @@ def _load_npz(path, src: str) -> dict[str, np.ndarray]:
             return arrays
 
 
+#: MAT v5 data types (MATLAB "MAT-File Format", table 1-1) and their item sizes (0: variable).
+_MAT_TYPES = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 9: 8, 12: 8, 13: 8, 14: 0, 15: 0,
+              16: 0, 17: 2, 18: 4}
+_MI_MATRIX, _MI_COMPRESSED = 14, 15
+#: Array classes holding numbers (mxDOUBLE_CLASS ... mxUINT64_CLASS) and characters.
+_MX_NUMERIC, _MX_CHAR = range(6, 16), 4
+_MAT_MAX_INFLATED = 2**31
+
+
+def _check_mat_tags(path, src: str) -> None:
+    """Walk every data element of a MAT v5 file (compressed ones inflated) before scipy does.
+
+    scipy's compiled v5 reader trusts the file: a damaged type code indexes past its tables,
+    and a complex flag without imaginary part or a data size that disagrees with the
+    dimensions makes it read past its buffers; either kills the process (SIGSEGV, SIGBUS)
+    instead of raising. Type codes, sizes and numeric arrays' element counts are checked
+    here. v4 and v7.3 files (and non-MAT files) are left to scipy, which refuses them cleanly.
+    """
+    with open(path, "rb") as fh:
+        data = fh.read()
+    if len(data) < 128 or 0 in data[:4] or data[126:128] not in (b"IM", b"MI"):
+        return
+    big = data[126:128] == b"MI"
+    if data[124 if big else 125] != 1:  # not version 0x0100 (v7.3 is HDF5 and 0x0200)
+        return
+    order = ">" if big else "<"
+
+    def fail(what: str, where: int):
+        raise FileFormatError("file", f"{what} at byte {where}",
+                              "a MATLAB .mat file (damaged data element?)", src)
+
+    def elements(buf: bytes, pos: int, end: int, top: bool):
+        """(type, start, size) of the data elements in buf[pos:end]."""
+        out = []
+        while pos < end:
+            if end - pos < 8:
+                if top:
+                    break  # trailing bytes after the last element: scipy ignores them
+                fail("truncated data element tag", pos)
+            word, nbytes = struct.unpack_from(order + "II", buf, pos)
+            if word >> 16:  # small data element: type and size packed into one word
+                mtype, size, start, step = word & 0xFFFF, word >> 16, pos + 4, 8
+                if size > 4:
+                    fail(f"small data element of {size} bytes", pos)
+            else:
+                mtype, size, start = word, nbytes, pos + 8
+                step = 8 + size + (0 if mtype == _MI_COMPRESSED else (-size) % 8)
+            if mtype not in _MAT_TYPES:
+                fail(f"data type {mtype}", pos)
+            if start + size > end:
+                fail(f"data element of {size} bytes past the end", pos)
+            out.append((mtype, start, size))
+            pos += step
+        return out
+
+    def matrix(buf: bytes, start: int, size: int, depth: int) -> None:
+        sub = elements(buf, start, start + size, False)
+        if not sub:
+            return  # an empty matrix
+        if len(sub) < 3 or sub[0][0] != 6 or sub[0][2] != 8 or sub[1][0] != 5 \
+                or sub[1][2] % 4:
+            fail("array without flags, dimensions and name", start)
+        flags = struct.unpack_from(order + "I", buf, sub[0][1])[0]
+        cls, is_complex = flags & 0xFF, bool(flags & 0x800)
+        dims = struct.unpack_from(f"{order}{sub[1][2] // 4}i", buf, sub[1][1])
+        if any(d < 0 for d in dims):
+            fail(f"negative dimension {dims}", sub[1][1])
+        count = math.prod(dims)
+        if cls in _MX_NUMERIC or cls == _MX_CHAR:
+            parts = sub[3:]
+            if len(parts) != 1 + (is_complex and cls != _MX_CHAR):
+                fail(f"{len(parts)} data part(s) of a {'complex' if is_complex else 'real'} "
+                     "array", start)
+            for mtype, at, nbytes in parts:
+                item = _MAT_TYPES[mtype]
+                if item and nbytes != count * item:
+                    fail(f"{nbytes} bytes of data for dimensions {dims}", at)
+        for mtype, at, nbytes in sub[3:]:
+            if mtype == _MI_MATRIX and depth < 64:  # cells, struct fields, objects
+                matrix(buf, at, nbytes, depth + 1)
+
+    def top_level(buf: bytes, top: bool, depth: int) -> None:
+        for mtype, at, nbytes in elements(buf, 128 if top else 0, len(buf), top):
+            if mtype == _MI_MATRIX:
+                matrix(buf, at, nbytes, depth)
+            elif mtype == _MI_COMPRESSED and depth < 64:
+                inflater = zlib.decompressobj()
+                try:
+                    inner = inflater.decompress(buf[at:at + nbytes], _MAT_MAX_INFLATED)
+                except zlib.error:
+                    fail("corrupt compressed data element", at)
+                if inflater.unconsumed_tail:
+                    fail(f"compressed element inflating past {_MAT_MAX_INFLATED} bytes", at)
+                top_level(inner, False, depth + 1)
+
+    top_level(data, True, 0)
+
+
 def _load_mat(path, src: str) -> dict[str, np.ndarray]:
     from scipy import io as sio
 
+    _check_mat_tags(path, src)
     try:
         raw = sio.loadmat(path, squeeze_me=False, mat_dtype=False)
     except NotImplementedError:  # scipy reads v7.3 (HDF5) files not at all
@@ -260,13 +363,45 @@ def _pick_column(columns, options: dict[str, str], given: str | None, kind: str,
     return found[0], unit
 
 
+def _header_columns(columns, src: str, p_units: str | None, position_units: str | None):
+    """The position and p columns and their units; FileFormatError for a missing column."""
+    columns = [str(c).strip() for c in columns]
+    pos_col, pos_unit = _pick_column(columns, _CSV_POSITION, position_units, "position", src)
+    p_col, p_unit = _pick_column(columns, _CSV_P, p_units, "p", src)
+    for col in ("real", "imag"):
+        if col not in columns:
+            raise FileFormatError(f"column {col}", "missing",
+                                  f"a column {col!r} (header: {', '.join(columns)})", src)
+    return pos_col, pos_unit, p_col, p_unit
+
+
 def _read_csv(path: Path, src: str, p_units: str | None,
               position_units: str | None) -> tuple[dict[str, np.ndarray], str, str]:
     import pandas as pd
 
+    options = {"comment": "#", "skipinitialspace": True, "dtype": str,
+               "keep_default_na": False, "index_col": False}
+    def read(**extra):
+        with warnings.catch_warnings():
+            # index_col=False: rows longer than the header must not silently turn their first
+            # field into an index and shift every column; pandas warns instead, an error here.
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            return pd.read_csv(path, **options, **extra)
+
     try:
-        frame = pd.read_csv(path, comment="#", skipinitialspace=True, dtype=str,
-                            keep_default_na=False)
+        try:
+            frame = read()
+        except pd.errors.ParserWarning:
+            # pandas also warns for empty trailing fields (a delimiter ending every row) when
+            # "" is not NA: with "" as NA only real extra values warn again
+            frame = read(na_values=[""]).fillna("")
+    except pd.errors.ParserWarning:
+        # a header missing a column is the likelier cause: name it if so
+        _header_columns(pd.read_csv(path, nrows=0, **options).columns, src, p_units,
+                        position_units)
+        raise FileFormatError("file", "rows with more fields than the header",
+                              "a comma-separated table with one value per header column",
+                              src) from None
     except pd.errors.EmptyDataError:
         raise FileFormatError("file", "empty", "a CSV file with a header and data rows",
                               src) from None
@@ -274,12 +409,8 @@ def _read_csv(path: Path, src: str, p_units: str | None,
         raise FileFormatError("file", f"unparsable ({str(err).splitlines()[0]})",
                               "a comma-separated text file", src) from None
     frame.columns = [str(c).strip() for c in frame.columns]
-    pos_col, pos_unit = _pick_column(frame.columns, _CSV_POSITION, position_units, "position", src)
-    p_col, p_unit = _pick_column(frame.columns, _CSV_P, p_units, "p", src)
-    for col in ("real", "imag"):
-        if col not in frame.columns:
-            raise FileFormatError(f"column {col}", "missing",
-                                  f"a column {col!r} (header: {', '.join(frame.columns)})", src)
+    pos_col, pos_unit, p_col, p_unit = _header_columns(frame.columns, src, p_units,
+                                                       position_units)
     if len(frame) == 0:
         raise FileFormatError("file", "no data rows", "one row per voxel and p value", src)
     values = {}

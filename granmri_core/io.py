@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ import h5py
 import numpy as np
 
 from ._atomic import atomic_path
-from .errors import FileFormatError, InputError
+from .errors import FileFormatError, GranmriError, InputError
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -139,7 +140,8 @@ def _check_signal_attrs(attrs: dict, source: str | None) -> None:
     for key in _FLOAT_ATTRS:
         if key in attrs:
             value = attrs[key]
-            ok = isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value)
+            ok = (isinstance(value, (int, float, np.floating, np.integer))
+                  and not isinstance(value, bool) and np.isfinite(value))
             if not ok or value < 0 or (key != "noise_sigma" and value == 0):
                 raise InputError(f"attrs.{key}", value, "a finite positive number", source)
 
@@ -172,16 +174,24 @@ def read_signal(path: str | os.PathLike) -> PFGSignal:
     """
     src = str(path)
     with _open_h5(path) as h5:
-        _check_kind(h5, SIGNAL_KIND, src)
+        file_attrs = _read_attrs(h5, src)
+        _check_kind(file_attrs, SIGNAL_KIND, src)
+        n_voxel, n_p = _shape(h5, "signal", src, ndim=2)
+        if n_p < 3:
+            _fail(src, "signal", f"shape {(n_voxel, n_p)}", "2-D (n_voxel >= 1, n_p >= 3)")
+        if h5["signal"].dtype.kind != "c":  # checked before reading: the array may be large
+            _fail(src, "signal", f"dtype {h5['signal'].dtype}",
+                  "complex128 (real and imaginary parts)")
+        for name, length in (("p", n_p), ("position", n_voxel), ("s0", n_voxel)):
+            if name in h5 or name != "s0":
+                _expect_shape(h5, name, src, (length,))
         sig = _read_dataset(h5, "signal", src, ndim=2)
-        if not np.iscomplexobj(sig):
-            _fail(src, "signal", f"dtype {sig.dtype}", "complex128 (real and imaginary parts)")
         p = _read_dataset(h5, "p", src, ndim=1)
         _check_units(h5["p"], "s/m", "p", src)
         position = _read_dataset(h5, "position", src, ndim=1)
         _check_units(h5["position"], "m", "position", src)
         s0 = _read_dataset(h5, "s0", src, ndim=1) if "s0" in h5 else None
-        attrs = {k: _py(v) for k, v in h5.attrs.items() if k not in _SIGNAL_RESERVED}
+        attrs = {k: v for k, v in file_attrs.items() if k not in _SIGNAL_RESERVED}
     try:
         return PFGSignal(signal=sig, p=p, position=position, s0=s0, attrs=attrs)
     except InputError as err:
@@ -397,19 +407,42 @@ def trajectory_info(path: str | os.PathLike) -> dict[str, Any]:
     """Shapes, geometry and attributes of a trajectory file, without loading arrays."""
     src = str(path)
     with _open_h5(path) as h5:
-        _check_kind(h5, TRAJECTORY_KIND, src)
+        attrs = _read_attrs(h5, src)
+        _check_kind(attrs, TRAJECTORY_KIND, src)
         for name in ("time", "position", "omega", "radius"):
             if name not in h5:
                 _fail(src, name, "missing", "a dataset of the trajectory format")
-        geometry = Geometry.from_attrs(h5.attrs, src)
-        n_s, n_f, n_pt, _ = _shape(h5, "position", src, ndim=4)
+        geometry = Geometry.from_attrs(attrs, src)
+        n_s, n_f, n_pt, _ = _check_trajectory_shapes(h5, src)
         return {"n_sample": n_s, "n_frame": n_f, "n_particle": n_pt, "geometry": geometry,
                 "has_velocity": "velocity" in h5, "has_fixed": "fixed" in h5,
-                "attrs": {k: _py(v) for k, v in h5.attrs.items()}}
+                "attrs": attrs}
 
 
-def read_trajectories(path: str | os.PathLike, samples: slice | None = None) -> Trajectories:
-    """Read and validate a trajectory file (optionally only ``samples``, a slice).
+def _check_trajectory_shapes(h5: h5py.File, src: str) -> tuple[int, ...]:
+    """Shapes, dtypes and storage of every dataset, without reading any (see _shape)."""
+    shape = _shape(h5, "position", src, ndim=4)
+    n_s, n_f, n_pt, three = shape
+    if three != 3 or n_f < 2:
+        _fail(src, "position", f"shape {shape}",
+              "(n_sample >= 1, n_frame >= 2, n_particle >= 1, 3)")
+    for name, want in (("time", (n_s, n_f)), ("omega", shape), ("velocity", shape),
+                       ("radius", (n_pt,))):
+        if name in h5 or name != "velocity":
+            _expect_shape(h5, name, src, want)
+    if "fixed" in h5:
+        found = _shape(h5, "fixed", src, 1)
+        dtype = h5["fixed"].dtype
+        if dtype.kind != "b" or found != (n_pt,):
+            _fail(src, "fixed", f"dtype {dtype}, shape {found}", f"bool of shape ({n_pt},)")
+    return shape
+
+
+def read_trajectories(path: str | os.PathLike, samples: slice | None = None,
+                      particles: slice | None = None) -> Trajectories:
+    """Read and validate a trajectory file (optionally only ``samples`` and/or ``particles``,
+    slices; a particle slice also selects ``radius`` and ``fixed``, and reads only the
+    HDF5 chunks holding those particles).
 
     Raises
     ------
@@ -420,13 +453,20 @@ def read_trajectories(path: str | os.PathLike, samples: slice | None = None) -> 
     if samples is not None and not isinstance(samples, slice):
         raise InputError("samples", samples, "a slice of sample indices, or None for all")
     sel = samples if samples is not None else slice(None)
+    if particles is not None and not isinstance(particles, slice):
+        raise InputError("particles", particles, "a slice of particle indices, or None for all")
+    psel = particles if particles is not None else slice(None)
     with _open_h5(path) as h5:
-        _check_kind(h5, TRAJECTORY_KIND, src)
-        geometry = Geometry.from_attrs(h5.attrs, src)
-        n_sample = _shape(h5, "position", src, 4)[0]
+        file_attrs = _read_attrs(h5, src)
+        _check_kind(file_attrs, TRAJECTORY_KIND, src)
+        geometry = Geometry.from_attrs(file_attrs, src)
+        n_sample, _, n_particle, _ = _check_trajectory_shapes(h5, src)
         if len(range(n_sample)[sel]) == 0:
             raise InputError("samples", sel, f"a slice selecting at least one of the {n_sample} "
                              "samples", src)
+        if len(range(n_particle)[psel]) == 0:
+            raise InputError("particles", psel, "a slice selecting at least one of the "
+                             f"{n_particle} particles", src)
         data = {}
         for name, ndim in (("time", 2), ("position", 4), ("omega", 4), ("velocity", 4)):
             if name == "velocity" and name not in h5:
@@ -434,14 +474,12 @@ def read_trajectories(path: str | os.PathLike, samples: slice | None = None) -> 
                 continue
             _shape(h5, name, src, ndim)
             try:
-                data[name] = np.asarray(h5[name][sel])
-            except OSError:  # e.g. a corrupt compressed chunk
+                data[name] = np.asarray(h5[name][sel] if ndim == 2 else h5[name][sel, :, psel])
+            except _READ_ERRORS:  # e.g. a corrupt compressed chunk
                 _fail(src, name, "unreadable data", "a readable dataset (file corrupt?)")
-        data["radius"] = _read_dataset(h5, "radius", src, ndim=1)
-        data["fixed"] = _read_dataset(h5, "fixed", src, ndim=1) if "fixed" in h5 else None
-        attrs = {k: _py(v) for k, v in h5.attrs.items()
-                 if k not in ("granmri_kind", "schema_version", "geometry", "inner_radius_m",
-                              "outer_radius_m", "box_min_m", "box_max_m")}
+        data["radius"] = _read_dataset(h5, "radius", src, ndim=1)[psel]
+        data["fixed"] = _read_dataset(h5, "fixed", src, ndim=1)[psel] if "fixed" in h5 else None
+        attrs = {k: v for k, v in file_attrs.items() if k not in _TRAJECTORY_RESERVED}
     for name in ("time", "position", "omega", "velocity", "radius"):
         arr = data[name]
         if arr is not None and (np.iscomplexobj(arr) or not np.issubdtype(arr.dtype, np.number)):
@@ -474,9 +512,12 @@ def _check_reserved(attrs: dict, reserved: tuple[str, ...]) -> None:
 
 def _set_attrs(h5: h5py.File, attrs: dict) -> None:
     for key, value in attrs.items():
+        if not isinstance(key, str) or not key or "\x00" in key:
+            raise InputError("attrs key", key, "a non-empty string without NUL characters")
         try:
             h5.attrs[key] = value
-        except (TypeError, ValueError):  # None, dicts, objects: no HDF5 equivalent
+        except (TypeError, ValueError, OverflowError, RuntimeError):
+            # None, dicts, objects, ints beyond 64 bits, strings with NUL: no HDF5 equivalent
             raise InputError(f"attrs.{key}", value, "a number, string, bool or numeric array "
                              "(storable as an HDF5 attribute)") from None
 
@@ -493,27 +534,86 @@ class _open_h5:
             _fail(src, "file", "not found", "an existing HDF5 file")
         try:
             self.h5 = h5py.File(self.path, "r")
-        except OSError:
+        except (OSError, ValueError):
             _fail(src, "file", "unreadable", "an HDF5 file (it is truncated or another format)")
         return self.h5
 
-    def __exit__(self, *exc) -> None:
-        self.h5.close()
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        try:
+            self.h5.close()
+        except _READ_ERRORS:
+            pass  # a damaged file may fail to close cleanly; it was opened read-only
+        if (isinstance(exc, _READ_ERRORS) and not isinstance(exc, GranmriError)
+                and _raised_in_h5py(tb)):
+            # Damaged metadata surfaces anywhere in h5py (link lookups, dtypes, attributes)
+            # as OSError, RuntimeError, KeyError or ValueError: one clear error for all.
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise FileFormatError("file", f"corrupt HDF5 structure ({reason})",
+                                  "an intact HDF5 file", str(self.path)) from None
+        return False
 
 
-def _check_kind(h5: h5py.File, kind: str, src: str) -> None:
-    found = _py(h5.attrs.get("granmri_kind"))
+def _raised_in_h5py(tb) -> bool:
+    frames = traceback.extract_tb(tb)
+    return bool(frames) and "h5py" in Path(frames[-1].filename).parts
+
+
+#: What h5py raises when stored data or metadata cannot be decoded (corrupt chunks,
+#: missing filters, types without a NumPy equivalent).
+_READ_ERRORS = (OSError, ValueError, TypeError, KeyError, RuntimeError)
+_ATTR_EXPECTED = "a number, string, bool or numeric array"
+
+
+def _read_attrs(obj, src: str, names=None) -> dict[str, Any]:
+    """Attributes of ``obj`` (all, or those of ``names`` present) as plain Python values.
+
+    An attribute h5py cannot decode (references, null dataspaces, opaque or bit-field
+    types, ...) is a FileFormatError naming it, not a crash later when it is used.
+    """
+    prefix = "attrs." if isinstance(obj, h5py.File) else f"{obj.name.lstrip('/')}.attrs."
+    try:
+        keys = list(obj.attrs.keys()) if names is None else [n for n in names if n in obj.attrs]
+    except _READ_ERRORS:
+        _fail(src, prefix.rstrip("."), "unreadable", "readable HDF5 attributes (file corrupt?)")
+    out = {}
+    for key in keys:
+        try:
+            value = _py(obj.attrs[key])
+        except _READ_ERRORS:
+            _fail(src, prefix + key, "unreadable (an HDF5 type without a NumPy equivalent)",
+                  _ATTR_EXPECTED)
+        if not _plain(value):
+            _fail(src, prefix + key, value, _ATTR_EXPECTED)
+        out[key] = value
+    return out
+
+
+def _plain(value) -> bool:
+    if isinstance(value, (str, bool, int, float)):
+        return True
+    return isinstance(value, list) and all(_plain(v) for v in value)
+
+
+def _check_kind(attrs: dict, kind: str, src: str) -> None:
+    found = attrs.get("granmri_kind")
     if found != kind:
         _fail(src, "attrs.granmri_kind", found, f"'{kind}'")
-    version = _py(h5.attrs.get("schema_version"))
-    if version != SCHEMA_VERSION:
+    version = attrs.get("schema_version")
+    if isinstance(version, bool) or version != SCHEMA_VERSION:
         _fail(src, "attrs.schema_version", version, f"{SCHEMA_VERSION}")
 
 
 def _shape(h5: h5py.File, name: str, src: str, ndim: int) -> tuple[int, ...]:
-    if name not in h5:
+    """Check a dataset's presence, kind, rank, size, dtype and storage without reading it."""
+    try:
+        link = h5.get(name, getlink=True)
+        obj = h5.get(name) if link is not None else None
+    except _READ_ERRORS:
+        _fail(src, name, "unreadable", "a dataset (file corrupt?)")
+    if link is None or obj is None:
         _fail(src, name, "missing", "a dataset")
-    obj = h5[name]
+    if isinstance(link, h5py.ExternalLink):
+        _fail(src, name, f"external link to {link.filename}", "a dataset stored in this file")
     if not isinstance(obj, h5py.Dataset):
         _fail(src, name, "a group", "a dataset")
     if obj.ndim != ndim:
@@ -524,29 +624,59 @@ def _shape(h5: h5py.File, name: str, src: str, ndim: int) -> tuple[int, ...]:
         _fail(src, name, f"shape {obj.shape}", "a non-empty dataset")
     if obj.dtype.kind not in "fciub":
         _fail(src, name, f"dtype {obj.dtype}", "a numeric dataset")
+    _check_stored(obj, name, src)
     return obj.shape
+
+
+def _check_stored(ds: h5py.Dataset, name: str, src: str) -> None:
+    """Refuse datasets whose data is not in this file: declared only (a huge shape with no
+    chunk written would read as gigabytes of fill values), partly written, external or
+    virtual (their bytes live in other files)."""
+    expected = "data written for every element, stored in this file (file incomplete?)"
+    if ds.is_virtual or ds.external:
+        _fail(src, name, "virtual or external storage", expected)
+    if ds.chunks is not None:
+        n_chunks = 1
+        for n, c in zip(ds.shape, ds.chunks, strict=True):
+            n_chunks *= -(-n // c)
+        try:
+            stored = ds.id.get_num_chunks()
+        except _READ_ERRORS:
+            _fail(src, name, "unreadable chunk index", expected)
+        if stored < n_chunks:
+            _fail(src, name, f"{stored} of {n_chunks} chunks stored", expected)
+    elif ds.id.get_storage_size() == 0:
+        _fail(src, name, "no data stored (declared only)", expected)
+
+
+def _expect_shape(h5: h5py.File, name: str, src: str, shape: tuple[int, ...]) -> None:
+    found = _shape(h5, name, src, len(shape))
+    if found != shape:
+        _fail(src, name, f"shape {found}", f"shape {shape}")
 
 
 def _read_dataset(h5: h5py.File, name: str, src: str, ndim: int) -> np.ndarray:
     _shape(h5, name, src, ndim)
     try:
         return np.asarray(h5[name][()])
-    except OSError:
+    except _READ_ERRORS:
         _fail(src, name, "unreadable data", "a readable dataset (file truncated?)")
 
 
 def _check_units(ds: h5py.Dataset, units: str, name: str, src: str) -> None:
-    found = _py(ds.attrs.get("units", units))
+    found = _read_attrs(ds, src, names=("units",)).get("units", units)
     if found != units:
         _fail(src, f"{name}.attrs.units", found, f"'{units}'")
 
 
 def _py(value):
-    """HDF5 attribute to a plain Python value."""
+    """HDF5 attribute to a plain Python value (strings decoded, arrays as lists)."""
     if isinstance(value, bytes):
-        return value.decode()
+        return value.decode(errors="replace")
     if isinstance(value, np.ndarray):
-        return value.tolist() if value.ndim else value.item()
+        return _py(value.tolist() if value.ndim else value.item())
     if isinstance(value, np.generic):
-        return value.item()
+        return _py(value.item())
+    if isinstance(value, (list, tuple)):
+        return [_py(v) for v in value]
     return value

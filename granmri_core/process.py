@@ -38,7 +38,7 @@ from .decompose import (
     linear_decomposition,
     read_translational_profile,
 )
-from .errors import InputError
+from .errors import FileFormatError, InputError
 from .io import PFGSignal, read_signal
 from .profile import FLAGS, OK, Profile, read_profile_csv
 from .signal_prep import fit_line, prepare_signal, unwrap_against_line, wrap
@@ -135,7 +135,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
 
     trans_v = trans_err = covered = t_res = t_prep = None
     if isinstance(trans, PFGSignal):
-        _check_same_grid(sig, trans)
+        _check_same_grid(sig, trans, _source_of(translational))
         t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
                                 s0_points=s0_points)
         t_cfg = dict(cfg, model="gaussian" if model == "rotation" else model, v_mode="free",
@@ -251,14 +251,20 @@ def _translation_mode(model, joint, trans, sig):
     return "joint" if joint else "zero"
 
 
-def _check_same_grid(sig, trans):
+def _source_of(translational) -> str | None:
+    """The file a translational input came from (for error messages), if it was a path."""
+    return str(translational) if isinstance(translational, (str, os.PathLike)) else None
+
+
+def _check_same_grid(sig, trans, source=None):
     if trans.n_voxel != sig.n_voxel or not np.allclose(trans.position, sig.position,
                                                         rtol=0, atol=1e-9):
-        raise InputError("translational positions", f"{trans.n_voxel} voxels",
-                         f"the signal's {sig.n_voxel} voxel positions")
+        raise FileFormatError("translational positions", f"{trans.n_voxel} voxels",
+                              f"the signal's {sig.n_voxel} voxel positions", source)
     if trans.n_p != sig.n_p or not np.allclose(np.sort(trans.p), np.sort(sig.p),
                                                rtol=1e-9, atol=0):
-        raise InputError("translational p", f"{trans.n_p} values", "the signal's p values")
+        raise FileFormatError("translational p", f"{trans.n_p} values",
+                              "the signal's p values", source)
 
 
 def _settings(sig, cfg, prep, radius_source, trans) -> dict:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,8 +16,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ._atomic import atomic_path
-from .errors import InputError
+from ._atomic import atomic_paths
+from .errors import FileFormatError, InputError
 
 __all__ = ["FLAGS", "OK", "Profile", "read_profile_csv"]
 
@@ -175,17 +176,45 @@ class Profile:
             raise InputError("output", str(path), "a path in an existing directory")
         side = Path(str(path) + ".json")
         text = json.dumps(_jsonable(self.settings), indent=2, sort_keys=True)
-        with atomic_path(side) as tmp_json, atomic_path(path) as tmp_csv:
+        with atomic_paths(path, side) as (tmp_csv, tmp_json):
             self.to_dataframe().to_csv(tmp_csv, index=False, na_rep="nan")
             tmp_json.write_text(text + "\n")
         return path
 
 
 def read_profile_csv(path: str | os.PathLike) -> tuple[pd.DataFrame, dict]:
-    """Read a profile CSV written by :meth:`Profile.to_csv` and its JSON settings."""
-    df = pd.read_csv(path, keep_default_na=False, na_values=["nan"])
+    """Read a profile CSV written by :meth:`Profile.to_csv` and its JSON settings.
+
+    Raises
+    ------
+    FileFormatError
+        Missing or unparsable CSV (or rows longer than its header), unreadable sidecar JSON.
+    """
+    src = str(path)
+    if not Path(path).is_file():
+        raise FileFormatError("file", "not found", "an existing profile CSV", src)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", pd.errors.ParserWarning)  # see decompose
+            df = pd.read_csv(path, keep_default_na=False, na_values=["nan"], index_col=False)
+    except pd.errors.ParserWarning:
+        raise FileFormatError("file", "rows with more fields than the header",
+                              "a CSV table with one value per header column", src) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
+            ValueError) as err:
+        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
+                              src) from None
     side = Path(str(path) + ".json")
-    settings = json.loads(side.read_text()) if side.is_file() else {}
+    settings = {}
+    if side.is_file():
+        try:
+            settings = json.loads(side.read_bytes())
+        except (ValueError, UnicodeDecodeError):
+            raise FileFormatError("sidecar", "unparsable JSON", "the settings JSON written "
+                                  "with the profile", str(side)) from None
+        if not isinstance(settings, dict):
+            raise FileFormatError("sidecar", type(settings).__name__, "a JSON object",
+                                  str(side))
     return df, settings
 
 

@@ -53,7 +53,8 @@ def satellite_voxels(points: np.ndarray, roi: ROI) -> np.ndarray:
 def satellite_chunk(radius: np.ndarray, end: np.ndarray, a_move: np.ndarray,
                     omega: np.ndarray | None, plan: RotationPlan, m0: float,
                     cases: tuple[str, ...], roi: ROI, mags: np.ndarray, n_satellites: int,
-                    acc: np.ndarray, s0: dict, pad: int, rng: np.random.Generator) -> None:
+                    acc: np.ndarray, s0: dict, pad: int, rng: np.random.Generator | None,
+                    r0: np.ndarray | None = None) -> None:
     """Add the satellites of a chunk of particle-samples to the accumulators.
 
     Parameters
@@ -79,9 +80,15 @@ def satellite_chunk(radius: np.ndarray, end: np.ndarray, a_move: np.ndarray,
         Volume accumulators per case.
     pad : int
         Offset of voxel 0 in the accumulators.
-    rng : numpy.random.Generator
+    rng : numpy.random.Generator or None
+        Draws the points (unused when ``r0`` is given).
+    r0 : ndarray, shape (n, n_satellites, 3), optional
+        The points' offsets from the centres (body frame at the window start), m; e.g.
+        drawn from one stream per particle-sample so that results do not depend on how
+        the particle-samples are split into chunks (:func:`granmri_core.simulate.simulate`).
     """
-    r0 = uniform_ball(radius, n_satellites, rng)
+    if r0 is None:
+        r0 = uniform_ball(radius, n_satellites, rng)
     if "rotation" in cases or "both" in cases:
         b_rot, m_end = _satellite_rotation(omega, plan)
         offset_rot = np.einsum("ijn,nsj->nsi", m_end, r0)

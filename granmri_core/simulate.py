@@ -27,6 +27,13 @@ about the cell axis into the canonical encoding frame of :mod:`~granmri_core.roi
 position (time ``sequence.end``). The signal at -A is the conjugate of the
 signal at +A, so only |A| is simulated.
 
+Signals are sums over particle-samples, so the work is a map-reduce:
+:func:`plan_simulation` validates the settings and fixes what every chunk shares (ROI,
+amplitudes, satellite key), :func:`simulate_partial` turns one chunk of samples and
+particles into mergeable sums, :func:`merge` adds two, and :func:`finalise` makes the
+signal files (noise added once, after the reduction). :func:`simulate` is the in-memory
+path (one chunk); :mod:`granmri_core.scale` runs files chunk-wise, serially or on Dask.
+
 Modelling choices of the exact method (recorded in the output attrs)
 ---------------------------------------------------------------------
 - Centres are linear between frames; the phase integral is exact for that
@@ -59,7 +66,7 @@ from tqdm.auto import tqdm
 
 from .bar_faces import face_correction, face_volume_correction
 from .errors import InputError
-from .io import PFGSignal, Trajectories
+from .io import Geometry, PFGSignal, Trajectories
 from .models import GAMMA_PROTON
 from .roi import (
     DEFAULT_VOXEL_SIZE,
@@ -72,7 +79,7 @@ from .roi import (
     voxel_overlaps,
 )
 from .rotation import OMEGA_MODELS, RotationPlan, _rotation_moment, _satellite_rotation
-from .satellites import satellite_chunk
+from .satellites import satellite_chunk, uniform_ball
 from .sequence import Sequence
 from .sphere_signal import DEFAULT_QUAD_TOL, _slab_pieces, ball_factor, nodes_for, phasors
 
@@ -84,6 +91,12 @@ __all__ = [
     "OMEGA_MODELS",
     "DEFAULT_SATELLITES",
     "simulate",
+    "SimulationPlan",
+    "SimulationPartial",
+    "plan_simulation",
+    "simulate_partial",
+    "merge",
+    "finalise",
 ]
 
 CASES = ("translation", "rotation", "both")
@@ -136,7 +149,8 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
         Add complex Gaussian noise, standard deviation per channel (real and
         imaginary) sigma = max(s0) / snr, drawn from ``rng``.
     rng : numpy.random.Generator or int or None
-        Satellite positions and noise.
+        Satellite positions (one key drawn from it names a stream per particle-sample,
+        so the points do not depend on chunking) and noise.
     quad_nodes : int, optional
         Even Gauss-Legendre node count of the ball-slab integrals; default
         automatic per sphere for ``quad_tol``.
@@ -184,6 +198,118 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     binning of every point by its position at the frame nearest the end.
     """
     traj = _check_trajectories(trajectories)
+    gen = np.random.default_rng(rng)
+
+    def z_range() -> tuple[float, float]:
+        z = traj.position[..., 2]
+        return float(z.min()), float(z.max())
+
+    plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, sequence, case, method,
+                           n_satellites, voxel_size, roi, snr, gen, z_range=z_range,
+                           quad_nodes=quad_nodes, quad_tol=quad_tol, omega_model=omega_model,
+                           time_model=time_model, faces=faces)
+    return finalise(simulate_partial(traj, plan, progress=progress), plan, gen)
+
+
+# --------------------------------------------------------------------------- map-reduce seam
+@dataclass
+class SimulationPlan:
+    """What every chunk of a simulation shares, fixed (and validated) before any chunk runs.
+
+    Built by :func:`plan_simulation`; small and picklable, so it can be shipped to Dask
+    workers (:mod:`granmri_core.scale`). Attributes are read-only by convention.
+    """
+
+    ctx: _Context
+    case: str  # as requested: one of CASES or "all"
+    method: str
+    snr: float | None
+    pad: int  # accumulator padding (candidate voxels of the largest sphere)
+    max_radius: float
+    inverse: np.ndarray  # amplitude -> index into the distinct magnitudes
+    negative: np.ndarray  # amplitudes < 0: conjugate
+    n_sample: int
+    n_particle: int
+    mean_radius: float
+    satellite_key: np.ndarray | None  # (2,) uint64 Philox key of the satellite streams
+
+    @property
+    def roi(self) -> ROI:
+        return self.ctx.roi
+
+    @property
+    def sequence(self) -> Sequence:
+        return self.ctx.seq
+
+    @property
+    def cases(self) -> tuple[str, ...]:
+        return self.ctx.cases
+
+
+@dataclass
+class SimulationPartial:
+    """Mergeable sums of a chunk of particle-samples (:func:`simulate_partial`).
+
+    Attributes
+    ----------
+    signal : ndarray, complex128, shape (n_voxel, n_case, n_mag)
+        Sum of the volume-normalised signals at the distinct gradient magnitudes.
+    s0 : ndarray, float64, shape (n_case, n_voxel)
+        Sum of volume fractions.
+    n_rows : int
+        Particle-samples whose end sphere meets the ROI.
+    """
+
+    signal: np.ndarray
+    s0: np.ndarray
+    n_rows: int
+
+
+def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
+                    sequence: Sequence | None = None, case: str = "both", method: str = "exact",
+                    n_satellites: int = DEFAULT_SATELLITES,
+                    voxel_size: float = DEFAULT_VOXEL_SIZE, roi: ROI | str | None = None,
+                    snr: float | None = None, rng=None, *, z_range=None,
+                    quad_nodes: int | None = None, quad_tol: float = DEFAULT_QUAD_TOL,
+                    omega_model: str = "mean", time_model: str = "continuous",
+                    faces: str = "exact") -> SimulationPlan:
+    """Validate the settings of a simulation and fix what all its chunks share.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Geometry of the whole data set.
+    radius : ndarray, shape (n_particle,)
+        Radii of all particles, m.
+    n_sample : int
+        Samples in the whole data set (recorded in the output).
+    z_range : (float, float) or callable returning one
+        Extent of the particle centres along z over all samples and frames, m (the default
+        paper-bar centre is its middle). Evaluated only when ``roi`` is not an ROI, where it
+        is required.
+    rng : numpy.random.Generator or int or None
+        ``method="satellites"``: one 128-bit key for the satellite streams is drawn from it.
+        Pass the same Generator to :func:`finalise` for the noise (:func:`simulate` does).
+    sequence, case, method, n_satellites, voxel_size, roi, snr, quad_nodes, quad_tol, \
+omega_model, time_model, faces
+        As in :func:`simulate`.
+
+    Returns
+    -------
+    SimulationPlan
+
+    Raises
+    ------
+    InputError
+        On a bad argument.
+    """
+    if not isinstance(geometry, Geometry):
+        raise InputError("geometry", type(geometry).__name__, "a granmri_core.io.Geometry")
+    radius = np.asarray(radius, dtype=np.float64)
+    if radius.ndim != 1 or radius.size == 0 or not np.all(np.isfinite(radius) & (radius > 0)):
+        raise InputError("radius", f"shape {radius.shape}", "positive finite radii (m), 1-D")
+    if not _is_count(n_sample):
+        raise InputError("n_sample", n_sample, "a positive integer")
     seq = Sequence.bipolar() if sequence is None else sequence
     if not isinstance(seq, Sequence):
         raise InputError("sequence", type(seq).__name__, "a granmri_core.sequence.Sequence")
@@ -203,56 +329,156 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     if snr is not None and not (_is_number(snr) and snr > 0):
         raise InputError("snr", snr, "a finite positive signal-to-noise ratio")
     nodes_for(0.0, quad_tol)  # validates quad_tol
-    roi_ = _resolve_roi(traj, roi, voxel_size)
-    seq.check_frames(traj.time)
-    gen = np.random.default_rng(rng)
-
+    roi_ = _resolve_roi(geometry, roi, voxel_size, z_range)
     mags, inverse, negative = _amplitude_map(seq.amplitudes)
     discrete = method == "satellites" or time_model == "paper"
     ctx = _Context(seq, roi_, mags, cases, quad_nodes, quad_tol, omega_model,
                    int(n_satellites) if method == "satellites" else 0, discrete, faces)
-    groups = _select_rows(traj, seq, roi_, discrete)
-    pad = _pad(traj.radius, roi_)
+    key = None
+    if method == "satellites":
+        key = np.random.default_rng(rng).integers(0, np.iinfo(np.uint64).max, size=2,
+                                                  dtype=np.uint64, endpoint=True)
+    return SimulationPlan(ctx=ctx, case=case, method=method,
+                          snr=None if snr is None else float(snr), pad=_pad(radius, roi_),
+                          max_radius=float(radius.max()), inverse=inverse, negative=negative,
+                          n_sample=int(n_sample), n_particle=int(radius.size),
+                          mean_radius=float(np.mean(radius)), satellite_key=key)
+
+
+def simulate_partial(trajectories: Trajectories, plan: SimulationPlan, *, sample_offset: int = 0,
+                     particle_offset: int = 0, progress: bool | None = None
+                     ) -> SimulationPartial:
+    """Partial sums of one chunk of samples and particles of the data set of ``plan``.
+
+    Parameters
+    ----------
+    trajectories : Trajectories
+        The chunk: any subset of samples (a contiguous slice) and of particles (a slice).
+    plan : SimulationPlan
+    sample_offset, particle_offset : int
+        Index of the chunk's first sample and particle in the whole data set: they name the
+        satellite streams, so the satellite points do not depend on the chunking.
+    progress : bool, optional
+        tqdm progress bar (default: only on a terminal).
+
+    Returns
+    -------
+    SimulationPartial
+        Combine chunks with :func:`merge` (any order, any grouping), then :func:`finalise`.
+
+    Raises
+    ------
+    InputError
+        Trajectories not of the plan's data set, or frames that do not cover the waveform.
+    """
+    traj = _check_trajectories(trajectories)
+    ctx, pad = plan.ctx, plan.pad
+    if traj.geometry != ctx.roi.geometry:
+        raise InputError("trajectories", traj.geometry, f"the plan's geometry {ctx.roi.geometry}")
+    for name, offset, n, total in (("sample_offset", sample_offset, traj.n_sample, plan.n_sample),
+                                   ("particle_offset", particle_offset, traj.n_particle,
+                                    plan.n_particle)):
+        if not (isinstance(offset, (int, np.integer)) and 0 <= offset <= total - n):
+            raise InputError(name, offset, f"an integer in [0, {total - n}] (chunk of {n} "
+                             f"within the plan's {total})")
+    if float(traj.radius.max()) > plan.max_radius:
+        raise InputError("trajectories.radius", float(traj.radius.max()),
+                         f"at most the plan's largest radius {plan.max_radius:g} m")
+    seq, roi_, mags = ctx.seq, ctx.roi, ctx.mags
+    seq.check_frames(traj.time, source=None if sample_offset == 0 else
+                     f"chunk starting at sample {sample_offset}")
+    groups = _select_rows(traj, seq, roi_, ctx.discrete)
     # one accumulator for all cases (voxel, case, |A|), so each chunk adds with one product
-    acc = np.zeros((roi_.n_voxel + 2 * pad, len(cases), mags.size), dtype=np.complex128)
-    s0 = {c: np.zeros(roi_.n_voxel + 2 * pad) for c in cases}
+    acc = np.zeros((roi_.n_voxel + 2 * pad, len(ctx.cases), mags.size), dtype=np.complex128)
+    s0 = {c: np.zeros(roi_.n_voxel + 2 * pad) for c in ctx.cases}
     n_rows = sum(g.rows.shape[0] for g in groups)
-    chunk = (_EXACT_CHUNK if method == "exact"
+    chunk = (_EXACT_CHUNK if plan.method == "exact"
              else max(1, _SATELLITE_CHUNK_VALUES // (ctx.n_satellites * mags.size)))
     flat = (_flat3(traj.position), _flat3(traj.omega) if ctx.rotates else None)
-    with tqdm(total=n_rows, desc=f"simulate ({method})", unit="particle-sample",
+    with tqdm(total=n_rows, desc=f"simulate ({plan.method})", unit="particle-sample",
               disable=None if progress is None else not progress, leave=False) as bar:
         for group in groups:
             for start in range(0, group.rows.shape[0], chunk):
                 sel = slice(start, start + chunk)
                 data = _gather(traj, flat, group, sel, ctx)
-                if method == "exact":
+                if plan.method == "exact":
                     _exact_chunk(data, group, ctx, acc, s0, pad)
                 else:
+                    rows = group.rows[sel]
+                    r0 = _satellite_points(data.radius, ctx.n_satellites, plan.satellite_key,
+                                           rows[:, 0] + sample_offset, rows[:, 1] + particle_offset)
                     satellite_chunk(data.radius, data.end, data.a_move, data.omega, group.plan,
                                     group.m0, ctx.cases, roi_, mags, ctx.n_satellites, acc, s0,
-                                    pad, gen)
+                                    pad, None, r0=r0)
                 bar.update(min(chunk, group.rows.shape[0] - start))
+    keep = slice(pad, pad + roi_.n_voxel)  # the padding holds pieces outside the ROI
+    return SimulationPartial(signal=acc[keep].copy(),
+                             s0=np.stack([s0[c][keep] for c in ctx.cases]), n_rows=int(n_rows))
 
-    attrs = _attrs(traj, seq, roi_, ctx, method, n_rows)
+
+def merge(a: SimulationPartial, b: SimulationPartial) -> SimulationPartial:
+    """Sum of two partials of the same plan (exact up to rounding; associative, commutative)."""
+    if a.signal.shape != b.signal.shape or a.s0.shape != b.s0.shape:
+        raise InputError("partial", f"shapes {b.signal.shape}, {b.s0.shape}",
+                         f"partials of one plan: {a.signal.shape}, {a.s0.shape}")
+    return SimulationPartial(signal=a.signal + b.signal, s0=a.s0 + b.s0,
+                             n_rows=a.n_rows + b.n_rows)
+
+
+def finalise(partial: SimulationPartial, plan: SimulationPlan, rng=None
+             ) -> PFGSignal | dict[str, PFGSignal]:
+    """Signals of the merged partial sums of a whole data set; noise is added here, once.
+
+    Parameters
+    ----------
+    partial : SimulationPartial
+        All chunks merged.
+    plan : SimulationPlan
+    rng : numpy.random.Generator or int or None
+        Noise (``plan.snr``); :func:`simulate` passes the Generator it gave the plan.
+
+    Returns
+    -------
+    PFGSignal or dict of str to PFGSignal
+        As :func:`simulate`.
+    """
+    gen = np.random.default_rng(rng)
+    attrs = _attrs(plan, partial.n_rows)
     out = {}
-    keep = slice(pad, pad + roi_.n_voxel)
-    for c in cases:
-        full = acc[keep, cases.index(c)][:, inverse]
-        full[:, negative] = np.conj(full[:, negative])
-        vol = s0[c][keep]
+    for i, c in enumerate(plan.cases):
+        full = partial.signal[:, i][:, plan.inverse]
+        full[:, plan.negative] = np.conj(full[:, plan.negative])
+        vol = partial.s0[i]
         sigma = 0.0
         a = dict(attrs, case=c)
-        if snr is not None:
-            sigma = float(vol.max()) / float(snr)
+        if plan.snr is not None:
+            sigma = float(vol.max()) / plan.snr
             full = full + sigma * (gen.standard_normal(full.shape)
                                    + 1j * gen.standard_normal(full.shape))
-            a.update(snr=float(snr),
+            a.update(snr=plan.snr,
                      noise_definition="complex Gaussian, sigma per channel = max(s0) / snr")
         a["noise_sigma"] = sigma
-        out[c] = PFGSignal(signal=full, p=seq.p.copy(), position=roi_.centres.copy(),
-                           s0=vol.copy(), attrs=a)
-    return out if case == "all" else out[cases[0]]
+        out[c] = PFGSignal(signal=full, p=plan.sequence.p.copy(),
+                           position=plan.roi.centres.copy(), s0=vol.copy(), attrs=a)
+    return out if plan.case == "all" else out[plan.cases[0]]
+
+
+def _satellite_points(radius: np.ndarray, n_points: int, key: np.ndarray, samples: np.ndarray,
+                      particles: np.ndarray) -> np.ndarray:
+    """Satellite offsets (n, n_points, 3), m, each particle-sample from its own stream.
+
+    The stream of particle p in sample s is Philox with the run's key and counter
+    (0, 0, s, p): disjoint for every (s, p) (a stream uses the low 128 counter bits), so the
+    points do not depend on how particle-samples are grouped into chunks, tasks or workers.
+    The loop is per particle-sample, but each pass draws 4 n_points numbers, and creating
+    a stream (~7 us) is small against the points' phasors at every gradient amplitude.
+    """
+    out = np.empty((radius.size, n_points, 3))
+    for i in range(radius.size):
+        gen = np.random.Generator(np.random.Philox(
+            key=key, counter=np.array([0, 0, samples[i], particles[i]], dtype=np.uint64)))
+        out[i] = uniform_ball(radius[i:i + 1], n_points, gen)[0]
+    return out
 
 
 # --------------------------------------------------------------------------- validation
@@ -280,17 +506,20 @@ def _check_case(case: str) -> tuple[str, ...]:
     return (case,)
 
 
-def _resolve_roi(traj: Trajectories, roi, voxel_size: float) -> ROI:
+def _resolve_roi(geometry: Geometry, roi, voxel_size: float, z_range) -> ROI:
     if isinstance(roi, ROI):
-        if roi.geometry != traj.geometry:
+        if roi.geometry != geometry:
             raise InputError("roi", roi.kind, "an ROI built for the trajectories' geometry")
         return roi
     if roi is not None and not isinstance(roi, str):
         raise InputError("roi", roi, "an ROI, 'paper', 'annulus', 'box' or None")
     if not _is_number(voxel_size):
         raise InputError("voxel_size", voxel_size, "a positive voxel size in m")
-    z = traj.position[..., 2]
-    return make_roi(traj.geometry, roi, float(voxel_size), z_range=(float(z.min()), float(z.max())))
+    z_range = z_range() if callable(z_range) else z_range
+    if z_range is None or len(z_range) != 2 or not all(map(_is_number, z_range)):
+        raise InputError("z_range", z_range, "the particles' (min, max) z in m (or an ROI)")
+    return make_roi(geometry, roi, float(voxel_size),
+                    z_range=(float(z_range[0]), float(z_range[1])))
 
 
 def _amplitude_map(amplitudes: np.ndarray):
@@ -600,14 +829,15 @@ def _accumulate_volume(s0: dict, cases, first: np.ndarray, frac: np.ndarray, pad
 
 
 # --------------------------------------------------------------------------- metadata
-def _attrs(traj: Trajectories, seq: Sequence, roi: ROI, ctx: _Context, method: str,
-           n_rows: int) -> dict:
+def _attrs(plan: SimulationPlan, n_rows: int) -> dict:
+    ctx, method = plan.ctx, plan.method
+    seq, roi = ctx.seq, ctx.roi
     a = {"source": "simulation", "method": method,
-         "particle_radius_m": float(np.mean(traj.radius)),
+         "particle_radius_m": plan.mean_radius,
          "gamma_rad_per_s_T": GAMMA_PROTON, "encoding_axis": "x (canonical frame)",
          "binning": ("position at the frame nearest the sequence end" if ctx.discrete
                      else "position at t = sequence end (linear between frames)"),
-         "n_samples": int(traj.n_sample), "n_particle_samples": int(n_rows)}
+         "n_samples": plan.n_sample, "n_particle_samples": int(n_rows)}
     a.update(seq.describe())
     a.update(roi.describe())
     if method == "exact":
@@ -627,7 +857,9 @@ def _attrs(traj: Trajectories, seq: Sequence, roi: ROI, ctx: _Context, method: s
             a["shell_treatment"] = "planar slabs normal to the radius at the sphere centre"
     else:
         a.update(n_satellites=int(ctx.n_satellites), omega_model="left (Eq. 18)",
-                 phase_rule="first order, gamma g(t_k) x(t_k) dt")
+                 phase_rule="first order, gamma g(t_k) x(t_k) dt",
+                 satellite_streams=("one Philox stream per particle-sample: key from rng, "
+                                    "counter (0, 0, sample, particle)"))
     a["description"] = (f"simulated PFG signal ({method} method) from "
-                        f"{traj.n_sample} samples of {traj.n_particle} particles")
+                        f"{plan.n_sample} samples of {plan.n_particle} particles")
     return a

@@ -5,19 +5,27 @@ Each sub-command lives in its own module of this package and exposes
 callable taking the parsed arguments and returning an exit status.
 
 Errors a user caused (:class:`~granmri_core.errors.GranmriError`) print one
-line on stderr and exit with status 2; an interrupt exits 130. Outputs are
-written atomically by the library, so nothing partial is left behind.
+line on stderr and exit with status 2; an I/O failure of the system (disk full,
+...) prints one line and exits 1; an interrupt (SIGINT) exits 130 and SIGTERM
+143. Outputs are written atomically by the library, so an output is either
+complete or absent, and temporary files are removed.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import os
+import signal
 import sys
+import threading
+from collections.abc import Iterator, Sequence
+from pathlib import Path
 
-from ..errors import GranmriError
+from ..errors import GranmriError, InputError, _oneline
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "check_output"]
 
 #: Sub-command modules, in the order ``granmri --help`` lists them.
 _COMMAND_MODULES = (
@@ -55,6 +63,47 @@ def _version() -> str:
 
 
 
+class _Terminated(BaseException):
+    """SIGTERM, raised like KeyboardInterrupt so that temporary outputs are cleaned up."""
+
+
+@contextlib.contextmanager
+def _sigterm_raises() -> Iterator[None]:
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise _Terminated
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def check_output(output: str | os.PathLike, inputs: Sequence[str | os.PathLike], *,
+                 sidecar: bool = False, flag: str = "--output") -> Path:
+    """Refuse an output path that cannot be written or would overwrite an input.
+
+    ``sidecar``: the command also writes ``output + ".json"``, which must not be an input
+    either. Returns the output as a Path.
+    """
+    out = Path(output)
+    if not out.parent.resolve().is_dir():
+        raise InputError(flag, str(out), "a path in an existing directory")
+    if out.is_dir():
+        raise InputError(flag, str(out), "a file path, not a directory")
+    targets = [out, Path(str(out) + ".json")] if sidecar else [out]
+    for target in targets:
+        for src in inputs:
+            if target.exists() and Path(src).exists() and os.path.samefile(target, src):
+                raise InputError(flag, str(out), f"a path other than the input {src} "
+                                 "(inputs are never modified)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -62,13 +111,23 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        with _sigterm_raises():
+            return int(args.func(args) or 0)
     except GranmriError as err:
-        print(f"granmri {args.command}: error: {err}", file=sys.stderr)
+        print(f"granmri {args.command}: error: {_oneline(str(err))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"granmri {args.command}: interrupted; no output written", file=sys.stderr)
+        print(f"granmri {args.command}: interrupted; no partial output left",
+              file=sys.stderr)
         return 130
+    except _Terminated:
+        print(f"granmri {args.command}: terminated; no partial output left", file=sys.stderr)
+        return 143
+    except OSError as err:  # the system failed us (disk full, I/O error): not a traceback
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"granmri {args.command}: error: {_oneline(where + (err.strerror or str(err)))}",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

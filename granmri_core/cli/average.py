@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .simulate import add_scale_arguments, scale_options
+
 __all__ = ["register"]
 
 
@@ -26,16 +28,20 @@ def register(subparsers) -> None:
     p.add_argument("--finite-only", action="store_true",
                    help="leave out voxels without a finite variance and error (empty, glued-only, "
                    "single-particle), e.g. for 'granmri process --translational'")
+    add_scale_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from ..average import average
+    from ..scale import average_file
+    from . import check_output
 
-    profile = average(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
-                      include_fixed=args.include_fixed,
-                      z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
-                      height=None if args.height_mm is None else args.height_mm * 1e-3)
+    check_output(args.output, [args.trajectories], sidecar=True)
+    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
+                           include_fixed=args.include_fixed,
+                           z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
+                           height=None if args.height_mm is None else args.height_mm * 1e-3,
+                           **scale_options(args))
     path = profile.to_csv(args.output, finite_only=args.finite_only)
     n_ok = int(sum(f == "ok" for f in profile.flag))
     print(f"wrote {path} (+ .json): {profile.n_voxel} voxels ({n_ok} ok), "

@@ -71,7 +71,9 @@ def _geometry(args) -> Geometry:
 def run(args) -> int:
     from ..dump import import_dump
     from ..io import trajectory_info
+    from . import check_output
 
+    check_output(args.output, args.dumps)
     geometry = _geometry(args)
     tol = None if args.fixed_tol_mm is None else args.fixed_tol_mm * 1e-3
     path = import_dump(args.dumps, args.output, window_s=args.window_ms * 1e-3,

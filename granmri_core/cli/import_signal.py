@@ -61,12 +61,10 @@ def _positive(flag: str, value: float | None) -> float | None:
 
 def run(args: argparse.Namespace) -> int:
     """Read ``args.input``, write ``args.output``; return 0."""
-    src, out = Path(args.input), Path(args.output)
-    if out.exists() and src.exists() and out.resolve() == src.resolve():
-        raise InputError("--output", str(out), "a path other than the input (inputs are "
-                         "never modified)")
-    if not out.parent.is_dir():
-        raise InputError("--output", str(out), "a file in an existing directory")
+    from . import check_output
+
+    src = Path(args.input)
+    out = check_output(args.output, [src])
     attrs: dict[str, object] = {"source": args.source, "producer": "granmri import-signal"}
     for flag, key, value in (("--delta-ms", "delta_s", args.delta_ms),
                              ("--Delta-ms", "Delta_s", args.Delta_ms),

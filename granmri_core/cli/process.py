@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 from ..errors import InputError
 
@@ -62,12 +61,10 @@ def run(args) -> int:
     """Process the signal file and write the profile; returns the exit status."""
     from ..io import read_signal
     from ..process import process
+    from . import check_output
 
-    out = Path(args.output)
-    if not out.parent.resolve().is_dir():
-        raise InputError("--output", str(out), "a path in an existing directory")
-    if out.resolve() == Path(args.signal).resolve():
-        raise InputError("--output", str(out), "a different file than the input signal")
+    inputs = [args.signal] + ([args.translational] if args.translational else [])
+    out = check_output(args.output, inputs, sidecar=True)
     if args.joint and args.model != "rotation":
         raise InputError("--joint", True, "--model rotation")
     p_max = _number("--p-max", args.p_max, positive=True)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..errors import InputError
 
-__all__ = ["register", "run", "case_paths"]
+__all__ = ["register", "run", "case_paths", "add_scale_arguments", "scale_options"]
 
 
 def register(subparsers) -> None:
@@ -59,7 +59,29 @@ def register(subparsers) -> None:
     parser.add_argument("--quad-nodes", metavar="M", default=None,
                         help="exact method: fixed even Gauss-Legendre node count of the "
                         "ball-slab integrals (default: automatic per sphere, error < 1e-10)")
+    add_scale_arguments(parser)
     parser.set_defaults(func=run)
+
+
+def add_scale_arguments(parser) -> None:
+    """``--scheduler``, ``--chunk-samples``, ``--chunk-particles`` (simulate and average)."""
+    parser.add_argument("--scheduler", metavar="S", default=None,
+                        help="run the chunks on Dask: threads, processes, or a distributed "
+                        "scheduler address host:port (needs granmri[dask]; default: serially, "
+                        "one chunk in memory at a time)")
+    parser.add_argument("--chunk-samples", metavar="N", default=None,
+                        help="samples per chunk (default: as many as fit in 64 MB)")
+    parser.add_argument("--chunk-particles", metavar="N", default=None,
+                        help="particles per chunk (default: all, unless one sample exceeds "
+                        "64 MB)")
+
+
+def scale_options(args) -> dict:
+    """Keyword arguments of granmri_core.scale from the flags of add_scale_arguments."""
+    return {"scheduler": args.scheduler,
+            "chunk_samples": _number("--chunk-samples", args.chunk_samples, integer=True),
+            "chunk_particles": _number("--chunk-particles", args.chunk_particles,
+                                       integer=True)}
 
 
 def _number(flag: str, text: str | None, *, integer: bool = False) -> float | None:
@@ -86,9 +108,9 @@ def case_paths(output: str | Path) -> dict[str, Path]:
 
 def run(args) -> int:
     """Simulate and write the signal file(s); returns the exit status."""
-    from ..io import read_trajectories, write_signal
+    from ..io import write_signal
+    from ..scale import simulate_file
     from ..sequence import Sequence
-    from ..simulate import simulate
 
     out = Path(args.output)
     if not out.parent.resolve().is_dir():
@@ -115,11 +137,11 @@ def run(args) -> int:
                            Delta=_number("--Delta-ms", args.Delta_ms) * 1e-3,
                            g_max=_number("--g-max", args.g_max),
                            n_steps=_number("--steps", args.steps, integer=True))
-    traj = read_trajectories(args.trajectories)
-    result = simulate(traj, seq, case=args.case, method=args.method, n_satellites=n_sat,
-                      voxel_size=voxel_mm * 1e-3, roi=args.roi, snr=snr, rng=seed,
-                      quad_nodes=quad, omega_model=args.omega_model, time_model=args.time_model,
-                      faces=args.faces)
+    # chunk by chunk from the file (serially or on Dask): it never has to fit in memory
+    result = simulate_file(args.trajectories, seq, case=args.case, method=args.method,
+                           n_satellites=n_sat, voxel_size=voxel_mm * 1e-3, roi=args.roi,
+                           snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
+                           time_model=args.time_model, faces=args.faces, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}
     for case, path in targets.items():
         sig = signals[case]
