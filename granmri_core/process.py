@@ -128,38 +128,41 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     v_mode = _translation_mode(model, joint, trans, sig)
     cfg.update(radius=radius, v_mode=v_mode)
 
-    prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=_check_noise(
-        noise_sigma, sig.n_voxel), min_snr=min_snr, s0_points=s0_points)
-    cfg["noise_dof"] = None if noise_sigma is not None else max(len(prep.p) - 2, 1)
-    settings = _settings(sig, cfg, prep, radius_source, trans)
+    # Diverging fits and near-total attenuation overflow to inf/NaN on purpose: such voxels
+    # are flagged (fit_failed, low_snr, ...), so numpy's warnings would only be noise.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=_check_noise(
+            noise_sigma, sig.n_voxel), min_snr=min_snr, s0_points=s0_points)
+        cfg["noise_dof"] = None if noise_sigma is not None else max(len(prep.p) - 2, 1)
+        settings = _settings(sig, cfg, prep, radius_source, trans)
 
-    trans_v = trans_err = covered = t_res = t_prep = None
-    if isinstance(trans, PFGSignal):
-        _check_same_grid(sig, trans, _source_of(translational))
-        t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
-                                s0_points=s0_points)
-        t_cfg = dict(cfg, model="gaussian" if model == "rotation" else model, v_mode="free",
-                     noise_dof=max(len(t_prep.p) - 2, 1))
-        t_res = _analyse(t_prep, t_cfg)
-        trans_v, trans_err = t_res["variance"], t_res["variance_err"]
-        covered = np.isfinite(trans_v)
-    elif isinstance(trans, TranslationalProfile):
-        trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
+        trans_v = trans_err = covered = t_res = t_prep = None
+        if isinstance(trans, PFGSignal):
+            _check_same_grid(sig, trans, _source_of(translational))
+            t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
+                                    s0_points=s0_points)
+            t_cfg = dict(cfg, model="gaussian" if model == "rotation" else model, v_mode="free",
+                         noise_dof=max(len(t_prep.p) - 2, 1))
+            t_res = _analyse(t_prep, t_cfg)
+            trans_v, trans_err = t_res["variance"], t_res["variance_err"]
+            covered = np.isfinite(trans_v)
+        elif isinstance(trans, TranslationalProfile):
+            trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
 
-    res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
-    flags = res["flags"]
-    s0 = prep.s0.copy()
-    if prep.s0_method.startswith("parabola"):
-        # no p = 0 sample and no file s0: the fitted model extrapolates S0 best
-        a = res["amplitude"]
-        good = np.isfinite(a) & (a > 0)
-        s0 = np.where(good, s0 * a, s0)
-        res["normalised"] = res["normalised"] / np.where(good, a, 1.0)[:, None]
-        res["amplitude"] = np.where(good, 1.0, a)
-        settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
-                                  "extrapolation to p = 0)")
-    extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
-                       flags, settings)
+        res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
+        flags = res["flags"]
+        s0 = prep.s0.copy()
+        if prep.s0_method.startswith("parabola"):
+            # no p = 0 sample and no file s0: the fitted model extrapolates S0 best
+            a = res["amplitude"]
+            good = np.isfinite(a) & (a > 0)
+            s0 = np.where(good, s0 * a, s0)
+            res["normalised"] = res["normalised"] / np.where(good, a, 1.0)[:, None]
+            res["amplitude"] = np.where(good, 1.0, a)
+            settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
+                                      "extrapolation to p = 0)")
+        extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
+                           flags, settings)
     return Profile(
         position=sig.position.copy(), velocity=res["velocity"], velocity_err=res["velocity_err"],
         variance=res["variance"], variance_err=res["variance_err"], p_max=res["p_max"],

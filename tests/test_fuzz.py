@@ -296,7 +296,9 @@ def test_mutated_trajectory_files(muts):
 
 def _in_child(func, path: Path, timeout: float = 30.0) -> str:
     """Run ``func(path)`` in a forked child: "ok", "refused", or how libhdf5 died."""
-    pid = os.fork()
+    with warnings.catch_warnings():  # Python >= 3.12 warns about fork with threads alive
+        warnings.simplefilter("ignore", DeprecationWarning)
+        pid = os.fork()
     if pid == 0:  # pragma: no cover - the child
         code = 0
         try:

@@ -790,6 +790,18 @@ def export_files() -> None:
     good_mat = (GOOD / "export.mat").read_bytes()
     (BAD / "mat_truncated.mat").write_bytes(good_mat[: len(good_mat) // 2])
     export_entry("mat_truncated.mat", "file", ".mat", "first half of a valid .mat", cat)
+    tops = _mat_elements(good_mat)  # signal, p, position (savemat keeps the dict order)
+    bad = bytearray(good_mat)
+    bad[tops[2] + 56] = 0xAC  # position's data tag: miDOUBLE (9) -> 172, no such type
+    (BAD / "mat_bad_type_code.mat").write_bytes(bytes(bad))
+    export_entry("mat_bad_type_code.mat", "file", "damaged data element",
+                 "a data type code 172 (scipy's compiled reader then reads out of "
+                 "bounds: seen to kill the process with SIGSEGV)", cat)
+    bad = bytearray(good_mat)
+    bad[tops[1] + 17] |= 0x08  # p's array flags: complex, but no imaginary part follows
+    (BAD / "mat_complex_flag_no_imag.mat").write_bytes(bytes(bad))
+    export_entry("mat_complex_flag_no_imag.mat", "file", "damaged data element",
+                 "p flagged complex without an imaginary part (scipy's reader: SIGSEGV)", cat)
     _mat_v73(BAD / "mat_v73.mat")
     export_entry("mat_v73.mat", "file", "v4-v7.2", "a MATLAB v7.3 (HDF5) file", cat)
 
@@ -874,6 +886,16 @@ def _npz_huge_header(path: Path, a: dict) -> None:
             np.lib.format.write_array(b, a[name])
             zf.writestr(zipfile.ZipInfo(name + ".npy", date_time=(1980, 1, 1, 0, 0, 0)),
                         b.getvalue())
+
+
+def _mat_elements(data: bytes) -> list[int]:
+    """Offsets of the top-level data elements of an uncompressed little-endian MAT v5 file."""
+    out, pos = [], 128
+    while pos + 8 <= len(data):
+        _, size = struct.unpack_from("<II", data, pos)
+        out.append(pos)
+        pos += 8 + size + (-size) % 8
+    return out
 
 
 def _mat_v73(path: Path) -> None:
