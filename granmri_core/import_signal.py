@@ -322,7 +322,8 @@ def _assemble(arrays: dict[str, np.ndarray], src: str) -> dict[str, np.ndarray]:
         if re_.shape != im_.shape:
             raise FileFormatError("imag", f"shape {im_.shape}",
                                   f"the shape of 'real' {re_.shape}", src)
-        sig = re_.astype(np.float64) + 1j * im_.astype(np.float64)
+        sig = np.empty(re_.shape, np.complex128)  # not re + 1j * im: 1j * inf is nan + inf j
+        sig.real, sig.imag = re_, im_
     else:
         raise FileFormatError("signal", "missing", "a complex array 'signal', or 'real' and "
                               f"'imag' (found: {', '.join(sorted(arrays)) or 'nothing'})", src)

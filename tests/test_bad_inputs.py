@@ -35,7 +35,8 @@ ENTRIES = json.loads((BAD / "MANIFEST.json").read_text())["entries"]
 IDS = [e["file"] for e in ENTRIES]
 #: One entry per command (and per reader) also runs as a real subprocess.
 SUBPROCESS = ("signal_truncated.h5", "trans_nan_variance.csv", "traj_negative_radius.h5",
-              "dump_truncated_last_frame.dump", "csv_wrong_header.csv", "npz_missing_p.npz")
+              "dump_truncated_last_frame.dump", "csv_wrong_header.csv", "npz_missing_p.npz",
+              "npz_inf_imag.npz", "mat_complex_flag_no_imag.mat")
 
 
 def digest(path: Path) -> str:

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import math
-
 from ..errors import InputError
+from ._args import number as _number
 
 __all__ = ["register", "run"]
 
@@ -41,20 +40,6 @@ def register(subparsers) -> None:
                         help="known noise per real/imaginary component, signal units "
                         "(default: estimated from the data)")
     parser.set_defaults(func=run)
-
-
-def _number(flag: str, text: str | None, positive: bool) -> float | None:
-    """Parse a numeric flag here (not in argparse) so bad input is one InputError line."""
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value < 0 or (positive and value == 0):
-        raise InputError(flag, text, "a finite positive number" if positive
-                         else "a finite number >= 0")
-    return value
 
 
 def run(args) -> int:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from ..errors import InputError
+from ._args import number
 
 __all__ = ["register", "run", "case_paths", "add_scale_arguments", "scale_options"]
 
@@ -84,18 +84,9 @@ def scale_options(args) -> dict:
                                        integer=True)}
 
 
-def _number(flag: str, text: str | None, *, integer: bool = False) -> float | None:
-    """Parse a positive numeric flag here so bad input is one InputError line."""
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not math.isfinite(value) or value <= 0 or (integer and value != int(value)):
-        raise InputError(flag, text, "a positive integer" if integer
-                         else "a finite positive number")
-    return int(value) if integer else value
+def _number(flag: str, text: str | None, *, integer: bool = False):
+    """Every numeric flag of ``simulate`` is positive."""
+    return number(flag, text, positive=True, integer=integer)
 
 
 def case_paths(output: str | Path) -> dict[str, Path]:

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from ..errors import InputError
+from ._args import number as _number
 
 __all__ = ["register", "run"]
 
@@ -42,23 +42,6 @@ def register(subparsers) -> None:
                         help="independent samples (default 1)")
     parser.add_argument("--seed", metavar="S", default=None, help="random seed")
     parser.set_defaults(func=run)
-
-
-def _number(flag: str, text: str | None, *, positive: bool = False,
-            integer: bool = False) -> float | None:
-    if text is None:
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    bad = (not math.isfinite(value) or value < 0 or (positive and value == 0)
-           or (integer and value != int(value)))
-    if bad:
-        expected = ("a positive integer" if integer else
-                    "a finite positive number" if positive else "a finite number >= 0")
-        raise InputError(flag, text, expected)
-    return int(value) if integer else value
 
 
 def run(args) -> int:

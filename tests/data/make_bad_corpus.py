@@ -743,6 +743,11 @@ def export_files() -> None:
     npz("npz_real_without_imag.npz", {"real": a["signal"].real, "p": a["p"],
                                       "position": a["position"]}, "imag",
         "'real' and 'imag' arrays together", "real part without imaginary part")
+    imag = a["signal"].imag.copy()
+    imag[1, 3] = np.inf
+    npz("npz_inf_imag.npz", {"real": a["signal"].real, "imag": imag, "p": a["p"],
+                             "position": a["position"]}, "signal", "finite",
+        "imag inf (real + 1j * imag warned 'invalid value': a second stderr line)")
     npz("npz_transposed.npz", dict(a, signal=a["signal"].T.copy()), "signal", "transposed",
         "signal saved as (n_p, n_voxel)")
     npz("npz_object_array.npz", dict(a, p=np.array(list(a["p"]), dtype=object)), "p",
