@@ -33,9 +33,9 @@ BAD = DATA / "bad"
 GOOD = DATA / "good"
 ENTRIES = json.loads((BAD / "MANIFEST.json").read_text())["entries"]
 IDS = [e["file"] for e in ENTRIES]
-#: One entry per command (and per reader) also runs as a real subprocess.
-SUBPROCESS = ("signal_truncated.h5", "trans_nan_variance.csv", "traj_negative_radius.h5",
-              "dump_truncated_last_frame.dump", "csv_wrong_header.csv", "npz_missing_p.npz",
+#: One entry per command also runs as a real subprocess (two for import-signal: a numpy
+#: warning used to add stderr lines, and scipy used to crash on the damaged .mat).
+SUBPROCESS = ("signal_truncated.h5", "traj_negative_radius.h5", "dump_truncated_last_frame.dump",
               "npz_inf_imag.npz", "mat_complex_flag_no_imag.mat")
 
 

@@ -97,7 +97,8 @@ def signals(draw) -> PFGSignal:
         "delta_s": st.floats(1e-9, 1.0), "particle_radius_m": st.floats(1e-9, 1e-2),
         "noise_sigma": st.floats(0, 10.0), "description": text}))
     extra = draw(st.dictionaries(text.filter(lambda k: k and k not in (
-        "granmri_kind", "schema_version") and k not in attrs), attr_values(), max_size=3))
+        "granmri_kind", "schema_version", "source", "case", "delta_s", "Delta_s",
+        "particle_radius_m", "noise_sigma", "description")), attr_values(), max_size=3))
     return PFGSignal(signal=sig, p=p, position=position, s0=s0, attrs={**attrs, **extra})
 
 
@@ -277,8 +278,11 @@ def test_mutated_signal_files(muts):
     path = _valid_signal_file()
     mutate(path, muts)
     sig = refuses_cleanly(read_signal, path)
-    if sig is not None:  # accepted: then it is valid and processing it does not crash either
+    if sig is not None:  # accepted: then it is valid, and processing it does not fail either
         sig.validate()
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert process(sig).n_voxel == sig.n_voxel
 
 
 @fuzz(150)
@@ -294,7 +298,7 @@ def test_mutated_trajectory_files(muts):
         traj.validate()
 
 
-def _in_child(func, path: Path, timeout: float = 30.0) -> str:
+def _in_child(func, path: Path, timeout: float = 10.0) -> str:
     """Run ``func(path)`` in a forked child: "ok", "refused", or how libhdf5 died."""
     with warnings.catch_warnings():  # Python >= 3.12 warns about fork with threads alive
         warnings.simplefilter("ignore", DeprecationWarning)
