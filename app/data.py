@@ -24,9 +24,9 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from granmri_core import io as gio
 from granmri_core._atomic import atomic_path
 from granmri_core.errors import FileFormatError, InputError
+from granmri_core.formats import hdf5 as gio
 
 __all__ = [
     "DATA_SUFFIXES",
@@ -199,7 +199,7 @@ class DataSet:
     frame : pandas.DataFrame, optional
         ``kind == "profile"``: the CSV, columns in display units (``position_mm``, ...).
     info : dict, optional
-        ``kind == "trajectories"``: :func:`granmri_core.io.trajectory_info`.
+        ``kind == "trajectories"``: :func:`granmri_core.formats.hdf5.trajectory_info`.
     """
 
     name: str

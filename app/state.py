@@ -2,7 +2,7 @@
 
 :class:`AppState` holds one session's loaded data sets and fit settings
 (window, model, particle radius, translational reference), re-fits every
-signal with :func:`granmri_core.process.process` - the code path of
+signal with :func:`granmri_core.processing.process.process` - the code path of
 ``granmri process`` - whenever a setting changes, and serves the arrays the
 plots show in display units (mm, mm/s, mm^2/s^2, rad^2/s^2, s/m). Tests drive
 it without a browser; :mod:`app.views` only turns it into widgets and
@@ -32,8 +32,8 @@ import numpy as np
 import pandas as pd
 import param
 
-from granmri_core import io as gio
 from granmri_core.errors import GranmriError, InputError
+from granmri_core.formats import hdf5 as gio
 
 from .data import (
     CASE_ROLES,
@@ -75,7 +75,7 @@ Progress = Callable[[float, str], None]
 # --------------------------------------------------------------------------- adapters
 def compute_profile(signal: gio.PFGSignal, *, p_max: float | None, model: str,
                     radius: float | None, translational=None, fit_on: str = "real"):
-    """Fit one signal with :func:`granmri_core.process.process`.
+    """Fit one signal with :func:`granmri_core.processing.process.process`.
 
     Parameters
     ----------
@@ -91,9 +91,9 @@ def compute_profile(signal: gio.PFGSignal, *, p_max: float | None, model: str,
 
     Returns
     -------
-    granmri_core.process.Profile
+    granmri_core.processing.process.Profile
     """
-    from granmri_core.process import process
+    from granmri_core.processing.process import process
 
     return process(signal, p_max=p_max, model=model, radius=radius,
                         translational=translational, fit_on=fit_on)
@@ -105,7 +105,7 @@ def simulate_cases(trajectories, cases: Iterable[str] = SIM_CASES,
 
     All three cases come from one pass (``simulate(case="all")``) when all are wanted.
     """
-    from granmri_core.simulate import simulate
+    from granmri_core.simulation.simulate import simulate
 
     cases = list(cases)
     if sorted(cases) == sorted(SIM_CASES):
@@ -120,7 +120,7 @@ def average_trajectories(trajectories, **options) -> pd.DataFrame:
     ``trajectories`` may be a trajectory file path: the core then reads it in
     chunks of samples instead of loading it whole.
     """
-    from granmri_core.average import average
+    from granmri_core.dem.average import average
 
     out = average(trajectories, progress=False, **options)
     if hasattr(out, "to_dataframe"):
@@ -369,7 +369,7 @@ class AppState(param.Parameterized):
             return None
         if ref.kind == "signal":
             return ref.signal
-        from granmri_core.decompose import TranslationalProfile
+        from granmri_core.processing.decompose import TranslationalProfile
 
         frame = ref.frame.dropna(subset=["position_mm", "variance_mm2_per_s2"])
         err = frame.get("variance_err_mm2_per_s2")
@@ -618,7 +618,7 @@ def _normalised(ds: DataSet, prof) -> tuple[np.ndarray, np.ndarray]:
 
 def _model_curve(prof, i: int, p: np.ndarray) -> np.ndarray:
     """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised)."""
-    from granmri_core.fitting import model_curve
+    from granmri_core.signal.fitting import model_curve
 
     model = prof.settings.get("model", "gaussian")
     radius = prof.settings.get("radius_m") or 0.0

@@ -5,7 +5,7 @@ fit target, the radius with the rotation model, the translational reference, or
 the selected voxel), measured server-side on the real layout: the Panel app is
 rendered into a Bokeh document (as ``granmri serve`` does for a browser) and each
 change goes through the same parameter watchers. Split into the re-fit
-(``AppState.refit``: :func:`granmri_core.process.process` for every loaded signal),
+(``AppState.refit``: :func:`granmri_core.processing.process.process` for every loaded signal),
 the profile panels, and the per-voxel panels (heat map, signal, phase, p_max scan;
 a served session sends these one tick after the profiles). The baseline is the core
 alone, ``process()`` with the same settings, timed in the same run. Browser-side
@@ -37,8 +37,8 @@ RADIUS = 0.22e-3
 
 
 def _signal():
-    from granmri_core.io import PFGSignal
-    from granmri_core.models import signal as model_signal
+    from granmri_core.formats.hdf5 import PFGSignal
+    from granmri_core.signal.models import signal as model_signal
 
     gen = np.random.default_rng(2019)
     p = np.linspace(-330.0, 330.0, N_P)

@@ -4,7 +4,7 @@ Scene: the paper's Couette gap (R_i = 16 mm, R_o = 23.65 mm), spheres of R = 0.3
 touching each wall (r = R_i + R, R_o - R) and a random bulk between, 46 frames per window
 (quick: fewer particles, one window). Measured in one run on the same data:
 
-- :func:`granmri_core.average.average` with the ``paper`` bar (sphere-box fractions) and the
+- :func:`granmri_core.dem.average.average` with the ``paper`` bar (sphere-box fractions) and the
   ``annulus`` (sphere-shell fractions), particle-samples per second;
 - baseline: centre binning (each sphere counted whole in the voxel holding its centre, one
   ``np.bincount``), the cheap and wrong alternative the paper's correlation replaced;
@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from granmri_core.average import average
-from granmri_core.io import Geometry, Trajectories
-from granmri_core.roi import (
+from granmri_core.dem.average import average
+from granmri_core.formats.hdf5 import Geometry, Trajectories
+from granmri_core.geometry.roi import (
     frame_angles,
     make_roi,
     profile_coordinate,

@@ -4,11 +4,11 @@ The dump imitates the project's LAMMPS runs (``dump custom ... id type x y z vx 
 omegax omegay omegaz radius``, LAMMPS's default ``%g`` floats with a trailing space,
 14 400 atoms, 4 windows x 46 frames: ~280 MB; quick: 4000 atoms, 1 window). Measured in one run:
 
-- parse: :func:`granmri_core.dump.read_dump_frames` (pandas C reader per frame block
+- parse: :func:`granmri_core.dem.dump.read_dump_frames` (pandas C reader per frame block
   from a refilled byte buffer), every frame parsed;
 - baseline: the same frames read with ``numpy.loadtxt`` from the open file after skipping
   each header (pure numpy, the obvious alternative);
-- import: the whole :func:`granmri_core.dump.import_dump` (parse, sort by id, windows,
+- import: the whole :func:`granmri_core.dem.dump.import_dump` (parse, sort by id, windows,
   glued-particle detection, HDF5 writing) with gzip, lzf and no compression, once each.
 
 Parse and baseline are timed interleaved, best of 3 (best_times), as the machine is shared.
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from granmri_core import dump
-from granmri_core.io import Geometry
+from granmri_core.dem import dump
+from granmri_core.formats.hdf5 import Geometry
 
 from ._common import best_times, fmt, markdown_table, pyplot, save_figure
 

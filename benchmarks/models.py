@@ -20,7 +20,7 @@ import numpy as np
 from scipy import special
 from tqdm import tqdm
 
-from granmri_core import models
+from granmri_core.signal import models
 
 from ._common import best_time, best_times, fmt, markdown_table, pyplot, save_figure
 

@@ -1,10 +1,10 @@
 """Processing: vectorised fits against a per-voxel lmfit loop; variance bias and scatter.
 
 Speed: voxels of 64 p values per second for the vectorised Levenberg-Marquardt
-(:func:`granmri_core.fitting.fit_curves`, Gaussian model, one window) against
-the per-voxel lmfit loop (:func:`granmri_core.lmfit_models.reference_fit`) on
+(:func:`granmri_core.signal.fitting.fit_curves`, Gaussian model, one window) against
+the per-voxel lmfit loop (:func:`granmri_core.signal.lmfit_models.reference_fit`) on
 the same data, checking that both give the same numbers; and the whole
-:func:`granmri_core.process.process` (automatic window scan included) on the
+:func:`granmri_core.processing.process.process` (automatic window scan included) on the
 app's 512 x 64 problem. Targets: >= 100x the lmfit loop, >= 1e5 voxels/s,
 process(512 x 64) <= 150 ms.
 
@@ -22,10 +22,10 @@ import argparse
 
 import numpy as np
 
-from granmri_core import fitting, models
-from granmri_core.io import PFGSignal
-from granmri_core.lmfit_models import reference_fit
-from granmri_core.process import process
+from granmri_core.formats.hdf5 import PFGSignal
+from granmri_core.processing.process import process
+from granmri_core.signal import fitting, models
+from granmri_core.signal.lmfit_models import reference_fit
 
 from ._common import best_time, best_times, fmt, markdown_table, pyplot, save_figure
 

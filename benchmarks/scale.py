@@ -32,9 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-from granmri_core.io import Geometry, write_trajectories
+from granmri_core.formats.hdf5 import Geometry, write_trajectories
 from granmri_core.scale import average_file, simulate_file
-from granmri_core.synth import idealised_scene
+from granmri_core.simulation.synth import idealised_scene
 
 from ._common import fmt, markdown_table, pyplot, save_figure
 
@@ -101,11 +101,11 @@ def _rel_diff(a, b) -> float:
 _PEAK_CODE = textwrap.dedent("""
     import json, resource, sys
     import numpy as np
-    from granmri_core.io import Geometry, read_trajectories
-    from granmri_core.roi import make_roi
+    from granmri_core.formats.hdf5 import Geometry, read_trajectories
+    from granmri_core.geometry.roi import make_roi
     from granmri_core.scale import average_file, simulate_file
-    from granmri_core.simulate import simulate
-    from granmri_core.average import average
+    from granmri_core.simulation.simulate import simulate
+    from granmri_core.dem.average import average
 
     def peak():
         try:  # this process's own peak RSS (ru_maxrss may include the parent's at fork)

@@ -30,9 +30,9 @@ import time
 
 import numpy as np
 
-from granmri_core.io import Geometry, Trajectories
-from granmri_core.roi import rotate_about_z
-from granmri_core.simulate import simulate
+from granmri_core.formats.hdf5 import Geometry, Trajectories
+from granmri_core.geometry.roi import rotate_about_z
+from granmri_core.simulation.simulate import simulate
 
 from ._common import best_time, fmt, markdown_table, pyplot, save_figure
 

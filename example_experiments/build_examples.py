@@ -30,19 +30,19 @@ from pathlib import Path
 
 import numpy as np
 
-from granmri_core.average import average
-from granmri_core.dump import import_dump
-from granmri_core.io import (
+from granmri_core.dem.average import average
+from granmri_core.dem.dump import import_dump
+from granmri_core.formats.hdf5 import (
     Geometry,
     Trajectories,
     read_trajectories,
     write_signal,
     write_trajectories,
 )
-from granmri_core.process import process
-from granmri_core.roi import frame_angles, make_roi, rotate_about_z
-from granmri_core.sequence import Sequence
-from granmri_core.simulate import simulate
+from granmri_core.geometry.roi import frame_angles, make_roi, rotate_about_z
+from granmri_core.processing.process import process
+from granmri_core.simulation.sequence import Sequence
+from granmri_core.simulation.simulate import simulate
 
 HERE = Path(__file__).resolve().parent
 RI, RO = 0.016, 0.02365

@@ -222,12 +222,12 @@ def run_scene(args, name: str) -> int:
         old.unlink()
     # keep the exact input next to its output (the repository copy may change later)
     shutil.copyfile(INPUT, outdir / "couette_scene.used.in")
-    t_start = _dt.datetime.now(_dt.timezone.utc)
+    t_start = _dt.datetime.now(_dt.UTC)
     c0 = time.monotonic()
     with open(outdir / "stdout.txt", "w") as so:
         rc = subprocess.call(cmd, stdout=so, stderr=subprocess.STDOUT, env=env, cwd=outdir)
     runtime = time.monotonic() - c0
-    t_end = _dt.datetime.now(_dt.timezone.utc)
+    t_end = _dt.datetime.now(_dt.UTC)
     prov = {
         "scene": name,
         "engine": "LAMMPS (pip wheel 'lammps', GRANULAR + COMPRESS packages)",

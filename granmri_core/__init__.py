@@ -1,15 +1,14 @@
 """granmri: MRI velocimetry of granular flows.
 
-Signal models (:mod:`granmri_core.models`), file formats (:mod:`granmri_core.io`),
+Signal models (:mod:`granmri_core.signal.models`), file formats (:mod:`granmri_core.formats.hdf5`),
 processing of measured signals, simulated acquisition from DEM trajectories
 and direct averaging of DEM data.
 """
 
-from .average import DEMProfile, average
-from .dump import import_dump, read_dump
+from .dem.average import DEMProfile, average
+from .dem.dump import import_dump, read_dump
 from .errors import FileFormatError, GranmriError, InputError
-from .import_signal import read_signal_export
-from .io import (
+from .formats.hdf5 import (
     Geometry,
     PFGSignal,
     Trajectories,
@@ -19,7 +18,10 @@ from .io import (
     write_signal,
     write_trajectories,
 )
-from .models import (
+from .formats.lab_exports import read_signal_export
+from .geometry.roi import ROI, make_roi
+from .processing.process import Profile, process, read_profile_csv
+from .signal.models import (
     GAMMA_PROTON,
     apparent_rotational_variance,
     rotation_attenuation,
@@ -28,11 +30,9 @@ from .models import (
     signal,
     translation_attenuation,
 )
-from .process import Profile, process, read_profile_csv
-from .roi import ROI, make_roi
-from .sequence import Sequence
-from .simulate import simulate
-from .synth import idealised_scene
+from .simulation.sequence import Sequence
+from .simulation.simulate import simulate
+from .simulation.synth import idealised_scene
 
 __all__ = [
     "process",

@@ -7,16 +7,16 @@ map-reduce computations over chunks of (samples x particles) of a trajectory fil
 2. each chunk is read from the file *by the task that processes it*
    (``read_trajectories(path, samples=..., particles=...)``) and turned into mergeable
    partial sums by the same science code as the in-memory path
-   (:func:`granmri_core.simulate.simulate_partial`,
-   :func:`granmri_core.average.average_partial`),
-3. partials are merged in a tree (:func:`granmri_core.simulate.merge`,
-   :func:`granmri_core.average.merge`) and finalised once on the caller's side (noise of
+   (:func:`granmri_core.simulation.simulate.simulate_partial`,
+   :func:`granmri_core.dem.average.average_partial`),
+3. partials are merged in a tree (:func:`granmri_core.simulation.simulate.merge`,
+   :func:`granmri_core.dem.average.merge`) and finalised once on the caller's side (noise of
    ``snr`` is drawn there, after the reduction).
 
 Memory is bounded by the chunk size (``chunk_bytes``, or ``chunk_samples`` x
 ``chunk_particles``), never by the file size: no array larger than a chunk exists anywhere,
 and only small partial sums (a few hundred kB) travel between tasks. The results equal the
-in-memory :func:`~granmri_core.simulate.simulate` / :func:`~granmri_core.average.average`
+in-memory :func:`~granmri_core.simulate` / :func:`~granmri_core.average`
 to rounding (the sums are only reordered); satellite points are drawn from one stream per
 particle-sample, so they do not depend on the chunking either.
 
@@ -39,16 +39,16 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from .average import average_partial, plan_average
-from .average import finalise as finalise_average
-from .average import merge as merge_average
+from .dem.average import average_partial, plan_average
+from .dem.average import finalise as finalise_average
+from .dem.average import merge as merge_average
 from .errors import InputError
-from .io import read_trajectories, trajectory_info
-from .roi import DEFAULT_VOXEL_SIZE, QUADRATURE_TOL, ROI
-from .simulate import DEFAULT_SATELLITES, plan_simulation, simulate_partial
-from .simulate import finalise as finalise_simulation
-from .simulate import merge as merge_simulation
-from .sphere_signal import DEFAULT_QUAD_TOL
+from .formats.hdf5 import read_trajectories, trajectory_info
+from .geometry.roi import DEFAULT_VOXEL_SIZE, QUADRATURE_TOL, ROI
+from .simulation.simulate import DEFAULT_SATELLITES, plan_simulation, simulate_partial
+from .simulation.simulate import finalise as finalise_simulation
+from .simulation.simulate import merge as merge_simulation
+from .simulation.sphere import DEFAULT_QUAD_TOL
 
 __all__ = ["DEFAULT_CHUNK_BYTES", "LOCAL_SCHEDULERS", "chunk_grid", "simulate_file",
            "average_file"]
@@ -72,7 +72,7 @@ def chunk_grid(info: dict[str, Any], chunk_samples: int | None = None,
     Parameters
     ----------
     info : dict
-        :func:`granmri_core.io.trajectory_info` of the file.
+        :func:`granmri_core.formats.hdf5.trajectory_info` of the file.
     chunk_samples, chunk_particles : int, optional
         Chunk extent; by default all particles and as many samples as fit in ``chunk_bytes``
         (particles are split only when one sample alone exceeds it).
@@ -314,7 +314,7 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
                   chunk_samples: int | None = None, chunk_particles: int | None = None,
                   chunk_bytes: int = DEFAULT_CHUNK_BYTES, scheduler: str | None = None,
                   client=None, n_workers: int | None = None, progress: bool | None = None):
-    """:func:`granmri_core.simulate.simulate` of a trajectory file, chunk by chunk.
+    """:func:`granmri_core.simulation.simulate.simulate` of a trajectory file, chunk by chunk.
 
     Parameters
     ----------
@@ -322,7 +322,7 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
         Trajectory file; with Dask, every worker must be able to open it.
     sequence, case, method, n_satellites, voxel_size, roi, snr, rng, quad_nodes, quad_tol, \
 omega_model, time_model, faces
-        As in :func:`~granmri_core.simulate.simulate` (same results to rounding).
+        As in :func:`~granmri_core.simulation.simulate.simulate` (same results to rounding).
         With ``roi`` given as an ROI the scan for the particles' z extent is skipped.
     chunk_samples, chunk_particles, chunk_bytes
         Chunking (:func:`chunk_grid`); memory per task is bounded by the chunk.
@@ -382,14 +382,14 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
                  chunk_particles: int | None = None, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  scheduler: str | None = None, client=None, n_workers: int | None = None,
                  progress: bool | None = None):
-    """:func:`granmri_core.average.average` of a trajectory file, chunk by chunk.
+    """:func:`granmri_core.dem.average.average` of a trajectory file, chunk by chunk.
 
     Parameters
     ----------
     path : str or path
         Trajectory file; with Dask, every worker must be able to open it.
     roi, voxel_size, include_fixed, z_center, height, tol
-        As in :func:`~granmri_core.average.average` (same results to rounding).
+        As in :func:`~granmri_core.dem.average.average` (same results to rounding).
     chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress
         As in :func:`simulate_file`.
 

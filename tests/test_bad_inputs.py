@@ -9,7 +9,6 @@ Most entries run in-process (``granmri_core.cli.main``); one per command runs as
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import subprocess
@@ -18,17 +17,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import DATA as DATA_DIR
+from conftest import digest
 
-from granmri_core.average import average
 from granmri_core.cli import main
-from granmri_core.decompose import read_translational_profile
-from granmri_core.dump import read_dump
+from granmri_core.dem.average import average
+from granmri_core.dem.dump import read_dump
 from granmri_core.errors import FileFormatError, InputError
-from granmri_core.import_signal import read_signal_export
-from granmri_core.io import Geometry, read_signal
-from granmri_core.process import process
+from granmri_core.formats.hdf5 import Geometry, read_signal
+from granmri_core.formats.lab_exports import read_signal_export
+from granmri_core.processing.decompose import read_translational_profile
+from granmri_core.processing.process import process
 
-DATA = Path(__file__).parent / "data"
+DATA = DATA_DIR
 BAD = DATA / "bad"
 GOOD = DATA / "good"
 ENTRIES = json.loads((BAD / "MANIFEST.json").read_text())["entries"]
@@ -37,10 +38,6 @@ IDS = [e["file"] for e in ENTRIES]
 #: warning used to add stderr lines, and scipy used to crash on the damaged .mat).
 SUBPROCESS = ("signal_truncated.h5", "traj_negative_radius.h5", "dump_truncated_last_frame.dump",
               "npz_inf_imag.npz", "mat_complex_flag_no_imag.mat")
-
-
-def digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def listing(directory: Path) -> list[str]:

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from granmri_core.average import average
-from granmri_core.decompose import read_translational_profile
-from granmri_core.io import read_signal, read_trajectories
-from granmri_core.process import process, read_profile_csv
-from granmri_core.simulate import simulate
+from granmri_core.dem.average import average
+from granmri_core.formats.hdf5 import read_signal, read_trajectories
+from granmri_core.processing.decompose import read_translational_profile
+from granmri_core.processing.process import process, read_profile_csv
+from granmri_core.simulation.simulate import simulate
 
 ROOT = Path(__file__).resolve().parents[1] / "example_experiments"
 SCENES = sorted(p for p in ROOT.iterdir() if (p / "provenance.json").is_file())

@@ -26,15 +26,14 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+from conftest import DATA as DATA_DIR
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import array_shapes, arrays
 
-from granmri_core.decompose import read_translational_profile
-from granmri_core.dump import read_dump
+from granmri_core.dem.dump import read_dump
 from granmri_core.errors import InputError
-from granmri_core.import_signal import read_signal_export
-from granmri_core.io import (
+from granmri_core.formats.hdf5 import (
     CASES,
     SOURCES,
     Geometry,
@@ -46,7 +45,9 @@ from granmri_core.io import (
     write_signal,
     write_trajectories,
 )
-from granmri_core.process import process, read_profile_csv
+from granmri_core.formats.lab_exports import read_signal_export
+from granmri_core.processing.decompose import read_translational_profile
+from granmri_core.processing.process import process, read_profile_csv
 
 _SCALE = int(os.environ.get("GRANMRI_FUZZ_EXAMPLES", "0"))
 
@@ -58,7 +59,7 @@ def fuzz(n: int):
                                                           HealthCheck.data_too_large])
 
 
-DATA = Path(__file__).parent / "data" / "good"
+DATA = DATA_DIR / "good"
 _COUNTER = itertools.count()
 _TMP = tempfile.TemporaryDirectory(prefix="granmri-fuzz-")
 

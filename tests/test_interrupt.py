@@ -16,12 +16,13 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import DATA as DATA_DIR
 
 from granmri_core._atomic import atomic_path, atomic_paths
 from granmri_core.cli import main
 from granmri_core.errors import InputError
 
-GOOD = Path(__file__).parent / "data" / "good"
+GOOD = DATA_DIR / "good"
 
 #: Runs ``granmri ARGS`` with the first output write followed by a long sleep.
 _SLOW_WRITER = r"""

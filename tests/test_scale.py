@@ -18,10 +18,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from granmri_core.average import average
 from granmri_core.cli import main
+from granmri_core.dem.average import average
 from granmri_core.errors import InputError
-from granmri_core.io import (
+from granmri_core.formats.hdf5 import (
     Geometry,
     Trajectories,
     read_signal,
@@ -29,10 +29,10 @@ from granmri_core.io import (
     trajectory_info,
     write_trajectories,
 )
-from granmri_core.roi import make_roi, voxel_volumes
+from granmri_core.geometry.roi import make_roi, voxel_volumes
 from granmri_core.scale import average_file, chunk_grid, simulate_file
-from granmri_core.sequence import Sequence
-from granmri_core.simulate import simulate
+from granmri_core.simulation.sequence import Sequence
+from granmri_core.simulation.simulate import simulate
 
 COUETTE = Geometry("couette", inner_radius=0.016, outer_radius=0.02365)
 R = 3e-4

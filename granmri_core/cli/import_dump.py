@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import InputError
-from ..io import Geometry
+from ..formats.hdf5 import Geometry
 
 __all__ = ["register"]
 
@@ -69,8 +69,8 @@ def _geometry(args) -> Geometry:
 
 
 def run(args) -> int:
-    from ..dump import import_dump
-    from ..io import trajectory_info
+    from ..dem.dump import import_dump
+    from ..formats.hdf5 import trajectory_info
     from . import check_output
 
     check_output(args.output, args.dumps)

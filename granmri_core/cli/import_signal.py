@@ -7,8 +7,8 @@ import math
 from pathlib import Path
 
 from ..errors import InputError
-from ..import_signal import FORMATS, P_UNITS, POSITION_UNITS, read_signal_export
-from ..io import SOURCES, write_signal
+from ..formats.hdf5 import SOURCES, write_signal
+from ..formats.lab_exports import FORMATS, P_UNITS, POSITION_UNITS, read_signal_export
 
 __all__ = ["register", "run"]
 

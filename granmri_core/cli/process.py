@@ -44,8 +44,8 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     """Process the signal file and write the profile; returns the exit status."""
-    from ..io import read_signal
-    from ..process import process
+    from ..formats.hdf5 import read_signal
+    from ..processing.process import process
     from . import check_output
 
     inputs = [args.signal] + ([args.translational] if args.translational else [])

@@ -99,9 +99,9 @@ def case_paths(output: str | Path) -> dict[str, Path]:
 
 def run(args) -> int:
     """Simulate and write the signal file(s); returns the exit status."""
-    from ..io import write_signal
+    from ..formats.hdf5 import write_signal
     from ..scale import simulate_file
-    from ..sequence import Sequence
+    from ..simulation.sequence import Sequence
 
     out = Path(args.output)
     if not out.parent.resolve().is_dir():

@@ -46,8 +46,8 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     """Generate the scene and write it; returns the exit status."""
-    from ..io import write_trajectories
-    from ..synth import idealised_scene
+    from ..formats.hdf5 import write_trajectories
+    from ..simulation.synth import idealised_scene
 
     out = Path(args.output)
     if not out.parent.resolve().is_dir():

@@ -1,0 +1,11 @@
+"""DEM data: dump import and direct averages per voxel.
+
+- :mod:`.dump_reader` - LAMMPS/LIGGGHTS text dump frames.
+- :mod:`.dump` - dumps to trajectory files (windows of frames).
+- :mod:`.average` - volume-fraction-weighted direct averages (:class:`DEMProfile`).
+"""
+
+from .average import DEMProfile, average
+from .dump import import_dump, read_dump
+
+__all__ = ["DEMProfile", "average", "import_dump", "read_dump"]

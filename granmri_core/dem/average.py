@@ -1,0 +1,592 @@
+"""Direct averages of DEM trajectories per voxel, weighted by exact volume fractions.
+
+For every particle p and encoding window (sample) i, in the canonical encoding frame of
+:mod:`granmri_core.geometry.roi` (rotation about the cell axis chosen by the particle's position at
+the end of the window; positions, velocities and angular velocities all rotate):
+
+- window velocity along the encoding axis (Eq. 15): v = (x(t_end) - x(t_0)) / (t_end - t_0);
+- window-mean angular velocities omega_y, omega_z about the local y and z axes: the mean of
+  the instantaneous values over the window's frames (text after Eq. 21);
+- the exact volume fraction phi of the sphere in each voxel at the end of the window
+  (:func:`granmri_core.geometry.roi.roi_overlaps`: sphere-box for the paper bar, sphere-shell for
+  annulus voxels, sphere-slab for a box).
+
+Per voxel, with sums over all (p, i):
+
+- mean velocity (Eq. 16)            v_bar = sum(phi v) / sum(phi)
+- translational variance (Eq. 17)   <u^2> = sum(phi (v - v_bar)^2) / sum(phi)
+- angular variances (Eqs. 21-22)    <omega_y^2>, <omega_z^2> about their phi-weighted means,
+  <omega^2> = (<omega_y^2> + <omega_z^2>) / 2
+- apparent rotational variance (Eq. 14)  (2/5) <R^2> <omega^2>, <R^2> phi-weighted
+- effective count n_eff = (sum phi)^2 / sum phi^2
+- standard errors: <u^2> sqrt(2 / (n_eff - 1)) (Eq. 20 with n_eff), the same for <omega^2>,
+  and sqrt(<u^2> / n_eff) for v_bar
+- volume fraction: sum(phi V_particle) / (V_voxel n_sample), every particle counted.
+
+Wall-glued particles (``Trajectories.fixed``) are by default excluded from the velocity and
+angular-velocity statistics (means, variances, n_eff), since they carry no fluctuations; they
+always count in the volume fraction (reported separately as ``volume_fraction_fixed``).
+
+The work is chunked over samples: each chunk gives mergeable per-voxel partial sums
+(:func:`_partial_sums`: weights, squared weights, and per quantity a weighted mean and sum of
+squared deviations, combined exactly by :func:`_merge`), so memory is bounded and chunks
+could be processed anywhere; :func:`_finalise` turns the sums into a :class:`DEMProfile`.
+The public seam: :func:`plan_average` (ROI, height, settings), :func:`average_partial` per
+chunk of samples and particles, :func:`merge`, :func:`finalise`; :func:`average` runs it in
+one process, :mod:`granmri_core.scale` chunk-wise from a file, serially or on Dask.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from tqdm.auto import tqdm
+
+from .._atomic import atomic_paths
+from ..errors import InputError
+from ..formats.hdf5 import Geometry, Trajectories, read_trajectories, trajectory_info
+from ..geometry.roi import (
+    DEFAULT_VOXEL_SIZE,
+    QUADRATURE_TOL,
+    ROI,
+    frame_angles,
+    make_roi,
+    roi_overlaps,
+    rotate_about_z,
+    voxel_volumes,
+)
+
+__all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AveragePlan", "plan_average",
+           "average_partial", "merge", "finalise"]
+
+#: Voxel flags (joined with "|" when several apply).
+FLAGS = {
+    "ok": "statistics from more than one effective particle",
+    "empty": "no particle overlaps the voxel: statistics NaN",
+    "fixed_only": "only excluded wall-glued particles overlap the voxel: statistics NaN",
+    "single": "n_eff <= 1: standard errors NaN",
+    "zero_variance": "all velocities equal (e.g. glued particles): variance 0",
+    "zero_omega_variance": "all angular velocities equal: angular variances 0",
+}
+#: CSV columns: (name, attribute, factor from SI).
+CSV_COLUMNS = (
+    ("position_mm", "position", 1e3),
+    ("n_particles_eff", "n_eff", 1.0),
+    ("n_contributions", "n_contributions", 1.0),
+    ("volume_fraction", "volume_fraction", 1.0),
+    ("volume_fraction_fixed", "volume_fraction_fixed", 1.0),
+    ("velocity_mm_per_s", "velocity", 1e3),
+    ("velocity_err_mm_per_s", "velocity_err", 1e3),
+    ("variance_mm2_per_s2", "variance", 1e6),
+    ("variance_err_mm2_per_s2", "variance_err", 1e6),
+    ("omega_y_mean_rad_per_s", "omega_y_mean", 1.0),
+    ("omega_z_mean_rad_per_s", "omega_z_mean", 1.0),
+    ("omega_y_variance_rad2_per_s2", "omega_y_variance", 1.0),
+    ("omega_z_variance_rad2_per_s2", "omega_z_variance", 1.0),
+    ("omega_variance_rad2_per_s2", "omega_variance", 1.0),
+    ("omega_variance_err_rad2_per_s2", "omega_variance_err", 1.0),
+    ("radius_rms_mm", "radius_rms", 1e3),
+    ("rotational_variance_mm2_per_s2", "rotational_variance", 1e6),
+    ("rotational_variance_err_mm2_per_s2", "rotational_variance_err", 1e6),
+)
+_QUANTITIES = ("v", "wy", "wz")
+# A variance below (this x |mean|)^2 is rounding noise of equal values.
+_ZERO_RTOL = 1e-12
+_CHUNK_BYTES = 256 * 2**20
+
+
+@dataclass
+class DEMProfile:
+    """Direct averages per voxel (SI units; arrays of shape (n_voxel,)).
+
+    Attributes
+    ----------
+    position : ndarray
+        Voxel centres along the profile axis, m (Couette: distance from the inner wall).
+    edges : ndarray, shape (n_voxel + 1,)
+    n_eff : ndarray
+        Effective particle count (sum phi)^2 / sum phi^2 of the statistics.
+    n_contributions : ndarray of int
+        Particle-samples with phi > 0 in the statistics.
+    volume_fraction, volume_fraction_fixed : ndarray
+        Solid fraction of all particles, and of the glued ones.
+    velocity, velocity_err : ndarray
+        Eq. 16 mean and its standard error, m/s.
+    variance, variance_err : ndarray
+        Eq. 17 and Eq. 20 (with n_eff), m^2/s^2.
+    omega_y_mean, omega_z_mean : ndarray
+        Eq. 21, rad/s.
+    omega_y_variance, omega_z_variance, omega_variance, omega_variance_err : ndarray
+        Eq. 22 and the isotropic mean with its standard error, rad^2/s^2.
+    radius_rms : ndarray
+        sqrt of the phi-weighted R^2, m.
+    rotational_variance, rotational_variance_err : ndarray
+        (2/5) R^2 <omega^2> (Eq. 14) and its error, m^2/s^2.
+    flag : ndarray of str
+        Keys of :data:`FLAGS`, "|"-joined.
+    settings : dict
+        How the profile was made (recorded in the CSV's JSON sidecar).
+    """
+
+    position: np.ndarray
+    edges: np.ndarray
+    n_eff: np.ndarray
+    n_contributions: np.ndarray
+    volume_fraction: np.ndarray
+    volume_fraction_fixed: np.ndarray
+    velocity: np.ndarray
+    velocity_err: np.ndarray
+    variance: np.ndarray
+    variance_err: np.ndarray
+    omega_y_mean: np.ndarray
+    omega_z_mean: np.ndarray
+    omega_y_variance: np.ndarray
+    omega_z_variance: np.ndarray
+    omega_variance: np.ndarray
+    omega_variance_err: np.ndarray
+    radius_rms: np.ndarray
+    rotational_variance: np.ndarray
+    rotational_variance_err: np.ndarray
+    flag: np.ndarray
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_voxel(self) -> int:
+        return self.position.size
+
+    def to_dataframe(self) -> pd.DataFrame:
+        """The profile with the CSV's column names and units."""
+        data = {name: getattr(self, attr) * factor for name, attr, factor in CSV_COLUMNS}
+        data["n_contributions"] = self.n_contributions.astype(np.int64)
+        data["flag"] = self.flag
+        return pd.DataFrame(data)
+
+    def to_csv(self, path: str | os.PathLike, *, finite_only: bool = False) -> Path:
+        """Write the CSV (one header row) and its settings sidecar ``path + ".json"``, atomically.
+
+        NaN is written as ``nan``. With ``finite_only``, voxels whose velocity, variance or
+        variance error is NaN (empty, glued-only and single-particle voxels) are left out, so
+        that readers requiring finite rows (``granmri process --translational``) accept the file.
+        """
+        path = Path(path)
+        sidecar = Path(str(path) + ".json")
+        frame = self.to_dataframe()
+        meta = dict(self.settings)
+        if finite_only:
+            keep = np.isfinite(self.velocity) & np.isfinite(self.variance) & np.isfinite(
+                self.variance_err)
+            meta["rows"] = (f"finite only: {int((~keep).sum())} of {self.n_voxel} voxels left out "
+                            f"(flags {sorted(set(self.flag[~keep]))})")
+            frame = frame[keep]
+        else:
+            meta["rows"] = "every voxel"
+        meta["columns"] = {name: _column_doc(name) for name, _, _ in CSV_COLUMNS}
+        meta["columns"]["flag"] = "voxel flags, '|'-joined: " + "; ".join(
+            f"{k}: {v}" for k, v in FLAGS.items())
+        text = json.dumps(meta, indent=2, default=_json_default) + "\n"
+        with atomic_paths(path, sidecar) as (tmp_csv, tmp_json):  # both or neither
+            frame.to_csv(tmp_csv, index=False, na_rep="nan", float_format="%.10g")
+            tmp_json.write_text(text)
+        return path
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return str(value)
+
+
+def _column_doc(name: str) -> str:
+    docs = {
+        "position_mm": "voxel centre along the profile axis (Couette: distance from the inner "
+                       "wall)",
+        "n_particles_eff": "(sum phi)^2 / sum phi^2 over the particle-samples in the statistics",
+        "n_contributions": "particle-samples with phi > 0 in the statistics",
+        "volume_fraction": "sum(phi V_particle) / (V_voxel n_sample), all particles",
+        "volume_fraction_fixed": "the same for wall-glued particles only",
+        "velocity_mm_per_s": "Eq. 16 phi-weighted mean window velocity (Eq. 15), encoding axis",
+        "velocity_err_mm_per_s": "sqrt(variance / n_eff)",
+        "variance_mm2_per_s2": "Eq. 17 phi-weighted translational velocity variance",
+        "variance_err_mm2_per_s2": "Eq. 20: variance sqrt(2 / (n_eff - 1))",
+        "omega_y_mean_rad_per_s": "Eq. 21 phi-weighted mean of the window-mean omega_y",
+        "omega_z_mean_rad_per_s": "Eq. 21 phi-weighted mean of the window-mean omega_z",
+        "omega_y_variance_rad2_per_s2": "Eq. 22 <omega_y^2>",
+        "omega_z_variance_rad2_per_s2": "Eq. 22 <omega_z^2>",
+        "omega_variance_rad2_per_s2": "(<omega_y^2> + <omega_z^2>) / 2",
+        "omega_variance_err_rad2_per_s2": "<omega^2> sqrt(2 / (n_eff - 1))",
+        "radius_rms_mm": "sqrt(phi-weighted mean R^2)",
+        "rotational_variance_mm2_per_s2": "Eq. 14 (2/5) R^2 <omega^2>",
+        "rotational_variance_err_mm2_per_s2": "(2/5) R^2 x omega_variance_err",
+    }
+    return docs[name]
+
+
+# --------------------------------------------------------------------------- partial sums
+def _partial_sums(chunk: Trajectories, roi: ROI, include_fixed: bool,
+                  tol: float = QUADRATURE_TOL) -> dict[str, Any]:
+    """Mergeable per-voxel sums of one chunk of samples.
+
+    Returns
+    -------
+    dict
+        ``n_sample`` (int); arrays of shape (n_voxel,): ``w`` = sum phi, ``w2`` = sum phi^2,
+        ``count``, ``wr2`` = sum phi R^2, ``vol`` / ``vol_fixed`` = sum phi V_particle (all /
+        glued particles), and per quantity q in v, wy, wz: ``mean_q`` (phi-weighted mean within
+        the chunk) and ``m2_q`` = sum phi (q - mean_q)^2.
+    """
+    n_voxel = roi.n_voxel
+    pos0, pos1 = chunk.position[:, 0], chunk.position[:, -1]
+    beta = frame_angles(pos1, roi)
+    loc1 = rotate_about_z(pos1, beta)
+    loc0 = rotate_about_z(pos0, beta)
+    span = chunk.time[:, -1] - chunk.time[:, 0]
+    values = {"v": (loc1[..., 0] - loc0[..., 0]) / span[:, None]}
+    omega = rotate_about_z(chunk.omega.mean(axis=1), beta)
+    values["wy"], values["wz"] = omega[..., 1], omega[..., 2]
+    n_s, n_p = beta.shape
+    radius = np.broadcast_to(chunk.radius, (n_s, n_p)).ravel()
+    fixed = np.zeros(n_p, bool) if chunk.fixed is None else chunk.fixed
+    fixed = np.broadcast_to(fixed, (n_s, n_p)).ravel()
+    index, frac = roi_overlaps(loc1.reshape(-1, 3), radius, roi, tol=tol)
+    rows, cols = np.nonzero(frac > 0.0)
+    phi, vox = frac[rows, cols], index[rows, cols]
+    vp = (4.0 / 3.0) * math.pi * radius[rows] ** 3
+    out: dict[str, Any] = {
+        "n_sample": n_s,
+        "vol": np.bincount(vox, phi * vp, minlength=n_voxel),
+        "vol_fixed": np.bincount(vox[fixed[rows]], (phi * vp)[fixed[rows]], minlength=n_voxel),
+    }
+    use = np.ones(rows.size, bool) if include_fixed else ~fixed[rows]
+    rows, phi, vox = rows[use], phi[use], vox[use]
+    w = np.bincount(vox, phi, minlength=n_voxel)
+    out.update(w=w, w2=np.bincount(vox, phi * phi, minlength=n_voxel),
+               count=np.bincount(vox, minlength=n_voxel).astype(np.float64),
+               wr2=np.bincount(vox, phi * radius[rows] ** 2, minlength=n_voxel))
+    safe = np.where(w > 0.0, w, 1.0)
+    for name in _QUANTITIES:
+        y = values[name].ravel()[rows]
+        mean = np.bincount(vox, phi * y, minlength=n_voxel) / safe
+        out[f"mean_{name}"] = mean
+        out[f"m2_{name}"] = np.bincount(vox, phi * (y - mean[vox]) ** 2, minlength=n_voxel)
+    return out
+
+
+def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Combine two partial sums exactly (weighted means and squared deviations: Chan et al.)."""
+    out = {key: a[key] + b[key] for key in ("n_sample", "vol", "vol_fixed", "w", "w2", "count",
+                                             "wr2")}
+    w = out["w"]
+    safe = np.where(w > 0.0, w, 1.0)
+    for name in _QUANTITIES:
+        ma, mb = a[f"mean_{name}"], b[f"mean_{name}"]
+        delta = mb - ma
+        out[f"mean_{name}"] = np.where(w > 0.0, ma + delta * (b["w"] / safe), 0.0)
+        out[f"m2_{name}"] = a[f"m2_{name}"] + b[f"m2_{name}"] + delta**2 * a["w"] * b["w"] / safe
+    return out
+
+
+def _finalise(sums: dict[str, Any], roi: ROI, settings: dict[str, Any],
+              height: float | None = None) -> DEMProfile:
+    """Per-voxel statistics, standard errors and flags from merged partial sums."""
+    w, w2 = sums["w"], sums["w2"]
+    has = w > 0.0
+    safe = np.where(has, w, 1.0)
+    nan = np.full(w.shape, np.nan)
+    n_eff = np.where(has, w * w / np.where(w2 > 0.0, w2, 1.0), 0.0)
+    many = n_eff > 1.0 + 1e-9
+    rel_err = np.where(many, np.sqrt(2.0 / np.where(many, n_eff - 1.0, 1.0)), np.nan)
+
+    def variance(name):
+        var = np.where(has, sums[f"m2_{name}"] / safe, np.nan)
+        mean = np.where(has, sums[f"mean_{name}"], np.nan)
+        zero = has & (var <= (_ZERO_RTOL * np.abs(mean)) ** 2)
+        return np.where(zero, 0.0, var), mean, zero
+
+    var_v, mean_v, zero_v = variance("v")
+    var_y, mean_y, zero_y = variance("wy")
+    var_z, mean_z, zero_z = variance("wz")
+    omega_var = 0.5 * (var_y + var_z)
+    r2 = np.where(has, sums["wr2"] / safe, np.nan)
+    vvox = voxel_volumes(roi, height)
+    n_s = sums["n_sample"]
+    flags = []
+    for i in range(w.size):  # one string per voxel, not per particle
+        parts = []
+        if not has[i]:
+            parts.append("fixed_only" if sums["vol_fixed"][i] > 0.0 else "empty")
+        else:
+            if not many[i]:
+                parts.append("single")
+            if zero_v[i]:
+                parts.append("zero_variance")
+            if zero_y[i] and zero_z[i]:
+                parts.append("zero_omega_variance")
+        flags.append("|".join(parts) or "ok")
+    omega_err = omega_var * rel_err
+    return DEMProfile(
+        position=roi.centres, edges=roi.edges.copy(), n_eff=n_eff,
+        n_contributions=sums["count"].astype(np.int64),
+        volume_fraction=sums["vol"] / (vvox * n_s),
+        volume_fraction_fixed=sums["vol_fixed"] / (vvox * n_s),
+        velocity=mean_v, velocity_err=np.where(many, np.sqrt(var_v / np.where(many, n_eff, 1.0)),
+                                               nan),
+        variance=var_v, variance_err=var_v * rel_err,
+        omega_y_mean=mean_y, omega_z_mean=mean_z, omega_y_variance=var_y, omega_z_variance=var_z,
+        omega_variance=omega_var, omega_variance_err=omega_err,
+        radius_rms=np.sqrt(r2), rotational_variance=0.4 * r2 * omega_var,
+        rotational_variance_err=0.4 * r2 * omega_err, flag=np.array(flags), settings=settings)
+
+
+# --------------------------------------------------------------------------- driver
+def _chunk_size(n_frame: int, n_particle: int, n_arrays: int) -> int:
+    per_sample = n_frame * n_particle * 3 * 8 * n_arrays
+    return max(1, _CHUNK_BYTES // max(per_sample, 1))
+
+
+def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | None = None,
+            voxel_size: float = DEFAULT_VOXEL_SIZE, include_fixed: bool = False, *,
+            z_center: float | None = None, height: float | None = None,
+            chunk_samples: int | None = None, tol: float = QUADRATURE_TOL,
+            progress: bool | None = None) -> DEMProfile:
+    """Direct averages (Eqs. 15-17, 20-22) per voxel of a region of interest.
+
+    Parameters
+    ----------
+    trajectories : Trajectories or path
+        In memory, or a trajectory file (then read ``chunk_samples`` samples at a time).
+    roi : {"paper", "annulus", "box"} or ROI, optional
+        Default: ``paper`` for a Couette cell, ``box`` for a box
+        (:mod:`~granmri_core.geometry.roi`).
+    voxel_size : float
+        Voxel size along the profile axis, m (ignored when ``roi`` is an ROI).
+    include_fixed : bool
+        Include wall-glued particles in the velocity and angular-velocity statistics.
+    z_center : float, optional
+        Paper bar centre along z, m; default the middle of the particle centres' z range in the
+        first sample (end frame).
+    height : float, optional
+        Bed height along z for annulus voxel volumes, m; default the trajectory attribute
+        ``box_height_m`` (from the dump's box), else the first sample's z range + one diameter.
+    chunk_samples : int, optional
+        Samples per chunk; default so that a chunk's arrays take ~256 MB.
+    tol : float
+        Volume-fraction quadrature tolerance (fraction of a sphere volume).
+
+    Returns
+    -------
+    DEMProfile
+
+    Raises
+    ------
+    InputError
+        Bad arguments (ROI kind, voxel size, chunk size), geometry/ROI mismatch.
+    FileFormatError
+        Unreadable trajectory file.
+    """
+    if isinstance(trajectories, Trajectories):
+        info = {"n_sample": trajectories.n_sample, "n_frame": trajectories.n_frame,
+                "n_particle": trajectories.n_particle, "geometry": trajectories.geometry,
+                "has_velocity": trajectories.velocity is not None,
+                "attrs": dict(trajectories.attrs)}
+        source = "in-memory Trajectories"
+
+        def load(sl: slice) -> Trajectories:
+            t = trajectories
+            return Trajectories(time=t.time[sl], position=t.position[sl], omega=t.omega[sl],
+                                radius=t.radius, geometry=t.geometry, fixed=t.fixed)
+    elif isinstance(trajectories, (str, os.PathLike)):
+        info = trajectory_info(trajectories)
+        source = str(trajectories)
+
+        def load(sl: slice) -> Trajectories:
+            return read_trajectories(trajectories, samples=sl)
+    else:
+        raise InputError("trajectories", type(trajectories).__name__,
+                         "a Trajectories or a trajectory file path")
+    if chunk_samples is None:
+        chunk_samples = _chunk_size(info["n_frame"], info["n_particle"],
+                                    3 if info["has_velocity"] else 2)
+    if not (isinstance(chunk_samples, (int, np.integer)) and chunk_samples >= 1):
+        raise InputError("chunk_samples", chunk_samples, "a positive integer")
+    _check_tol(tol)
+    n_s = info["n_sample"]
+    first = load(slice(0, min(chunk_samples, n_s)))
+    z_end = first.position[0, -1, :, 2]
+    plan = plan_average(info["geometry"], first.radius, (float(z_end.min()), float(z_end.max())),
+                        roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
+                        z_center=z_center, height=height, tol=tol, fixed=first.fixed,
+                        attrs=info["attrs"], source=source)
+    sums = None
+    bar = tqdm(total=n_s, desc="average", unit="sample",
+               disable=None if progress is None else not progress)
+    try:
+        start = 0
+        chunk = first
+        while start < n_s:
+            part = average_partial(chunk, plan)
+            sums = part if sums is None else merge(sums, part)
+            start += chunk.n_sample
+            bar.update(chunk.n_sample)
+            if start < n_s:
+                chunk = load(slice(start, min(start + chunk_samples, n_s)))
+    finally:
+        bar.close()
+    return finalise(sums, plan)
+
+
+# --------------------------------------------------------------------------- map-reduce seam
+@dataclass
+class AveragePlan:
+    """What every chunk of an average shares, fixed before any chunk runs.
+
+    Built by :func:`plan_average`; small and picklable (shipped to Dask workers by
+    :mod:`granmri_core.scale`).
+
+    Attributes
+    ----------
+    roi : ROI
+    include_fixed : bool
+    tol : float
+        Volume-fraction quadrature tolerance.
+    height : float or None
+        Bed height for annulus voxel volumes, m.
+    settings : dict
+        What the profile records (``n_sample`` is filled in by :func:`finalise`).
+    """
+
+    roi: ROI
+    include_fixed: bool
+    tol: float
+    height: float | None
+    settings: dict[str, Any]
+
+
+def _check_tol(tol) -> None:
+    if not (isinstance(tol, float) and 0 < tol < 1e-2):
+        raise InputError("tol", tol, "a quadrature tolerance in (0, 0.01)")
+
+
+def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, float], *,
+                 roi: str | ROI | None = None, voxel_size: float = DEFAULT_VOXEL_SIZE,
+                 include_fixed: bool = False, z_center: float | None = None,
+                 height: float | None = None, tol: float = QUADRATURE_TOL,
+                 fixed: np.ndarray | None = None, attrs: dict[str, Any] | None = None,
+                 source: str = "in-memory Trajectories") -> AveragePlan:
+    """Validate the settings of an average and fix its ROI and bed height.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    radius : ndarray, shape (n_particle,)
+        Radii of all particles, m.
+    z_range : (float, float)
+        Extent along z of the particle centres in the first sample's end frame, m: its middle
+        is the default paper-bar centre, its extent + one mean diameter the default height.
+    fixed : ndarray of bool, shape (n_particle,), optional
+        Wall-glued particles (counted in the settings).
+    attrs : dict, optional
+        The trajectories' attributes (``box_height_m``, ``fixed_rule``, provenance).
+    source : str
+        Recorded in the settings (the file name).
+    roi, voxel_size, include_fixed, z_center, height, tol
+        As in :func:`average`.
+
+    Returns
+    -------
+    AveragePlan
+
+    Raises
+    ------
+    InputError
+        Bad arguments (ROI kind, voxel size, tolerance), geometry/ROI mismatch.
+    """
+    _check_tol(tol)
+    attrs = {} if attrs is None else attrs
+    radius = np.asarray(radius, dtype=np.float64)
+    z_source = "argument"
+    if isinstance(roi, ROI):
+        if roi.geometry != geometry:
+            raise InputError("roi", roi.geometry,
+                             f"an ROI of the trajectories' geometry {geometry}")
+        region = roi
+        z_source = "ROI"
+    else:
+        if z_center is None:
+            z_source = "middle of the first sample's particle z range"
+        region = make_roi(geometry, roi, voxel_size, z_center=z_center, z_range=z_range)
+    height_source = "not used"
+    if region.kind == "annulus":
+        if height is not None:
+            height_source = "argument"
+        elif "box_height_m" in attrs:
+            height = float(attrs["box_height_m"])
+            height_source = "trajectory attribute box_height_m (dump box)"
+        else:
+            height = float((z_range[1] - z_range[0]) + 2.0 * np.mean(radius))
+            height_source = "first sample's z range of particle centres + one mean diameter"
+    settings = {
+        "created_by": "granmri average", "source": source, **region.describe(),
+        "z_center_source": z_source, "height_m": height, "height_source": height_source,
+        "n_sample": None, "n_particle": int(radius.size),
+        "n_fixed": int(fixed.sum()) if fixed is not None else 0,
+        "include_fixed": bool(include_fixed),
+        "fixed_particles": ("included in all statistics" if include_fixed else
+                            "excluded from the velocity and angular-velocity statistics (means, "
+                            "variances, n_eff, errors): they have no fluctuations; included in "
+                            "volume_fraction (and volume_fraction_fixed)"),
+        "fixed_rule": attrs.get("fixed_rule_text", attrs.get("fixed_rule", "not recorded")),
+        "velocity": "Eq. 15 window velocity (x(t_end) - x(t0)) / (t_end - t0), canonical frame",
+        "angular_velocity": "mean of the instantaneous values over the window (Eq. 21 text)",
+        "weights": ("exact volume fraction of each sphere in each voxel at the end of the "
+                    "window (roi.roi_overlaps)"),
+        "quadrature_tol": tol, "equations": "Eqs. 14-17, 20-22 of Clarke et al. (2019)",
+        "trajectory_attrs": {k: v for k, v in attrs.items() if isinstance(v, (str, int, float))},
+    }
+    return AveragePlan(roi=region, include_fixed=bool(include_fixed), tol=tol, height=height,
+                       settings=settings)
+
+
+def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bool = True
+                    ) -> dict[str, Any]:
+    """Mergeable per-voxel sums of one chunk of samples and particles.
+
+    Parameters
+    ----------
+    chunk : Trajectories
+        Any subset of samples and particles of the plan's data set.
+    plan : AveragePlan
+    count_samples : bool
+        Whether the chunk's samples count in ``n_sample`` (the volume-fraction denominator):
+        when one sample range is split into several particle chunks, only one of them counts.
+
+    Returns
+    -------
+    dict
+        Sums (see :func:`_partial_sums`); combine with :func:`merge`, then :func:`finalise`.
+    """
+    if chunk.geometry != plan.roi.geometry:
+        raise InputError("chunk", chunk.geometry, f"the plan's geometry {plan.roi.geometry}")
+    sums = _partial_sums(chunk, plan.roi, plan.include_fixed, plan.tol)
+    if not count_samples:
+        sums["n_sample"] = 0
+    return sums
+
+
+def merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """Combine two partial sums exactly (weighted means and squared deviations: Chan et al.)."""
+    return _merge(a, b)
+
+
+def finalise(sums: dict[str, Any], plan: AveragePlan) -> DEMProfile:
+    """The :class:`DEMProfile` of merged partial sums (statistics, errors, flags)."""
+    settings = dict(plan.settings, n_sample=int(sums["n_sample"]))
+    return _finalise(sums, plan.roi, settings, plan.height)

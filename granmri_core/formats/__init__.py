@@ -1,0 +1,32 @@
+"""File formats: the project's HDF5 signal and trajectory files, and lab exports.
+
+- :mod:`.hdf5` - :class:`PFGSignal` (S(y, p)), :class:`Trajectories` with their
+  :class:`Geometry`; validated readers and atomic writers.
+- :mod:`.lab_exports` - ``.npz`` / ``.mat`` / long CSV exports of measured signals.
+"""
+
+from .hdf5 import (
+    SCHEMA_VERSION,
+    Geometry,
+    PFGSignal,
+    Trajectories,
+    read_signal,
+    read_trajectories,
+    trajectory_info,
+    write_signal,
+    write_trajectories,
+)
+from .lab_exports import read_signal_export
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "Geometry",
+    "PFGSignal",
+    "Trajectories",
+    "read_signal",
+    "read_signal_export",
+    "read_trajectories",
+    "trajectory_info",
+    "write_signal",
+    "write_trajectories",
+]

@@ -1,0 +1,235 @@
+"""Rotational decomposition inputs: independent translational variance profiles.
+
+The p^2 coefficient of a measured signal gives <u^2> + (2/5) R^2 <omega^2>
+(Eqs. 13-14). An independent translational variance - a DEM direct average
+(``granmri average``), or a profile processed from a translation-only signal -
+separates the two; so does an independent translational *signal*, since
+S_total / S_trans = Rot(p) (SPEC section 3). This module reads such profiles and
+does the linear (truncated-model) decomposition; the exact-model fits live in
+:mod:`granmri_core.processing.process`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import FileFormatError, InputError
+
+__all__ = [
+    "TranslationalProfile",
+    "read_translational_profile",
+    "interpolate_translational",
+    "linear_decomposition",
+]
+
+_POSITION_NAMES = ("position_mm",)
+_VARIANCE_NAMES = ("translational_variance_mm2_per_s2", "variance_mm2_per_s2")
+
+
+@dataclass
+class TranslationalProfile:
+    """An independent translational velocity-variance profile, SI units.
+
+    Attributes
+    ----------
+    position : ndarray, shape (n,)
+        Positions, m, strictly increasing.
+    variance : ndarray, shape (n,)
+        <u^2>, m^2/s^2.
+    variance_err : ndarray, shape (n,), optional
+        Standard error, m^2/s^2 (``None``: treated as exact).
+    source : str
+        Where it came from (recorded in the profile settings).
+    excluded : ndarray, shape (m,), optional
+        Positions, m, of rows the source flagged as having no usable variance
+        (empty, single-particle or glued-only voxels of ``granmri average``);
+        voxels there are left uncovered rather than interpolated across.
+    """
+
+    position: np.ndarray
+    variance: np.ndarray
+    variance_err: np.ndarray | None = None
+    source: str = "in memory"
+    excluded: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        pos = np.asarray(self.position, dtype=np.float64)
+        var = np.asarray(self.variance, dtype=np.float64)
+        if pos.ndim != 1 or pos.shape != var.shape or len(pos) < 1:
+            raise InputError("translational profile", f"shapes {pos.shape}, {var.shape}",
+                             "equal-length 1-D position and variance arrays", self.source)
+        for name, arr in (("position", pos), ("variance", var)):
+            if not np.all(np.isfinite(arr)):
+                raise InputError(f"translational {name}", "non-finite values",
+                                 "finite numbers", self.source)
+        order = np.argsort(pos, kind="stable")
+        pos, var = pos[order], var[order]
+        if np.any(np.diff(pos) <= 0):
+            raise InputError("translational position", "repeated positions",
+                             "distinct positions", self.source)
+        err = None
+        if self.variance_err is not None:
+            err = np.asarray(self.variance_err, dtype=np.float64)
+            if err.shape != var.shape or not np.all(np.isfinite(err)) or np.any(err < 0):
+                raise InputError("translational variance_err", "invalid",
+                                 "finite non-negative errors, one per position", self.source)
+            err = err[order]
+        self.position, self.variance, self.variance_err = pos, var, err
+
+
+def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
+    """Read a translational variance profile from CSV.
+
+    Columns: ``position_mm`` (or any column starting ``position`` and ending
+    ``_mm``), a variance in mm^2/s^2 (``translational_variance_mm2_per_s2``,
+    ``variance_mm2_per_s2``, or any column containing ``variance`` and ending
+    ``mm2_per_s2`` that is not an error), and optionally its error (the variance
+    name with ``variance`` replaced by ``variance_err``). The output of
+    ``granmri average`` and of ``granmri process`` on a translation-only signal
+    both qualify.
+
+    Raises
+    ------
+    FileFormatError
+        Missing file, unreadable CSV, missing columns, non-numeric or non-finite values.
+    """
+    src = str(path)
+    if not Path(path).is_file():
+        raise FileFormatError("file", "not found", "an existing CSV file", source=src)
+    try:
+        with warnings.catch_warnings():
+            # index_col=False: rows longer than the header must not silently turn their first
+            # field into an index and shift every column; pandas warns instead, an error here.
+            warnings.simplefilter("error", pd.errors.ParserWarning)
+            df = pd.read_csv(path, index_col=False)
+    except pd.errors.ParserWarning:
+        raise FileFormatError("file", "rows with more fields than the header",
+                              "a CSV table with one value per header column", source=src) from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
+            ValueError) as err:
+        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
+                              source=src) from None
+    cols = [str(c).strip() for c in df.columns]
+    df.columns = cols
+    pos_col = _pick(cols, _POSITION_NAMES, lambda c: c.startswith("position") and c.endswith("_mm"))
+    var_col = _pick(cols, _VARIANCE_NAMES,
+                    lambda c: "variance" in c and c.endswith("mm2_per_s2") and "err" not in c
+                    and "omega" not in c and "rotational" not in c)
+    if pos_col is None:
+        raise FileFormatError("columns", cols[:6], "a position column 'position_mm'", source=src)
+    if var_col is None:
+        raise FileFormatError("columns", cols[:6],
+                              "a variance column such as 'variance_mm2_per_s2'", source=src)
+    err_col = var_col.replace("variance", "variance_err", 1)
+    excluded = None
+    if "flag" in cols and len(df):
+        # Rows the producer flagged (e.g. 'empty', 'single') may carry NaN: they are
+        # gaps, not errors. A NaN in a row flagged 'ok' is still an error below.
+        flagged = df["flag"].astype(str).str.strip().ne("ok").to_numpy()
+        var_num = pd.to_numeric(df[var_col], errors="coerce").to_numpy(dtype=np.float64)
+        err_num = (pd.to_numeric(df[err_col], errors="coerce").to_numpy(dtype=np.float64)
+                   if err_col in cols else np.zeros(len(df)))
+        gap = flagged & ~(np.isfinite(var_num) & np.isfinite(err_num))
+        if gap.any():
+            pos_num = pd.to_numeric(df[pos_col], errors="coerce").to_numpy(dtype=np.float64)
+            excluded = pos_num[gap & np.isfinite(pos_num)] * 1e-3
+            df = df.loc[~gap]
+    values = {}
+    for name in (pos_col, var_col) + ((err_col,) if err_col in cols else ()):
+        col = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=np.float64)
+        if len(col) == 0:
+            raise FileFormatError(name, "no usable rows", "at least one data row", source=src)
+        bad = ~np.isfinite(col)
+        if bad.any():
+            first = int(np.flatnonzero(bad)[0])
+            row = int(df.index[first]) + 2  # header is line 1
+            raise FileFormatError(name, df[name].iloc[first],
+                                  "finite numbers in every row", source=f"{src}:{row}")
+        values[name] = col
+    try:
+        return TranslationalProfile(
+            position=values[pos_col] * 1e-3, variance=values[var_col] * 1e-6,
+            variance_err=values[err_col] * 1e-6 if err_col in values else None, source=src,
+            excluded=excluded)
+    except InputError as err:
+        raise FileFormatError(err.field, err.value, err.expected, source=src) from None
+
+
+def _pick(cols, preferred, rule):
+    for name in preferred:
+        if name in cols:
+            return name
+    return next((c for c in cols if rule(c)), None)
+
+
+def interpolate_translational(profile: TranslationalProfile, position, *,
+                              tol: float | None = None):
+    """Linear interpolation of a translational profile onto ``position`` (m).
+
+    Parameters
+    ----------
+    profile : TranslationalProfile
+    position : ndarray, shape (n_voxel,)
+    tol : float, optional
+        How far outside the profile's range a voxel may lie and still take the end
+        value, m (default: half the profile's median spacing, or 1 um for a single point).
+
+    Returns
+    -------
+    variance, variance_err : ndarray, shape (n_voxel,)
+        m^2/s^2 (NaN outside the covered range; errors 0 if the profile has none).
+    covered : ndarray of bool, shape (n_voxel,)
+
+    Notes
+    -----
+    Errors are interpolated linearly too (neighbouring averages are treated as
+    fully correlated, which is conservative).
+    """
+    pos = np.asarray(position, dtype=np.float64)
+    xp = profile.position
+    if tol is None:
+        tol = 0.5 * float(np.median(np.diff(xp))) if len(xp) > 1 else 1e-6
+    covered = (pos >= xp[0] - tol) & (pos <= xp[-1] + tol)
+    if profile.excluded is not None and len(profile.excluded):
+        # A voxel whose nearest source row is a flagged gap has no translational value.
+        d_gap = np.abs(pos[:, None] - np.asarray(profile.excluded)[None, :]).min(axis=1)
+        d_valid = np.abs(pos[:, None] - xp[None, :]).min(axis=1)
+        covered &= ~(d_gap < d_valid)
+    var = np.where(covered, np.interp(pos, xp, profile.variance), np.nan)
+    err_src = profile.variance_err if profile.variance_err is not None else np.zeros_like(xp)
+    err = np.where(covered, np.interp(pos, xp, err_src), np.nan)
+    return var, err, covered
+
+
+def linear_decomposition(total, total_err, translational, translational_err, radius):
+    """<omega^2> from total and translational variances with the truncated model.
+
+    Parameters
+    ----------
+    total, total_err : ndarray
+        Apparent total variance <u^2> + (2/5) R^2 <omega^2> and its error, m^2/s^2.
+    translational, translational_err : ndarray
+        Independent <u^2> and its error, m^2/s^2 (independent of ``total``).
+    radius : float or ndarray
+        Particle radius R, m.
+
+    Returns
+    -------
+    omega_variance, omega_variance_err : ndarray
+        <omega^2> = (V_tot - <u^2>) / (0.4 R^2), rad^2/s^2 (Eq. 14).
+    rotational_variance, rotational_variance_err : ndarray
+        (2/5) R^2 <omega^2> = V_tot - <u^2>, m^2/s^2.
+    """
+    scale = 0.4 * np.asarray(radius, dtype=np.float64) ** 2
+    rot = np.asarray(total) - np.asarray(translational)
+    rot_err = np.hypot(total_err, translational_err)
+    if np.any(scale <= 0) or not math.isfinite(float(np.max(scale))):
+        raise InputError("radius", radius, "a positive particle radius (m)")
+    return rot / scale, rot_err / scale, rot, rot_err

@@ -1,0 +1,559 @@
+"""Processing a 1D-resolved PFG signal S(y, p) into profiles across the gap.
+
+:func:`process` turns a :class:`~granmri_core.formats.hdf5.PFGSignal` into a
+:class:`Profile`: mean velocity, velocity variance, the fit window and
+uncertainties per voxel, optionally the rotational decomposition (SPEC
+section 3). Every voxel is processed at once (vectorised), the automatic scan
+over fit windows included.
+
+Window rule (automatic): for nested windows |p| <= p_max on a grid of the
+sampled |p| values, the variance V(p_max) is fitted in every window (all at
+once); the chosen window is the widest of the unbroken run of windows, from the
+smallest up, whose variance stays consistent with the variance of every smaller
+window,
+
+    |V(p_j) - V(p_i)| <= max(n_sigma sqrt(err(p_i)^2 - err(p_j)^2), rel_tol |V(p_i)|)
+
+for all i < j (the plateau of the paper's Figs. 7 and 9; for nested fits the
+variance of the difference is the difference of the variances). The default
+n_sigma = 4 allows for the ~100 correlated comparisons: about 0.5 % of voxels
+stop early on data the model fits exactly. A fixed ``p_max`` is used as given
+and flagged ``beyond_plateau`` if it lies past the automatic choice. The rule
+limits the bias of a wrong model (e.g. ``gaussian`` on rotating particles) to
+about n_sigma errors of the windows before the drift; only the right model
+(``rotation``) removes it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import FileFormatError, InputError
+from ..formats.hdf5 import PFGSignal, read_signal
+from ..signal import fitting
+from .decompose import (
+    TranslationalProfile,
+    interpolate_translational,
+    linear_decomposition,
+    read_translational_profile,
+)
+from .prepare import fit_line, prepare_signal, unwrap_against_line, wrap
+from .profile import FLAGS, OK, Profile, read_profile_csv
+from .windows import CHI2_PVALUE as _CHI2_PVALUE
+from .windows import fit_windows as _fit_windows
+from .windows import misfit_pvalue as _misfit_pvalue
+from .windows import scan_grid as _grid
+
+__all__ = ["FLAGS", "Profile", "process", "read_profile_csv"]  # Profile & co re-exported
+
+
+
+# --------------------------------------------------------------------------- entry point
+def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
+            model: str = "gaussian", radius: float | None = None, translational=None,
+            fit_on: str = "real", noise_sigma=None, *, joint: bool | None = None,
+            amplitude: str = "free", n_sigma: float = 4.0, rel_tol: float = 0.01,
+            min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
+            s0_points: int = 6, model_tol: float = 1e-3) -> Profile:
+    """Velocity, variance, fit window, errors (and rotation) per voxel of a PFG signal.
+
+    Parameters
+    ----------
+    signal : PFGSignal or path
+        S(y, p), shape (n_voxel, n_p); p in any order, duplicates allowed.
+    p_max : float, optional
+        Fixed fit window |p| <= p_max, s/m; default: automatic (module notes).
+    model : {"gaussian", "parabola", "rotation"}
+        Attenuation model: exp(-p^2 V/2) (Eq. 6), 1 - p^2 V/2 (Eq. 7/13), or
+        exp(-p^2 <u^2>/2) Rot(p; R, <omega^2>) with the exact isotropic Rot.
+    radius : float, optional
+        Particle radius R, m; default the file's ``particle_radius_m``. Needed by
+        ``rotation`` and by a decomposition.
+    translational : TranslationalProfile, PFGSignal or path, optional
+        Independent translational variance (CSV, e.g. from ``granmri average``) or
+        translational signal (HDF5; S_total / S_trans = Rot is fitted) for the
+        rotational decomposition. Positions are interpolated (CSV) or must match (signal).
+    fit_on : {"real", "magnitude"}
+        Fit the phase-corrected real part (no Rician noise bias) or |S| (the paper).
+    noise_sigma : float or ndarray (n_voxel,), optional
+        Noise per real/imaginary component of one scan, signal units; default
+        estimated from the imaginary part after phase correction.
+    joint : bool, optional
+        ``rotation`` only: fit <u^2> and <omega^2> together from this signal (the
+        p^4 signature). Default: joint unless a translational input is given or
+        the file's ``case`` is ``"rotation"`` (then <u^2> = 0).
+    amplitude : {"free", "fixed"}
+        Fit the amplitude of S/S0 (default; noise in S0 then does not enter the
+        variance) or fix it to 1 - only for an exact S0 (the file's ``s0`` of a
+        noise-free simulation): the noise of a measured S0 is then not propagated.
+    n_sigma, rel_tol : float
+        Window rule thresholds (module notes).
+    min_points : int
+        Points in the smallest window of the scan.
+    max_windows : int
+        Windows in the scan (evenly thinned from the sampled |p| levels).
+    min_snr : float
+        Points below this many noise standard deviations are left out of the
+        phase line; a voxel whose S0 is below it is flagged ``low_snr``.
+    s0_points : int
+        Lowest-|p| points of the S0 estimate when p = 0 was not sampled.
+    model_tol : float
+        Misfits below this fraction of S0 are not flagged (noise-free data).
+
+    Returns
+    -------
+    Profile
+
+    Raises
+    ------
+    InputError
+        Bad arguments, files or inconsistent translational input.
+
+    Notes
+    -----
+    Velocity: Eq. 19 point-wise, and the weighted slope of the unwrapped phase
+    (the paper's Fig. 10c). Variance: fit of the chosen model; Eq. 14 converts
+    rotation to an apparent variance (2/5) R^2 <omega^2>. Errors come from the
+    fit covariance with the noise estimate, scaled by sqrt(chi^2/dof) only
+    where the chi-square test fails (flagged).
+    """
+    sig = signal if isinstance(signal, PFGSignal) else read_signal(signal)
+    cfg = _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
+                      max_windows, min_snr, s0_points, model_tol)
+    trans = _resolve_translational(translational)
+    radius, radius_source = _resolve_radius(sig, radius, model == "rotation" or trans is not None)
+    v_mode = _translation_mode(model, joint, trans, sig)
+    cfg.update(radius=radius, v_mode=v_mode)
+
+    # Diverging fits and near-total attenuation overflow to inf/NaN on purpose: such voxels
+    # are flagged (fit_failed, low_snr, ...), so numpy's warnings would only be noise.
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=_check_noise(
+            noise_sigma, sig.n_voxel), min_snr=min_snr, s0_points=s0_points)
+        cfg["noise_dof"] = None if noise_sigma is not None else max(len(prep.p) - 2, 1)
+        settings = _settings(sig, cfg, prep, radius_source, trans)
+
+        trans_v = trans_err = covered = t_res = t_prep = None
+        if isinstance(trans, PFGSignal):
+            _check_same_grid(sig, trans, _source_of(translational))
+            t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
+                                    s0_points=s0_points)
+            t_cfg = dict(cfg, model="gaussian" if model == "rotation" else model, v_mode="free",
+                         noise_dof=max(len(t_prep.p) - 2, 1))
+            t_res = _analyse(t_prep, t_cfg)
+            trans_v, trans_err = t_res["variance"], t_res["variance_err"]
+            covered = np.isfinite(trans_v)
+        elif isinstance(trans, TranslationalProfile):
+            trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
+
+        res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
+        flags = res["flags"]
+        s0 = prep.s0.copy()
+        if prep.s0_method.startswith("parabola"):
+            # no p = 0 sample and no file s0: the fitted model extrapolates S0 best
+            a = res["amplitude"]
+            good = np.isfinite(a) & (a > 0)
+            s0 = np.where(good, s0 * a, s0)
+            res["normalised"] = res["normalised"] / np.where(good, a, 1.0)[:, None]
+            res["amplitude"] = np.where(good, 1.0, a)
+            settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
+                                      "extrapolation to p = 0)")
+        extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
+                           flags, settings)
+    return Profile(
+        position=sig.position.copy(), velocity=res["velocity"], velocity_err=res["velocity_err"],
+        variance=res["variance"], variance_err=res["variance_err"], p_max=res["p_max"],
+        n_points=res["n_points"], flag=_join_flags(flags), s0=s0,
+        noise_sigma=prep.sigma, phase_offset=res["phase_offset"], amplitude=res["amplitude"],
+        chi2_red=res["chi2_red"], p=prep.p, signal_normalised=res["normalised"],
+        phase_unwrapped=res["phase_unwrapped"], velocity_pointwise=res["velocity_pointwise"],
+        scan_p_max=res["grid"], scan_variance=res["scan_variance"],
+        scan_variance_err=res["scan_variance_err"], settings=settings, **extra)
+
+
+# --------------------------------------------------------------------------- validation
+def _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
+                max_windows, min_snr, s0_points, model_tol) -> dict:
+    if model not in fitting.MODELS:
+        raise InputError("model", model, f"one of {fitting.MODELS}")
+    if fit_on not in ("real", "magnitude"):
+        raise InputError("fit_on", fit_on, "'real' or 'magnitude'")
+    if amplitude not in ("free", "fixed"):
+        raise InputError("amplitude", amplitude, "'free' or 'fixed'")
+    if p_max is not None:
+        if not isinstance(p_max, (int, float, np.floating, np.integer)) or not np.isfinite(p_max) \
+                or p_max <= 0:
+            raise InputError("p_max", p_max, "a finite positive window half-width (s/m)")
+    for name, value, lo in (("n_sigma", n_sigma, 0.0), ("rel_tol", rel_tol, 0.0),
+                            ("min_snr", min_snr, 0.0), ("model_tol", model_tol, 0.0)):
+        if not np.isfinite(value) or value < lo:
+            raise InputError(name, value, f"a finite number >= {lo}")
+    for name, value, lo in (("min_points", min_points, 3), ("max_windows", max_windows, 1),
+                            ("s0_points", s0_points, 2)):
+        if int(value) != value or value < lo:
+            raise InputError(name, value, f"an integer >= {lo}")
+    return dict(p_max=None if p_max is None else float(p_max), model=model, fit_on=fit_on,
+                amplitude=amplitude, n_sigma=float(n_sigma), rel_tol=float(rel_tol),
+                min_points=int(min_points), max_windows=int(max_windows),
+                min_snr=float(min_snr), model_tol=float(model_tol))
+
+
+def _check_noise(noise_sigma, n_voxel):
+    if noise_sigma is None:
+        return None
+    arr = np.asarray(noise_sigma, dtype=np.float64)
+    if arr.shape not in ((), (n_voxel,)) or not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise InputError("noise_sigma", noise_sigma,
+                         f"a finite non-negative number or {n_voxel} of them (signal units)")
+    return arr
+
+
+def _resolve_translational(translational):
+    if translational is None or isinstance(translational, (TranslationalProfile, PFGSignal)):
+        return translational
+    if isinstance(translational, (str, os.PathLike)):
+        path = Path(translational)
+        if path.suffix.lower() in (".h5", ".hdf5", ".hdf"):
+            return read_signal(path)
+        return read_translational_profile(path)
+    raise InputError("translational", type(translational).__name__,
+                     "a TranslationalProfile, a PFGSignal or a CSV/HDF5 path")
+
+
+def _resolve_radius(sig, radius, needed):
+    if radius is None and "particle_radius_m" in sig.attrs:
+        radius, source = float(sig.attrs["particle_radius_m"]), "file attrs particle_radius_m"
+    else:
+        source = "argument"
+    if radius is None:
+        if needed:
+            raise InputError("radius", None, "a particle radius in m (argument, --radius-mm, "
+                             "or the file's particle_radius_m) for the rotation model or a "
+                             "decomposition")
+        return None, "none"
+    if not isinstance(radius, (int, float, np.floating, np.integer)) or not np.isfinite(radius) \
+            or radius <= 0:
+        raise InputError("radius", radius, "a finite positive particle radius (m)")
+    return float(radius), source
+
+
+def _translation_mode(model, joint, trans, sig):
+    if joint and model != "rotation":
+        raise InputError("joint", joint, "model='rotation' (the joint fit needs the exact model)")
+    if joint and trans is not None:
+        raise InputError("joint", joint, "no translational input (joint fits <u^2> itself)")
+    if model != "rotation":
+        return "free"
+    if trans is not None:
+        return "prior"
+    if joint is None:
+        return "zero" if sig.attrs.get("case") == "rotation" else "joint"
+    return "joint" if joint else "zero"
+
+
+def _source_of(translational) -> str | None:
+    """The file a translational input came from (for error messages), if it was a path."""
+    return str(translational) if isinstance(translational, (str, os.PathLike)) else None
+
+
+def _check_same_grid(sig, trans, source=None):
+    if trans.n_voxel != sig.n_voxel or not np.allclose(trans.position, sig.position,
+                                                        rtol=0, atol=1e-9):
+        raise FileFormatError("translational positions", f"{trans.n_voxel} voxels",
+                              f"the signal's {sig.n_voxel} voxel positions", source)
+    if trans.n_p != sig.n_p or not np.allclose(np.sort(trans.p), np.sort(sig.p),
+                                               rtol=1e-9, atol=0):
+        raise FileFormatError("translational p", f"{trans.n_p} values",
+                              "the signal's p values", source)
+
+
+def _settings(sig, cfg, prep, radius_source, trans) -> dict:
+    rule = ("fixed p_max" if cfg["p_max"] is not None else
+            "auto: widest window j of the run from the smallest in which |V_j - V_i| <= "
+            "max(n_sigma sqrt(err_i^2 - err_j^2), rel_tol |V_i|) for every smaller window i")
+    trans_src = None
+    if isinstance(trans, TranslationalProfile):
+        trans_src = trans.source
+    elif isinstance(trans, PFGSignal):
+        trans_src = trans.attrs.get("description", "translational signal")
+    return {
+        "kind": "granmri_profile", "model": cfg["model"], "fit_on": cfg["fit_on"],
+        "amplitude": cfg["amplitude"], "window_rule": rule, "p_max_fixed": cfg["p_max"],
+        "n_sigma": cfg["n_sigma"], "rel_tol": cfg["rel_tol"], "min_points": cfg["min_points"],
+        "max_windows": cfg["max_windows"], "min_snr": cfg["min_snr"],
+        "model_tol": cfg["model_tol"], "chi2_pvalue": _CHI2_PVALUE,
+        "s0_method": prep.s0_method, "noise_method": prep.noise_method,
+        "phase": "line phi0 + v p, unwrapped outward from p = 0 then against the line, "
+                 "weights |S|^2/sigma^2, points above min_snr in the fit window",
+        "radius_m": cfg["radius"], "radius_source": radius_source,
+        "translation_term": {"free": "apparent total variance", "zero": "none (<u^2> = 0)",
+                             "joint": "joint fit of <u^2> and <omega^2>",
+                             "prior": "independent translational input"}[cfg["v_mode"]],
+        "translational_source": trans_src, "n_p_input": int(sig.n_p),
+        "n_p_merged": int(len(prep.p)), "flags": FLAGS, "signal_attrs": dict(sig.attrs),
+    }
+
+
+# --------------------------------------------------------------------------- analysis
+def _free_params(cfg, v_mode):
+    return (cfg["amplitude"] == "free", v_mode in ("free", "joint", "prior"),
+            cfg["model"] == "rotation")
+
+
+def _analyse(prep, cfg, prior=None) -> dict:
+    """Fit one prepared signal: normalise, scan windows, velocity, flags."""
+    n_vox, n_u = prep.data.shape
+    p, mult = prep.p, prep.mult
+    model, v_mode = cfg["model"], cfg["v_mode"]
+    min_snr = cfg["min_snr"]
+    flags = {name: np.zeros(n_vox, dtype=bool) for name in FLAGS}
+    s0, sigma = prep.s0, prep.sigma
+    with np.errstate(invalid="ignore"):
+        s0_ok = np.isfinite(s0) & (s0 > 0)
+        valid = ~prep.empty & np.isfinite(prep.velocity) & s0_ok
+        flags["empty"] = prep.empty.copy()
+        flags["low_snr"] = ~prep.empty & (~valid | (s0 < min_snr * sigma))
+    free = _free_params(cfg, v_mode)
+    k = sum(free)
+    grid, fixed_index = _grid(p, cfg, k)
+    radius = np.full(n_vox, cfg["radius"] if cfg["radius"] is not None else 0.0)
+    fixed = np.zeros((n_vox, 3))
+    fixed[:, 0] = 1.0
+    prior_mean = prior_sd = None
+    if prior is not None:
+        tv, te = prior
+        known = np.isfinite(tv)
+        prior_mean = np.zeros((n_vox, 3))
+        prior_sd = np.full((n_vox, 3), np.inf)
+        prior_mean[:, 1] = np.where(known, tv, 0.0)
+        # an exact translational value is a prior far narrower than any fit error
+        prior_sd[:, 1] = np.where(known, np.maximum(te, 1e-9 * np.abs(tv) + 1e-16), np.inf)
+
+    out = _empty_result(n_vox, n_u, len(grid))
+    out["grid"] = grid
+    out["flags"] = flags
+    out["n_params"] = k
+    idx = np.flatnonzero(valid)
+    if len(grid) == 0:
+        flags["too_few_points"] |= ~prep.empty
+        return out
+    if len(idx) == 0:
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = prep.corrected()[idx] / s0[idx, None]
+        y = corr.real if cfg["fit_on"] == "real" else np.abs(prep.data[idx]) / s0[idx, None]
+        sig_n = sigma[idx] / s0[idx]
+    w = mult[None, :] / sig_n[:, None] ** 2
+
+    def sub(a):
+        return None if a is None else a[idx]
+
+    fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius[idx], free, fixed[idx],
+                      sub(prior_mean), sub(prior_sd))
+    par, ok = fw["params"], fw["ok"]
+    pm = grid[fw["index"]] if fixed_index is None else np.full(len(idx), cfg["p_max"])
+    inwin = np.abs(p)[None, :] <= grid[fw["index"]][:, None] * (1 + 1e-12)
+    with np.errstate(invalid="ignore", over="ignore"):
+        mag = np.abs(fitting.model_curve(model, p, par[:, 0], par[:, 1], par[:, 2], radius[idx]))
+    snr = mag * np.sqrt(mult)[None, :] / sig_n[:, None]
+    vel = _velocity(prep, idx, inwin & (snr >= min_snr), mult * (mag / sig_n[:, None]) ** 2, cfg)
+
+    fail = ~ok | ~np.isfinite(fw["total"])
+    flags["fit_failed"][idx] = fail
+    flags["too_few_points"][idx] = np.count_nonzero(inwin & (snr >= 1.0), axis=1) < k + 2
+    flags["no_plateau"][idx] = fw["no_plateau"] & (fixed_index is None) & ~fail
+    flags["beyond_plateau"][idx] = (fixed_index is not None) & (fw["index"] > fw["plateau"]) & ~fail
+    with np.errstate(invalid="ignore"):
+        dof = np.maximum(fw["dof"], 1)
+        excess = np.sqrt(np.maximum(fw["chi2"] / dof - 1.0, 0.0)) * sig_n
+        flags["non_parabolic"][idx] = (fw["pval"] < _CHI2_PVALUE) & (excess > cfg["model_tol"]) \
+            & ~fail
+        variance = np.where(fail, np.nan, fw["total"])
+        err = np.where(fail, np.nan, fw["err"])
+        flags["zero_variance"][idx] = ~fail & (variance <= np.maximum(2 * err, fw["abs_tol"]))
+    flags["nonlinear_phase"][idx] = vel["nonlinear"]
+    scan = fw["scan_total"]
+    out.update(p_max=_put(out["p_max"], idx, pm), n_points=_put(out["n_points"], idx,
+                                                                np.count_nonzero(inwin, axis=1)))
+    for key, value in (("variance", variance), ("variance_err", err),
+                       ("amplitude", np.where(fail, np.nan, par[:, 0])),
+                       ("chi2_red", fw["chi2"] / dof), ("velocity", vel["v"]),
+                       ("velocity_err", vel["err"]), ("phase_offset", vel["phi0"])):
+        out[key][idx] = value
+    out["scan_variance"][idx] = scan
+    out["scan_variance_err"][idx] = fw["scan_err"]
+    out["separated"] = np.zeros(n_vox, dtype=bool)
+    out["separated"][idx] = fw["separated"] & ~fail
+    out["params"][idx] = np.where(fail[:, None], np.nan, par)
+    out["cov"][idx] = np.where(fail[:, None, None], np.nan, fw["cov"])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phi0 = out["phase_offset"]
+        unw = unwrap_against_line(p, np.angle(prep.data), phi0, out["velocity"]) - phi0[:, None]
+        out["phase_unwrapped"] = unw
+        out["velocity_pointwise"] = np.where(p != 0, unw / np.where(p != 0, p, 1.0), np.nan)
+        out["normalised"] = prep.data * np.exp(-1j * phi0)[:, None] / s0[:, None]
+    return out
+
+
+def _velocity(prep, idx, use, weight, cfg) -> dict:
+    """Final phase line over the fit window; falls back to the preparation's points."""
+    p, mult = prep.p, prep.mult
+    data = prep.data[idx]
+    phase = np.angle(data)
+    unw = unwrap_against_line(p, phase, prep.phase_offset[idx], prep.velocity[idx])
+    wt = np.where(use, weight, 0.0)
+    b0, b1, _, vb1, _, chi2, n = fit_line(p, unw, wt)
+    lacking = n < 2
+    if np.any(lacking):   # window too attenuated: measured |S| above min_snr anywhere
+        mag = np.abs(data)
+        sig = prep.sigma[idx, None]
+        alt = np.where(mag * np.sqrt(mult) >= cfg["min_snr"] * sig, mult * (mag / sig) ** 2, 0.0)
+        wt = np.where(lacking[:, None], alt, wt)
+        b0, b1, _, vb1, _, chi2, n = fit_line(p, unw, wt)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        dof = np.maximum(n - 2, 1)
+        pval = np.where(n > 2, _misfit_pvalue(chi2, dof, cfg["noise_dof"]), 1.0)
+        signif = pval < _CHI2_PVALUE
+        infl = np.where(signif, np.maximum(np.sqrt(chi2 / dof), 1.0), 1.0)
+        typical = np.sqrt(n / np.sum(wt, axis=1))      # rad, a typical point's phase noise
+        excess = np.sqrt(np.maximum(chi2 / dof - 1.0, 0.0)) * typical
+        good = n >= 2
+    return {"v": np.where(good, b1, np.nan), "err": np.where(good, np.sqrt(vb1) * infl, np.nan),
+            "phi0": np.where(good, wrap(b0), np.nan),
+            "nonlinear": good & signif & (excess > cfg["model_tol"])}
+
+
+def _put(arr, idx, values):
+    arr = arr.copy()
+    arr[idx] = values
+    return arr
+
+
+def _empty_result(n_vox, n_u, n_w) -> dict:
+    nan = np.full(n_vox, np.nan)
+    return {
+        "separated": np.zeros(n_vox, dtype=bool),
+        "variance": nan.copy(), "variance_err": nan.copy(), "velocity": nan.copy(),
+        "velocity_err": nan.copy(), "phase_offset": nan.copy(), "amplitude": nan.copy(),
+        "chi2_red": nan.copy(), "p_max": nan.copy(), "n_points": np.zeros(n_vox, dtype=int),
+        "scan_variance": np.full((n_vox, n_w), np.nan),
+        "scan_variance_err": np.full((n_vox, n_w), np.nan),
+        "params": np.full((n_vox, 3), np.nan), "cov": np.full((n_vox, 3, 3), np.nan),
+        "phase_unwrapped": np.full((n_vox, n_u), np.nan),
+        "velocity_pointwise": np.full((n_vox, n_u), np.nan),
+        "normalised": np.full((n_vox, n_u), np.nan + 0j),
+    }
+
+
+def _join_flags(flags: dict) -> np.ndarray:
+    n = len(next(iter(flags.values())))
+    out = np.full(n, "", dtype=object)
+    for name, mask in flags.items():
+        out = np.where(mask, out + ";" + name, out)
+    out = np.array([s[1:] if s else OK for s in out], dtype=object)
+    return out.astype(str)
+
+
+# --------------------------------------------------------------------------- decomposition
+def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res, flags,
+               settings) -> dict:
+    """Rotational decomposition fields of the profile (empty dict if none asked for)."""
+    model, v_mode, radius = cfg["model"], cfg["v_mode"], cfg["radius"]
+    if model != "rotation" and trans is None:
+        return {}
+    n_vox = len(prep.s0)
+    scale = 0.4 * radius**2
+    out = {}
+    par, cov = res["params"], res["cov"]
+    if model == "rotation":
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out["translational_variance"] = par[:, 1].copy()
+            out["translational_variance_err"] = np.sqrt(cov[:, 1, 1])
+            out["omega_variance"] = par[:, 2].copy()
+            out["omega_variance_err"] = np.sqrt(cov[:, 2, 2])
+            if v_mode in ("joint", "prior"):
+                out["u_omega_correlation"] = cov[:, 1, 2] / np.sqrt(cov[:, 1, 1] * cov[:, 2, 2])
+            if v_mode == "joint":
+                valid = np.isfinite(res["variance"])
+                sep = res["separated"]
+                for key in out:
+                    out[key] = np.where(sep, out[key], np.nan)
+                weak = scale * out["omega_variance_err"] > np.abs(res["variance"])
+                flags["unseparated"] |= valid & (~sep | weak)
+    if isinstance(trans, PFGSignal):
+        ratio = _ratio_fit(cfg, prep, res, t_prep, t_res)
+        with np.errstate(invalid="ignore"):
+            out["omega_variance"] = ratio["total"] / scale
+            out["omega_variance_err"] = ratio["err"] / scale
+        out["translational_variance"] = trans_v.copy()
+        out["translational_variance_err"] = trans_err.copy()
+        bad = np.isfinite(res["variance"]) & covered & ~np.isfinite(out["omega_variance"])
+        flags["decomposition_failed"] |= bad
+        settings["decomposition"] = (f"ratio S_total/S_trans fitted with the {cfg['model']} "
+                                     "model (rotation: exact Rot, <u^2> = 0)")
+    elif isinstance(trans, TranslationalProfile):
+        if model != "rotation":
+            w, w_err, rot, rot_err = linear_decomposition(res["variance"], res["variance_err"],
+                                                          trans_v, trans_err, radius)
+            out["omega_variance"], out["omega_variance_err"] = w, w_err
+            out["translational_variance"] = trans_v.copy()
+            out["translational_variance_err"] = trans_err.copy()
+            settings["decomposition"] = ("linear: <omega^2> = (V_total - <u^2>) / (0.4 R^2), "
+                                         "errors added in quadrature")
+        else:
+            settings["decomposition"] = ("exact rotation model with the translational variance "
+                                         "as a Gaussian prior (its error propagated)")
+    else:
+        settings["decomposition"] = ("joint fit of <u^2> and <omega^2>" if v_mode == "joint"
+                                     else "rotation-only signal (<u^2> = 0)")
+        if v_mode == "zero":
+            out["translational_variance"] = np.where(np.isfinite(par[:, 2]), 0.0, np.nan)
+            out["translational_variance_err"] = out["translational_variance"].copy()
+    if covered is not None:
+        lost = ~covered & np.isfinite(res["variance"])
+        flags["no_translational"] |= lost
+        for key in out:
+            out[key] = np.where(covered, out[key], np.nan)
+    with np.errstate(invalid="ignore"):
+        out["rotational_variance"] = scale * out["omega_variance"]
+        out["rotational_variance_err"] = scale * out["omega_variance_err"]
+    for key in out:
+        out[key] = np.asarray(out[key], dtype=np.float64).reshape(n_vox)
+    return out
+
+
+def _ratio_fit(cfg, prep, res, t_prep, t_res) -> dict:
+    """Fit S_total/S_trans (= Rot) with the chosen model; returns apparent variance + err."""
+    n_vox = len(prep.s0)
+    p, mult = prep.p, prep.mult
+    out = {"total": np.full(n_vox, np.nan), "err": np.full(n_vox, np.nan)}
+    both = np.isfinite(res["variance"]) & np.isfinite(t_res["variance"])
+    idx = np.flatnonzero(both)
+    if len(idx) == 0:
+        return out
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        c_tot = prep.corrected(res["phase_offset"], res["velocity"])[idx] / prep.s0[idx, None]
+        c_tr = t_prep.corrected(t_res["phase_offset"], t_res["velocity"])[idx] \
+            / t_prep.s0[idx, None]
+        r = c_tot / c_tr
+        y = r.real if cfg["fit_on"] == "real" else np.abs(r)
+        sn_tot = (prep.sigma / prep.s0)[idx, None]
+        sn_tr = (t_prep.sigma / t_prep.s0)[idx, None]
+        var = (sn_tot**2 + np.abs(r) ** 2 * sn_tr**2) / (np.abs(c_tr) ** 2 * mult)
+        use = np.abs(c_tr) * np.sqrt(mult) / sn_tr >= max(5.0, cfg["min_snr"])
+        w = np.where(use & np.isfinite(var) & (var > 0), 1.0 / np.where(var > 0, var, 1.0), 0.0)
+    y = np.where(w > 0, y, 0.0)
+    model = cfg["model"]
+    free = (cfg["amplitude"] == "free", model != "rotation", model == "rotation")
+    grid, fixed_index = _grid(p, cfg, sum(free))
+    radius = np.full(len(idx), cfg["radius"])
+    fixed = np.zeros((len(idx), 3))
+    fixed[:, 0] = 1.0
+    fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed)
+    good = fw["ok"] & np.isfinite(fw["total"])
+    out["total"][idx] = np.where(good, fw["total"], np.nan)
+    out["err"][idx] = np.where(good, fw["err"], np.nan)
+    return out

@@ -1,0 +1,155 @@
+"""The p_max scan of :func:`granmri_core.processing.process.process`: every window, every voxel.
+
+For each curve (voxel) the model is fitted in every nested window |p| <= p_max of
+a grid, all windows and voxels in one vectorised batch; the window is then
+chosen by :func:`granmri_core.signal.fitting.plateau_index` (automatic) or fixed.
+``cfg`` is the settings dict built by :func:`granmri_core.processing.process.process`
+(keys ``model``, ``v_mode``, ``p_max``, ``min_points``, ``max_windows``,
+``n_sigma``, ``rel_tol``, ``noise_dof``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from ..errors import InputError
+from ..signal import fitting
+
+__all__ = ["CHI2_PVALUE", "BLOCK_ELEMENTS", "scan_grid", "fit_windows", "misfit_pvalue"]
+
+CHI2_PVALUE = 1e-4      # goodness-of-fit significance for flags and error scaling
+BLOCK_ELEMENTS = 2**20  # curves x points per fitting block (bounds memory)
+
+
+def scan_grid(p, cfg, k):
+    """Scan grid (ascending p_max, s/m) and the index of a fixed window (None: automatic).
+
+    Raises
+    ------
+    InputError
+        If a fixed ``p_max`` window holds fewer than ``k + 1`` p values.
+    """
+    absp = np.abs(p)
+    n_u = len(p)
+    grid = fitting.window_grid(absp, min(max(cfg["min_points"], k + 2), n_u), cfg["max_windows"])
+    if len(grid) == 0 and n_u >= k + 1:
+        grid = np.array([absp.max()])
+    if cfg["p_max"] is None:
+        return grid, None
+    inside = absp <= cfg["p_max"] * (1 + 1e-12)
+    if np.count_nonzero(inside) < k + 1:
+        raise InputError("p_max", cfg["p_max"], f"a window |p| <= p_max holding at least {k + 1} "
+                         f"p values (it holds {int(np.count_nonzero(inside))})")
+    edge = absp[inside].max()
+    grid = np.unique(np.r_[grid, edge])
+    return grid, int(np.searchsorted(grid, edge))
+
+
+def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean=None,
+                prior_sd=None, model=None):
+    """Fit every window of ``grid`` for every curve; choose the window per curve.
+
+    Parameters
+    ----------
+    y, w : ndarray, shape (n, n_p)
+        Normalised data and inverse variances.
+    grid : ndarray, shape (n_window,)
+    fixed_index : int or None
+        Fixed window, or None for the automatic plateau rule.
+    radius : ndarray, shape (n,)
+    free, fixed, prior_mean, prior_sd
+        As for :func:`granmri_core.signal.fitting.fit_curves`.
+
+    Returns
+    -------
+    dict
+        Chosen-window ``params``, ``cov`` (a, V, W), ``total`` (apparent total
+        variance) and ``err`` (scaled by sqrt(chi2/dof) where the misfit is
+        significant), ``chi2``, ``dof``, ``pval``, ``ok``, ``separated``,
+        ``index``, ``plateau``, ``no_plateau``; the scan ``scan_total`` and
+        ``scan_err`` (n, n_window); ``abs_tol``.
+    """
+    model = model or cfg["model"]
+    n, n_u = y.shape
+    n_w = len(grid)
+    masks = np.abs(p)[None, :] <= grid[:, None] * (1 + 1e-12)
+    par = np.full((n, n_w, 3), np.nan)
+    cov = np.full((n, n_w, 3, 3), np.nan)
+    chi2 = np.full((n, n_w), np.nan)
+    dof = np.zeros((n, n_w), dtype=int)
+    ok = np.zeros((n, n_w), dtype=bool)
+    sep = np.zeros((n, n_w), dtype=bool)
+    joint = model == "rotation" and cfg["v_mode"] == "joint" and free[1]
+    block = max(1, BLOCK_ELEMENTS // max(n_w * n_u, 1))
+    for lo in range(0, n, block):
+        sl = slice(lo, min(n, lo + block))
+        m = sl.stop - lo
+
+        def rep(a, sl=sl):
+            return None if a is None else np.repeat(a[sl], n_w, axis=0)
+
+        wb = (w[sl][:, None, :] * masks[None]).reshape(-1, n_u)
+        res = fitting.fit_curves(model, p, rep(y), wb,
+                                 radius=rep(radius), free=free, fixed=rep(fixed),
+                                 prior_mean=rep(prior_mean), prior_sd=rep(prior_sd),
+                                 total=joint, max_iter=80 if joint else 40)
+        par[sl] = res.params.reshape(m, n_w, 3)
+        cov[sl] = res.cov.reshape(m, n_w, 3, 3)
+        chi2[sl] = res.chi2.reshape(m, n_w)
+        dof[sl] = res.dof.reshape(m, n_w)
+        ok[sl] = res.ok.reshape(m, n_w)
+        sep[sl] = (res.ok & res.resolved).reshape(m, n_w)
+        if joint:
+            # the sum T is determined even where the W iteration creeps along its
+            # second-order valley; W is then reported as not separated
+            c_at = res.cov[:, :2, :2].reshape(m, n_w, 2, 2)
+            ok[sl] = (np.all(np.isfinite(par[sl]), axis=-1) & np.all(np.isfinite(c_at), (-2, -1))
+                      & np.isfinite(chi2[sl]) & (dof[sl] >= 0))
+    scale = (0.4 * radius**2)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if joint:   # (a, T, W) -> (a, V, W), V = T - (2/5) R^2 W
+            total = par[..., 1].copy()
+            err = np.sqrt(np.maximum(cov[..., 1, 1], 0.0))
+            jac = np.zeros((n, n_w, 3, 3))
+            jac[..., 0, 0] = jac[..., 1, 1] = jac[..., 2, 2] = 1.0
+            jac[..., 1, 2] = -scale
+            par[..., 1] = total - scale * par[..., 2]
+            cov = np.einsum("...ij,...jk,...lk->...il", jac, np.where(np.isfinite(cov), cov, 0.0),
+                            jac)
+            cov[~sep] = np.nan
+        else:
+            total = par[..., 1] + scale * par[..., 2]
+            err = np.sqrt(np.maximum(cov[..., 1, 1] + scale**2 * cov[..., 2, 2]
+                                     + 2 * scale * cov[..., 1, 2], 0.0))
+        pval = np.where(dof > 0, misfit_pvalue(chi2, np.maximum(dof, 1), cfg["noise_dof"]), 1.0)
+        infl = np.where((pval < CHI2_PVALUE) & (dof > 0), np.sqrt(chi2 / np.maximum(dof, 1)), 1.0)
+    infl = np.maximum(infl, 1.0)
+    total[~ok] = np.nan
+    err[~ok] = np.nan
+    abs_tol = 2e-6 / np.max(p**2)      # changes the signal by < 1e-6 anywhere sampled
+    plateau, consistent = fitting.plateau_index(total, err, n_sigma=cfg["n_sigma"],
+                                                rel_tol=cfg["rel_tol"], abs_tol=abs_tol)
+    index = plateau if fixed_index is None else np.full(n, fixed_index)
+    rows = np.arange(n)
+    return {
+        "separated": sep[rows, index],
+        "params": par[rows, index], "cov": cov[rows, index], "total": total[rows, index],
+        "err": (err * infl)[rows, index], "chi2": chi2[rows, index], "dof": dof[rows, index],
+        "pval": pval[rows, index], "ok": ok[rows, index], "index": index, "plateau": plateau,
+        "no_plateau": (n_w > 1) & (plateau == 0) & ~consistent[:, min(1, n_w - 1)]
+        & np.isfinite(total[:, min(1, n_w - 1)]),
+        "scan_total": total, "scan_err": err * infl, "abs_tol": abs_tol,
+    }
+
+
+def misfit_pvalue(chi2, dof, noise_dof):
+    """Probability of a misfit this large from noise alone.
+
+    chi-square with ``dof`` if the noise is known; if it was estimated from
+    ``noise_dof`` degrees of freedom (imaginary part), chi2/dof follows
+    F(dof, noise_dof) instead.
+    """
+    if noise_dof is None:
+        return stats.chi2.sf(chi2, dof)
+    return stats.f.sf(chi2 / dof, dof, noise_dof)

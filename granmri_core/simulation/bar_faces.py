@@ -1,0 +1,408 @@
+"""Exact signal of spheres cut by the x and z faces of the paper's bar ROI.
+
+The paper's region of interest is a bar |x| <= w/2, |z - z_c| <= h/2 across the
+gap, with voxels along the profile direction e_q (perpendicular to x and z).
+A sphere piece in a voxel is then ball ∩ {eta_1 <= e_q.r <= eta_2} ∩ bar. Slicing
+perpendicular to e_q, each slice is a disk D of radius rho(eta) = sqrt(R^2 - eta^2)
+cut by the bar's lines. With S_f = D ∩ {n_f.r > d_f} the circular segment beyond
+face f (n_f = +e_x, -e_x, +e_z, -e_z in the slice plane),
+
+    D ∩ bar = D - sum_f S_f + sum_{x face f, z face g} (S_f ∩ S_g)
+
+(the two x segments, like the two z segments, lie on opposite sides of the bar and
+never overlap). The full-disk term is the ball-slab integral of
+:mod:`~granmri_core.simulation.sphere`; this module gives the segment and corner terms,
+each a 2-D integral made analytic by two substitutions:
+
+- eta = Y sin(psi), Y the half-extent of the segment (Y^2 = R^2 - d^2) or of the
+  corner (Y^2 = R^2 - d_f^2 - d_g^2): the segment's size ~ (Y^2 - eta^2)^(3/2) becomes
+  smooth in psi, and voxel limits map to psi limits (cumulative Gauss-Legendre
+  weights, as for the slabs);
+- inside a slice, x = rho cos(theta) with theta over [0, acos(d/rho)] (segment) or
+  [asin(d_g/rho), acos(d_f/rho)] (corner), scaled to [0, 1] for Gauss-Legendre; the
+  integral across the chord is closed form.
+
+At b = 0 the slice areas are closed forms and only the psi integral remains
+(:func:`face_volume_correction`). Negative distances (a centre outside the bar) are
+reduced to positive ones by complements, S(n, d) = D - S(-n, -d) and the analogous
+identities for corners. All integrals are normalised by the ball volume (volume
+fractions at b = 0). Accuracy against quasi-Monte-Carlo truth and convergence in the
+node count are tested in ``tests/test_simulate.py``; with the automatic node counts
+the worst error over 600 random spheres with one to four cut faces (|b| R <= 6, 32
+amplitudes) was 3e-5 of a sphere, the median 3e-7 (against 96 nodes).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import lru_cache
+
+import numpy as np
+from scipy import sparse
+
+from .sphere import _legendre_integrals, _rule, _sigma_rule, phasors
+
+__all__ = ["FACE_LADDER", "face_nodes", "face_correction", "face_volume_correction"]
+
+#: Node counts the face integrals use (rounded up: fewer batches).
+FACE_LADDER = (8, 10, 12, 14, 16, 20, 24, 32, 40, 48, 64, 96, 128, 192, 256, 384, 512)
+
+_NORM = 3.0 / (4.0 * math.pi)
+
+
+@lru_cache(maxsize=16)
+def _unit_rule(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes and weights on [0, 1]."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    return 0.5 * (x + 1.0), 0.5 * w
+
+
+def face_nodes(n_nodes) -> np.ndarray:
+    """Round node counts up to :data:`FACE_LADDER`."""
+    ladder = np.asarray(FACE_LADDER)
+    return ladder[np.minimum(np.searchsorted(ladder, n_nodes), ladder.size - 1)]
+
+
+# --------------------------------------------------------------------------- requests
+def _requests(faces: np.ndarray):
+    """Terms of D ∩ bar - D as (coefficient, row, kind, parameters), all distances >= 0.
+
+    ``faces`` (4, n) outward distances in units of R. Returns
+    - full: (n,) coefficient of the full-disk term,
+    - segments: rows, face index f, sign of n (+1 or -1 for the mirror), d, coefficient,
+    - corners: rows, f, g, sign_f, sign_g, d_f, d_g, coefficient.
+    """
+    n = faces.shape[1]
+    full = np.zeros(n)
+    seg = [[], [], [], [], []]
+    cor = [[], [], [], [], [], [], [], []]
+
+    def add_seg(rows, f, sign, d, coef):
+        keep = d < 1.0
+        for lst, val in zip(seg, (rows, np.full(rows.size, f), np.full(rows.size, sign), d,
+                                  np.full(rows.size, coef)), strict=True):
+            lst.append(val[keep])
+
+    for f in range(4):
+        d = faces[f]
+        pos = np.nonzero((d >= 0) & (d < 1))[0]
+        add_seg(pos, f, 1.0, d[pos], -1.0)
+        neg = np.nonzero(d < 0)[0]  # -S = -(D - S(-n, -d))
+        np.add.at(full, neg, -1.0)
+        add_seg(neg, f, -1.0, -d[neg], 1.0)
+    for f in (0, 1):
+        for g in (2, 3):
+            df, dg = faces[f], faces[g]
+            live = (np.maximum(df, 0) ** 2 + np.maximum(dg, 0) ** 2 < 1.0) & (df < 1) & (dg < 1)
+            for cf in (False, True):
+                for cg in (False, True):
+                    rows = np.nonzero(live & ((df < 0) == cf) & ((dg < 0) == cg))[0]
+                    if rows.size == 0:
+                        continue
+                    sf, sg = (-1.0 if cf else 1.0), (-1.0 if cg else 1.0)
+                    a, c = sf * df[rows], sg * dg[rows]
+                    ok = a * a + c * c < 1.0
+                    # corner term +C(n_f, n_g), expanded by complements
+                    sign = 1.0 if cf == cg else -1.0
+                    r = rows[ok]
+                    for lst, val in zip(cor, (r, np.full(r.size, f), np.full(r.size, g),
+                                              np.full(r.size, sf), np.full(r.size, sg),
+                                              a[ok], c[ok], np.full(r.size, sign)), strict=True):
+                        lst.append(val)
+                    if cf and cg:  # D - S(-n_f) - S(-n_g) + C(-,-)
+                        np.add.at(full, rows, 1.0)
+                        add_seg(rows, f, -1.0, -df[rows], -1.0)
+                        add_seg(rows, g, -1.0, -dg[rows], -1.0)
+                    elif cf:  # S_g - C(-n_f, n_g)
+                        add_seg(rows, g, 1.0, dg[rows], 1.0)
+                    elif cg:  # S_f - C(n_f, -n_g)
+                        add_seg(rows, f, 1.0, df[rows], 1.0)
+    seg = [np.concatenate(x) if x else np.zeros(0) for x in seg]
+    cor = [np.concatenate(x) if x else np.zeros(0) for x in cor]
+    return full, seg, cor
+
+
+def _scatter(n_rows: int, rows: np.ndarray, coef: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """sum over requests of coef * values into their rows: (n_rows,) + values.shape[1:]."""
+    m = rows.size
+    mat = sparse.csr_matrix((coef, (rows.astype(np.int64), np.arange(m))), shape=(n_rows, m))
+    flat = np.ascontiguousarray(values).reshape(m, -1)
+    if np.iscomplexobj(flat):
+        flat = flat.view(np.float64)
+        return (mat @ flat).view(np.complex128).reshape((n_rows,) + values.shape[1:])
+    return (mat @ flat).reshape((n_rows,) + values.shape[1:])
+
+
+# --------------------------------------------------------------------------- geometry
+def _psi_nodes(n_nodes: int):
+    psi = 0.5 * math.pi * _rule(n_nodes)[0]
+    return psi, np.cos(psi), np.sin(psi)
+
+
+def _psi_weights(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Cumulative psi weights of each voxel piece: (n, k, M)."""
+    n, k1 = t_edges.shape
+    safe = np.where(y_half > 0, y_half, 1.0)[:, None]
+    lim = np.where(y_half[:, None] > 0, np.clip(t_edges / safe, -1.0, 1.0), 0.0)
+    s_lim = np.arcsin(lim) * (2.0 / math.pi)
+    q = np.matmul(_legendre_integrals(s_lim.ravel(), n_nodes).T.reshape(n, k1, n_nodes),
+                  _rule(n_nodes)[2])
+    return q[:, 1:] - q[:, :-1]
+
+
+def _segment_geometry(d, n_nodes):
+    psi, cos_psi, sin_psi = _psi_nodes(n_nodes)
+    y_half = np.sqrt(np.maximum(1.0 - d * d, 0.0))
+    yc = y_half[:, None] * cos_psi[None, :]  # Y cos(psi) = sqrt(rho^2 - d^2)
+    rho2 = d[:, None] ** 2 + yc * yc
+    theta_d = np.arctan2(yc, d[:, None])  # acos(d / rho)
+    return y_half, y_half[:, None] * sin_psi[None, :], np.sqrt(rho2), rho2, yc, theta_d
+
+
+def _corner_geometry(d_a, d_c, n_nodes):
+    psi, cos_psi, sin_psi = _psi_nodes(n_nodes)
+    y_half = np.sqrt(np.maximum(1.0 - d_a * d_a - d_c * d_c, 0.0))
+    yc = y_half[:, None] * cos_psi[None, :]
+    rho2 = d_a[:, None] ** 2 + d_c[:, None] ** 2 + yc * yc
+    rho = np.sqrt(rho2)
+    safe = np.where(rho > 0, rho, 1.0)
+    th_lo = np.arcsin(np.clip(d_c[:, None] / safe, 0.0, 1.0))
+    th_hi = np.arccos(np.clip(d_a[:, None] / safe, 0.0, 1.0))
+    return y_half, y_half[:, None] * sin_psi[None, :], rho, rho2, yc, th_lo, np.maximum(
+        th_hi, th_lo)
+
+
+# --------------------------------------------------------------------------- volumes
+def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int = 32
+                           ) -> np.ndarray:
+    """Volume fraction to add to each slab piece for the part inside the bar: (n, k).
+
+    Closed-form slice areas (circular segments and corners) integrated over psi;
+    32 nodes give ~2e-10 (worst of 2000 random spheres against 256 nodes).
+    """
+    n, k1 = t_edges.shape
+    full, (s_rows, _, _, s_d, s_coef), cor = _requests(faces)
+    out = np.zeros((n, k1 - 1))
+    if s_rows.size:
+        y_half, _, _, rho2, yc, theta_d = _segment_geometry(s_d, n_nodes)
+        area = rho2 * theta_d - s_d[:, None] * yc  # circular segment
+        vals = area * yc * (0.5 * math.pi * _NORM)
+        w = _psi_weights(y_half, t_edges[s_rows.astype(np.int64)], n_nodes)
+        out += _scatter(n, s_rows, s_coef, np.einsum("nkm,nm->nk", w, vals))
+    c_rows, _, _, _, _, c_a, c_c, c_coef = cor
+    if c_rows.size:
+        y_half, _, rho, rho2, yc, lo, hi = _corner_geometry(c_a, c_c, n_nodes)
+        area = (rho2 * (0.5 * (hi - lo) - 0.25 * (np.sin(2 * hi) - np.sin(2 * lo)))
+                - c_c[:, None] * rho * (np.cos(lo) - np.cos(hi)))
+        vals = area * yc * (0.5 * math.pi * _NORM)
+        w = _psi_weights(y_half, t_edges[c_rows.astype(np.int64)], n_nodes)
+        out += _scatter(n, c_rows, c_coef, np.einsum("nkm,nm->nk", w, vals))
+    frac_full = _full_fraction(t_edges)
+    return out + full[:, None] * frac_full
+
+
+def _full_fraction(t_edges: np.ndarray) -> np.ndarray:
+    """Slab volume fractions of the unit ball between the edges: (n, k)."""
+    cap = 0.75 * (t_edges - t_edges**3 / 3.0)
+    return cap[:, 1:] - cap[:, :-1]
+
+
+# --------------------------------------------------------------------------- signals
+# Up to this many amplitude nodes the face terms use equispaced (midpoint) nodes in
+# s/s_max, whose phasors come from one complex exponential and a recurrence; the
+# Lebesgue constant there is < 1e5 (rounding stays below 1e-11). Beyond, Chebyshev.
+_EQUISPACED_MAX = 24
+
+
+@lru_cache(maxsize=64)
+def _equispaced_rule(n: int, targets: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Midpoint nodes (2i+1)/n - 1 on [-1, 1] and the folded interpolation matrix."""
+    pts = (2 * np.arange(n) + 1) / n - 1.0  # ascending, pts[n-1-i] = -pts[i]
+    diff = pts[:, None] - pts[None, :]
+    np.fill_diagonal(diff, 1.0)
+    bary = 1.0 / np.prod(diff, axis=1)
+    tgt = np.asarray(targets)
+    d = tgt[:, None] - pts[None, :]
+    hit = np.abs(d) < 1e-14
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = bary[None, :] / d
+        mat = c / c.sum(axis=1, keepdims=True)
+    rows = hit.any(axis=1)
+    mat[rows] = hit[rows].astype(float)
+    half = n // 2
+    pos = mat[:, half:]  # the positive nodes, ascending
+    neg = mat[:, half - 1::-1]  # neg[:, i] multiplies the value at -pts[half + i]
+    fold = np.zeros((2 * half, 2 * tgt.size))
+    fold[:half, 0::2] = (pos + neg).T
+    fold[half:, 1::2] = (pos - neg).T
+    return pts[half:].copy(), fold
+
+
+def _amplitudes(mags: np.ndarray, n_nodes: int):
+    """Amplitudes to evaluate at and the fold back to ``mags`` (None: direct)."""
+    s_max = float(mags.max())
+    if n_nodes // 2 < mags.size and s_max > 0:
+        rule = _equispaced_rule if n_nodes <= _EQUISPACED_MAX else _sigma_rule
+        sig, fold = rule(n_nodes, tuple(mags / s_max))
+        return s_max * sig, fold
+    return mags, None
+
+
+def _integrate(values, y_half, t_edges, n_nodes, fold, n_mag):
+    """Amplitude-first psi-node values (S, n, M) complex -> voxel pieces (n, k, n_mag)."""
+    dq = _psi_weights(y_half, t_edges, n_nodes)  # (n, k, M)
+    vals = np.moveaxis(values, 0, -1)  # (n, M, S)
+    re = np.matmul(dq, np.ascontiguousarray(vals.real))
+    im = np.matmul(dq, np.ascontiguousarray(vals.imag))
+    if fold is None:
+        out = np.empty(re.shape[:2] + (2 * n_mag,))
+        out[..., 0::2] = re
+        out[..., 1::2] = im
+    else:
+        out = np.matmul(np.concatenate([re, im], axis=-1), fold)
+    return out.view(np.complex128)
+
+
+def _chord_sum(base, phase, chord, svals):
+    """sum over tau of base exp(i s phase) sinc(s chord), amplitude first: (S, n, M).
+
+    base, phase, chord: (n, M, T). The phasors come from :func:`phasors`, which uses a
+    recurrence for the equispaced amplitude nodes.
+    """
+    e = phasors(phase, svals, mags_first=True)  # (S, n, M, T)
+    arg = svals[:, None, None, None] * chord
+    sinc = np.divide(phasors(chord, svals, mags_first=True).imag, arg, out=np.ones_like(arg),
+                     where=arg != 0.0)
+    sinc *= base
+    e *= sinc
+    return e.sum(axis=-1)
+
+
+def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
+    """Segment beyond n.r = d (0 <= d < 1, unit ball) in every voxel piece: (n, k, n_mag).
+
+    b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
+    """
+    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
+    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
+    theta = theta_d[:, :, None] * tau  # (n, M, T)
+    x_c = 0.5 * (1.0 + d)  # phases about the segment's middle: smaller amplitude bandwidth
+    x = rho[:, :, None] * np.cos(theta) - x_c[:, None, None]
+    c = rho[:, :, None] * np.sin(theta)  # chord half-length
+    # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
+    base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
+    phase = b_q[:, None, None] * eta[:, :, None] + k_n[:, None, None] * x
+    values = _chord_sum(base, phase, k_t[:, None, None] * c, svals)
+    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
+    out *= np.exp(1j * (k_n * x_c)[:, None, None] * mags)
+    return out
+
+
+def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
+    """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
+    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
+    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
+    span = th_hi - th_lo
+    theta = th_lo[:, :, None] + span[:, :, None] * tau
+    # phases about the middle of the corner's bounding box
+    a_c = 0.5 * (d_a + np.sqrt(np.maximum(1.0 - d_c * d_c, 0.0)))
+    c_c = 0.5 * (d_c + np.sqrt(np.maximum(1.0 - d_a * d_a, 0.0)))
+    a = rho[:, :, None] * np.cos(theta) - a_c[:, None, None]
+    top = rho[:, :, None] * np.sin(theta)
+    height = np.maximum(top - d_c[:, None, None], 0.0)  # c from d_c to the circle
+    mid = 0.5 * (top + d_c[:, None, None])
+    # height * (rho sin theta dtheta) * span w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
+    base = height * top * (span * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
+    phase = (b_q[:, None, None] * eta[:, :, None] + k_a[:, None, None] * a
+             + k_c[:, None, None] * (mid - c_c[:, None, None]))
+    values = _chord_sum(base, phase, 0.5 * k_c[:, None, None] * height, svals)
+    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
+    out *= np.exp(1j * (k_a * a_c + k_c * c_c)[:, None, None] * mags)
+    return out
+
+
+def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
+                    tol: float = 1e-8) -> np.ndarray:
+    """Correction turning full-slice voxel pieces into pieces inside the bar.
+
+    Parameters
+    ----------
+    b_q, b_x, b_z : ndarray, shape (n,)
+        b R along e_q, e_x, e_z at unit amplitude.
+    faces : ndarray, shape (4, n)
+        Outward distances of the faces +x, -x, +z, -z from the sphere centre in units of
+        R (the outside of face f is n_f.r > d_f, n_f = +e_x, -e_x, +e_z, -e_z).
+    t_edges : ndarray, shape (n, k + 1)
+        Voxel limits along e_q in units of R.
+    full : ndarray, complex, shape (n, k, n_mag)
+        The full-slice pieces (ball-slab integrals) of the same spheres.
+    mags : ndarray, shape (n_mag,)
+        Amplitude magnitudes multiplying b.
+    n_nodes : int, optional
+        Even Gauss-Legendre node count in psi and amplitude for every term; default
+        per term from its own phase bandwidth (:func:`term_nodes`).
+    tol : float
+        Target of the automatic node counts (absolute, units of one sphere).
+
+    Returns
+    -------
+    ndarray, complex, shape (n, k, n_mag)
+        Add to ``full`` for the pieces of ball ∩ slab ∩ bar.
+    """
+    n = faces.shape[1]
+    full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = _requests(faces)
+    out = full_coef[:, None, None] * full
+    s_max = float(np.max(mags)) if mags.size else 0.0
+    # (k_n, k_t) of each face: normals +x, -x, +z, -z; the tangent is the other axis
+    k_norm = np.stack([b_x, -b_x, b_z, -b_z])
+    k_tan = np.stack([b_z, b_z, b_x, b_x])
+    if s_rows.size:
+        r, f = s_rows.astype(np.int64), s_f.astype(np.int64)
+        kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
+        y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
+        reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
+        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
+            vals = _segment(b_q[r[i]], kn[i], kt[i], s_d[i], t_edges[r[i]], mags, m_psi, m_sig)
+            out += _scatter(n, s_rows[i], s_coef[i], vals)
+    c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
+    if c_rows.size:
+        r = c_rows.astype(np.int64)
+        f, g = c_f.astype(np.int64), c_g.astype(np.int64)
+        ka, kc = c_sf * k_norm[f, r], c_sg * k_norm[g, r]
+        y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
+        reach = (np.abs(b_q[r]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
+                 + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
+        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
+            vals = _corner(b_q[r[i]], ka[i], kc[i], c_a[i], c_c[i], t_edges[r[i]], mags,
+                           m_psi, m_sig)
+            out += _scatter(n, c_rows[i], c_coef[i], vals)
+    return out
+
+
+def _batches(reach: np.ndarray, n_nodes, tol: float):
+    """Group terms by (psi nodes, amplitude nodes): yields (indices, m_psi, m_sigma).
+
+    Amplitude nodes follow the term's phase bandwidth ``reach`` (|b.(r - r_c)| over the
+    term's region, times the largest amplitude); psi nodes also resolve the slice
+    geometry (at least :data:`_GEOMETRY_NODES`).
+    """
+    if n_nodes is not None:
+        yield np.arange(reach.size), int(n_nodes), int(n_nodes)
+        return
+    need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
+    m_sig = face_nodes(np.maximum(need, 8))
+    m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES))
+    key = m_psi * 10000 + m_sig
+    for k in np.unique(key):
+        idx = np.nonzero(key == k)[0]
+        m_p, m_s = int(k // 10000), int(k % 10000)
+        # batches of a few hundred kB: the (S, n, M, T) work arrays stay in cache
+        step = max(16, 400000 // (m_p * m_s * max(4, m_p // 4 + 2)))
+        for start in range(0, idx.size, step):
+            yield idx[start:start + step], m_p, m_s
+
+
+#: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
+_GEOMETRY_NODES = 14

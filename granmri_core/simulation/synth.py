@@ -1,0 +1,140 @@
+"""Synthetic scenes: the paper's idealised test of the signal model (its Section 4.1).
+
+:func:`idealised_scene` draws non-interacting spheres in a box with Gaussian
+translational and angular velocities that stay constant during encoding,
+sampled at 0.1 ms frames over 4.5 ms (the paper's simulated sequence). A scene
+simulated with :func:`granmri_core.simulation.simulate.simulate` reproduces the exact
+models of :mod:`granmri_core.signal.models` within Monte-Carlo error when the
+velocity components are independent (the paper's Figs. 4-5), and departs from
+them when omega_y = omega_z (its "correlated" case, Fig. 4b).
+
+Only the encoded component u_x and the angular velocities are drawn (u_y =
+u_z = 0, as in the paper), so the spheres do not move across the voxels along y.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import InputError
+from ..formats.hdf5 import Geometry, Trajectories
+
+__all__ = ["IDEALISED_DEFAULTS", "idealised_scene"]
+
+#: Defaults of the idealised scene (SI units).
+IDEALISED_DEFAULTS = {
+    "n_particles": 10000,
+    "radius": 0.3e-3,
+    "box_size": 10e-3,
+    "n_frames": 46,
+    "frame_interval": 1e-4,
+    "n_samples": 1,
+}
+
+
+def _non_negative(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(value) or value < 0:
+        raise InputError(name, value, "a finite number >= 0")
+    return float(value)
+
+
+def _positive(name: str, value) -> float:
+    if _non_negative(name, value) == 0:
+        raise InputError(name, value, "a finite number > 0")
+    return float(value)
+
+
+def _count(name: str, value, minimum: int = 1) -> int:
+    if (isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
+            or not math.isfinite(value) or int(value) != value or value < minimum):
+        raise InputError(name, value, f"an integer >= {minimum}")
+    return int(value)
+
+
+def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: float = 0.0,
+                    omega_var_z: float | None = None, omega_var_x: float = 0.0,
+                    correlated: bool = False, radius: float = 0.3e-3, box_size: float = 10e-3,
+                    n_frames: int = 46, frame_interval: float = 1e-4, n_samples: int = 1,
+                    rng=None) -> Trajectories:
+    """Non-interacting spheres with Gaussian, constant velocities (paper Section 4.1).
+
+    Parameters
+    ----------
+    n_particles : int
+        Spheres per sample.
+    variance : float
+        Variance <u_x^2> of the translational velocity along x (encoding), m^2/s^2.
+    omega_var : float
+        Variance of omega_y (and of omega_z unless ``omega_var_z``), rad^2/s^2.
+    omega_var_z : float, optional
+        Variance of omega_z, rad^2/s^2 (anisotropic scenes).
+    omega_var_x : float
+        Variance of omega_x, rad^2/s^2 (0, as in the paper; rotation about the
+        encoding axis alone does not change the phase).
+    correlated : bool
+        omega_z = sqrt(<w_z^2>/<w_y^2>) omega_y (perfectly correlated, the paper's
+        failing case) instead of independent draws.
+    radius : float
+        Sphere radius, m.
+    box_size : float
+        Edge of the cubic box [0, L]^3, m; centres are drawn at least ``radius``
+        from every face.
+    n_frames, frame_interval : int, float
+        Frames per sample and their spacing, s (46 x 0.1 ms: 4.5 ms).
+    n_samples : int
+        Independent draws (samples).
+    rng : numpy.random.Generator or int or None
+
+    Returns
+    -------
+    Trajectories
+        Geometry ``box``; positions x0 + v t, constant omega, ``velocity`` set.
+    """
+    n = _count("n_particles", n_particles)
+    var_u = _non_negative("variance", variance)
+    var_y = _non_negative("omega_var", omega_var)
+    var_z = var_y if omega_var_z is None else _non_negative("omega_var_z", omega_var_z)
+    var_x = _non_negative("omega_var_x", omega_var_x)
+    r = _positive("radius", radius)
+    size = _positive("box_size", box_size)
+    if size <= 2 * r:
+        raise InputError("box_size", size, f"> 2 radius = {2 * r:g} m")
+    n_f = _count("n_frames", n_frames, 2)
+    dt = _positive("frame_interval", frame_interval)
+    n_s = _count("n_samples", n_samples)
+    if correlated and var_y == 0 and var_z > 0:
+        raise InputError("omega_var", var_y, "> 0 for a correlated scene (omega_z follows omega_y)")
+    gen = np.random.default_rng(rng)
+
+    t = np.arange(n_f) * dt
+    x0 = gen.uniform(r, size - r, (n_s, n, 3))
+    v = np.zeros((n_s, n, 3))
+    v[..., 0] = gen.normal(0.0, math.sqrt(var_u), (n_s, n))
+    w = np.zeros((n_s, n, 3))
+    w[..., 0] = gen.normal(0.0, math.sqrt(var_x), (n_s, n))
+    w[..., 1] = gen.normal(0.0, math.sqrt(var_y), (n_s, n))
+    if correlated:
+        w[..., 2] = w[..., 1] * (math.sqrt(var_z / var_y) if var_y > 0 else 0.0)
+    else:
+        w[..., 2] = gen.normal(0.0, math.sqrt(var_z), (n_s, n))
+    position = x0[:, None] + t[None, :, None, None] * v[:, None]
+    omega = np.broadcast_to(w[:, None], position.shape).copy()
+    velocity = np.broadcast_to(v[:, None], position.shape).copy()
+    attrs = {
+        "generator": "granmri synth idealised",
+        "description": "non-interacting spheres, Gaussian velocities constant during "
+                       "encoding (Clarke et al. 2019, Section 4.1)",
+        "variance_m2_per_s2": var_u, "omega_var_x_rad2_per_s2": var_x,
+        "omega_var_y_rad2_per_s2": var_y, "omega_var_z_rad2_per_s2": var_z,
+        "correlated": bool(correlated), "frame_interval_s": dt,
+    }
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        attrs["seed"] = int(rng)
+    return Trajectories(time=np.broadcast_to(t, (n_s, n_f)).copy(), position=position,
+                        omega=omega, radius=np.full(n, r),
+                        geometry=Geometry("box", box_min=(0.0, 0.0, 0.0),
+                                          box_max=(size, size, size)),
+                        velocity=velocity, attrs=attrs)

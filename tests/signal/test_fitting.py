@@ -1,0 +1,206 @@
+"""Vectorised fits: models against mpmath / finite differences, LM against truth."""
+
+from __future__ import annotations
+
+import mpmath as mp
+import numpy as np
+import pytest
+
+from granmri_core.processing.prepare import fit_line, merge_p, phase_slope_estimate, wrap
+from granmri_core.signal import fitting, models
+
+P64 = np.linspace(-318.0, 318.0, 64)
+R = 0.25e-3
+
+
+@pytest.mark.parametrize("c", [-40.0, -3.0, -0.6, -0.4, -1e-4, 0.0, 1e-9, 0.3, 0.49, 0.51,
+                               2.0, 30.0, 1e3, 1e6, 1e8])
+def test_rotation_factor_matches_mpmath(c):
+    f, df = fitting.rotation_factor(np.array([c]), derivative=True)
+    with mp.workdps(40):
+        ref = float(mp.hyp1f1(1, mp.mpf(5) / 2, -mp.mpf(c)))
+        dref = float(-mp.mpf(2) / 5 * mp.hyp1f1(2, mp.mpf(7) / 2, -mp.mpf(c)))
+    assert f[0] == pytest.approx(ref, rel=1e-13)
+    assert df[0] == pytest.approx(dref, rel=1e-10 if c < 1e6 else 1e-7)
+
+
+def test_rotation_factor_equals_models_for_positive_c():
+    c = np.logspace(-6, 8, 300)
+    radius = 1.0
+    p = np.sqrt(2 * c)
+    assert np.allclose(fitting.rotation_factor(c), models.rotation_attenuation(p, radius, 1.0),
+                       rtol=1e-13, atol=0)
+
+
+@pytest.mark.parametrize("model,total", [("parabola", False), ("gaussian", False),
+                                         ("rotation", False), ("rotation", True)])
+def test_jacobian_matches_finite_differences(model, total):
+    theta = np.array([[1.3, 2.1e-5, 800.0], [0.7, 4e-6, 20.0]])
+    f, jac = fitting.model_curve(model, P64, *theta.T, R, jacobian=True, total=total)
+    steps = (1e-6, 1e-11, 1e-3)
+    for k in range(3 if model == "rotation" else 2):
+        up, dn = theta.copy(), theta.copy()
+        up[:, k] += steps[k]
+        dn[:, k] -= steps[k]
+        num = (fitting.model_curve(model, P64, *up.T, R, total=total)
+               - fitting.model_curve(model, P64, *dn.T, R, total=total)) / (2 * steps[k])
+        assert np.allclose(jac[k], num, rtol=1e-5, atol=1e-9 * np.max(np.abs(num)))
+
+
+def test_rotation_curve_matches_models_signal():
+    f = fitting.model_curve("rotation", P64, 1.0, 2e-5, 1500.0, R)
+    assert np.allclose(f[0] if f.ndim > 1 else f, models.signal(P64, 0.0, 2e-5, R, 1500.0).real,
+                       rtol=1e-12)
+
+
+@pytest.mark.parametrize("model,free,truth", [
+    ("gaussian", (True, True, False), (1.0, 3e-5, 0.0)),
+    ("parabola", (True, True, False), (0.9, 1e-5, 0.0)),
+    ("rotation", (True, False, True), (1.1, 0.0, 1200.0)),
+    ("rotation", (True, True, True), (1.0, 2e-5, 1500.0)),
+])
+def test_noise_free_fits_recover_truth(model, free, truth):
+    a, v, w = truth
+    if model == "parabola":
+        y = a * (1 - 0.5 * P64**2 * v)
+    else:
+        y = a * models.signal(P64, 0.0, v, R, w).real
+    y = np.tile(y, (3, 1))
+    res = fitting.fit_curves(model, P64, y, np.full(y.shape, 1e10), radius=R, free=free)
+    assert res.ok.all()
+    assert np.allclose(res.params[:, 0], a, rtol=1e-8)
+    assert np.allclose(res.params[:, 1], v, rtol=1e-7, atol=1e-15)
+    assert np.allclose(res.params[:, 2], w, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("model,free,truth,total", [
+    ("gaussian", (True, True, False), (1.0, 2e-5, 0.0), False),
+    ("rotation", (True, False, True), (1.0, 0.0, 1000.0), False),
+    ("rotation", (True, True, True), (1.0, 2e-5, 1000.0), True),
+])
+def test_fit_errors_are_calibrated(model, free, truth, total):
+    """z-scores over 400 noise realisations: mean 0 and std 1 within 4 sigma of sampling."""
+    rng = np.random.default_rng(11)
+    a, v, w = truth
+    n, sigma = 400, 0.01
+    y = models.signal(P64, 0.0, v, R, w).real + rng.normal(0, sigma, (n, 64))
+    res = fitting.fit_curves(model, P64, y, np.full(y.shape, sigma**-2), radius=R, free=free,
+                             total=total)
+    assert res.ok.all()
+    target = np.array([a, v + (0.4 * R**2 * w if total else 0.0), w])
+    z = (res.params - target) / np.where(res.errors > 0, res.errors, 1.0)
+    for k in np.flatnonzero(free):
+        assert abs(z[:, k].mean()) < 4 / np.sqrt(n)
+        assert abs(z[:, k].std() - 1) < 4 / np.sqrt(2 * n)
+    chi2_red = res.chi2 / res.dof
+    assert abs(chi2_red.mean() - 1) < 0.03
+
+
+def test_zero_weights_equal_fitting_the_subset():
+    rng = np.random.default_rng(2)
+    y = models.signal(P64, 0, 3e-5).real + rng.normal(0, 0.01, (5, 64))
+    w = np.full(y.shape, 1e4)
+    keep = np.abs(P64) <= 150
+    wz = np.where(keep, w, 0.0)
+    full = fitting.fit_curves("gaussian", P64, y, wz)
+    sub = fitting.fit_curves("gaussian", P64[keep], y[:, keep], w[:, keep])
+    assert np.allclose(full.params, sub.params, rtol=1e-9)
+    assert np.allclose(full.cov, sub.cov, rtol=1e-7)
+    assert (full.n_points == keep.sum()).all()
+
+
+def test_prior_interpolates_between_fixed_and_free():
+    rng = np.random.default_rng(3)
+    y = models.signal(P64, 0, 2e-5, R, 800.0).real + rng.normal(0, 0.01, (4, 64))
+    w = np.full(y.shape, 1e4)
+    fixed = np.array([1.0, 2e-5, 0.0])
+    r_fix = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, False, True),
+                               fixed=fixed)
+    tight = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, True, True),
+                               prior_mean=fixed, prior_sd=np.array([np.inf, 1e-12, np.inf]))
+    loose = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, True, True),
+                               prior_mean=fixed, prior_sd=np.array([np.inf, 1.0, np.inf]))
+    free = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, True, True),
+                              total=False)
+    assert np.allclose(tight.params[:, 2], r_fix.params[:, 2], rtol=1e-6)
+    assert np.allclose(loose.params[:, 2], free.params[:, 2], rtol=1e-5)
+    # one pseudo-observation: one more degree of freedom than the free fit
+    assert (tight.dof == free.dof + 1).all()
+
+
+def test_unresolved_parameter_is_reported_not_fatal():
+    """Joint fit at W = 0: W is only resolved at second order; T stays determined."""
+    y = np.tile(models.signal(P64, 0, 2e-5).real, (2, 1))
+    res = fitting.fit_curves("rotation", P64, y, np.full(y.shape, 1e24), radius=R,
+                             free=(True, True, True), total=True, max_iter=80)
+    assert np.isfinite(res.cov[:, 1, 1]).all()
+    assert np.allclose(res.params[:, 1], 2e-5, rtol=1e-6)
+
+
+def test_inverse_small_matches_numpy():
+    rng = np.random.default_rng(4)
+    for k in (1, 2, 3):
+        a = rng.normal(size=(50, k, k))
+        m = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(k)
+        inv, det = fitting._inverse_small(m)
+        assert np.allclose(inv, np.linalg.inv(m), rtol=1e-9, atol=1e-12)
+        assert np.allclose(det, np.linalg.det(m), rtol=1e-9)
+
+
+def test_window_grid_keeps_small_windows_and_the_widest():
+    absp = np.abs(P64)
+    grid = fitting.window_grid(absp, 5, 16)
+    levels = np.unique(absp)
+    assert len(grid) <= 16 and grid[-1] == absp.max()
+    assert np.count_nonzero(absp <= grid[0]) >= 5
+    assert np.array_equal(grid[:3], levels[levels >= grid[0]][:3])
+    assert np.all(np.diff(grid) > 0)
+    assert fitting.window_grid(absp, 100, 16).size == 0
+
+
+def test_plateau_index_stops_at_drift():
+    n_w = 10
+    err = np.linspace(1.0, 0.1, n_w)[None].repeat(3, 0)
+    vals = np.zeros((3, n_w))
+    vals[1, 6:] = np.array([5.0, 6.0, 7.0, 8.0])      # drift from window 6 on
+    vals[2, 4] = np.nan                               # broken fit at window 4
+    idx, cons = fitting.plateau_index(vals, err, n_sigma=3.0, rel_tol=0.0)
+    assert idx.tolist() == [n_w - 1, 5, 3]
+    assert cons[0].all()
+    # noise-free: only rel_tol protects
+    nf = np.array([[1.0, 1.001, 1.004, 1.02, 1.05]])
+    idx, _ = fitting.plateau_index(nf, np.zeros_like(nf), rel_tol=0.01)
+    assert idx[0] == 2
+
+
+def test_fit_line_matches_polyfit():
+    rng = np.random.default_rng(5)
+    x = np.sort(rng.uniform(-300, 300, 40))
+    y = 0.3 + 0.02 * x + rng.normal(0, 0.1, (2, 40))
+    w = rng.uniform(0.5, 2.0, (2, 40))
+    b0, b1, vb0, vb1, _, _, n = fit_line(x, y, w)
+    for i in range(2):
+        coef, cov = np.polyfit(x, y[i], 1, w=np.sqrt(w[i]), cov="unscaled")
+        assert b1[i] == pytest.approx(coef[0], rel=1e-10)
+        assert b0[i] == pytest.approx(coef[1], rel=1e-10)
+        assert vb1[i] == pytest.approx(cov[0, 0], rel=1e-8)
+    assert (n == 40).all()
+
+
+def test_phase_slope_unwraps_13_rad():
+    v = np.array([0.041, -0.041, 0.0, 0.02])
+    s = np.exp(1j * (0.9 + np.outer(v, P64))) * models.translation_attenuation(P64, 2e-5)
+    phi0, slope = phase_slope_estimate(P64, s)
+    assert np.max(np.abs(v) * P64.max()) > 13
+    assert np.allclose(slope, v, rtol=1e-12, atol=1e-15)
+    assert np.allclose(wrap(phi0 - 0.9), 0, atol=1e-12)
+
+
+def test_merge_p_sorts_and_averages_duplicates():
+    p = np.array([30.0, -10.0, 10.0, 0.0, 30.0, -0.0, 10.0 + 1e-12])
+    s = np.array([[1, 2, 3, 4, 5, 6, 7]], dtype=complex)
+    pu, mult, merged = merge_p(p, s)
+    assert np.allclose(pu, [-10.0, 0.0, 10.0, 30.0], rtol=1e-12, atol=0)
+    assert pu[1] == 0.0
+    assert mult.tolist() == [1, 2, 2, 2]
+    assert np.allclose(merged[0], [2, 5, 5, 3])
