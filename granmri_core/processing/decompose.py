@@ -27,6 +27,7 @@ __all__ = [
     "read_translational_profile",
     "interpolate_translational",
     "linear_decomposition",
+    "rolling_cross_term",
 ]
 
 _POSITION_NAMES = ("position_mm",)
@@ -233,3 +234,44 @@ def linear_decomposition(total, total_err, translational, translational_err, rad
     if np.any(scale <= 0) or not math.isfinite(float(np.max(scale))):
         raise InputError("radius", radius, "a positive particle radius (m)")
     return rot / scale, rot_err / scale, rot, rot_err
+
+
+#: Relative uncertainty given to the rolling assumption's cross term (the bundled d060 scene's
+#: measured mean spin is about 0.6 of half the vorticity in the shear band: SPEC section 8).
+CROSS_TERM_REL_ERR = 0.5
+
+
+def rolling_cross_term(position, velocity, radius):
+    """Cross term 2 Cov(v_c, (omega x r0)_x) of the second cumulant, grains rolling with the flow.
+
+    Parameters
+    ----------
+    position : ndarray, shape (n_voxel,)
+        Voxel centres along the profile axis, m.
+    velocity : ndarray, shape (n_voxel,)
+        Mean velocity profile, m/s (NaN where unknown).
+    radius : float
+        Grain radius R, m.
+
+    Returns
+    -------
+    cross, cross_err : ndarray, shape (n_voxel,)
+        2 gamma_dot omega_z_mean R^2 / 5 with omega_z_mean = -gamma_dot / 2 (rolling at half the
+        vorticity), i.e. -gamma_dot^2 R^2 / 5, m^2/s^2, and its assumed uncertainty
+        (:data:`CROSS_TERM_REL_ERR` of it).
+
+    Notes
+    -----
+    SPEC section 8: a spin at body point r0 of a grain moves at v_c + (omega x r0)_x; with grain
+    centres uniformly dense around a voxel and a locally linear profile (shear rate gamma_dot =
+    dv/dy), the spin-binned covariance of v_c and -omega_z r0_y is gamma_dot omega_z_mean R^2 / 5.
+    gamma_dot is the central difference of the measured velocity profile.
+    """
+    y = np.asarray(position, dtype=np.float64)
+    v = np.asarray(velocity, dtype=np.float64)
+    if len(y) < 2:
+        shear = np.full(len(y), np.nan)
+    else:
+        shear = np.gradient(v, y)
+    cross = -(shear**2) * float(radius) ** 2 / 5.0
+    return cross, CROSS_TERM_REL_ERR * np.abs(cross)

@@ -36,9 +36,11 @@ from ..formats.hdf5 import PFGSignal, read_signal
 from ..signal import fitting
 from .decompose import (
     TranslationalProfile,
+    CROSS_TERM_REL_ERR,
     interpolate_translational,
     linear_decomposition,
     read_translational_profile,
+    rolling_cross_term,
 )
 from .prepare import fit_line, prepare_signal, unwrap_against_line, wrap
 from .profile import FLAGS, OK, Profile, read_profile_csv
@@ -46,6 +48,10 @@ from .windows import CHI2_PVALUE as _CHI2_PVALUE
 from .windows import fit_windows as _fit_windows
 from .windows import misfit_pvalue as _misfit_pvalue
 from .windows import scan_grid as _grid
+from .cumulant_scan import scan_cumulants
+
+#: Models :func:`process` accepts: the batch-fit models and the cumulant estimator.
+MODELS = (*fitting.MODELS, "cumulant")
 
 __all__ = ["FLAGS", "Profile", "process", "read_profile_csv"]  # Profile & co re-exported
 
@@ -57,7 +63,8 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             fit_on: str = "real", noise_sigma=None, *, joint: bool | None = None,
             amplitude: str = "free", n_sigma: float = 4.0, rel_tol: float = 0.01,
             min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
-            s0_points: int = 6, model_tol: float = 1e-3) -> Profile:
+            s0_points: int = 6, model_tol: float = 1e-3,
+            n_sigma_cumulant: float = 3.0) -> Profile:
     """Velocity, variance, fit window, errors (and rotation) per voxel of a PFG signal.
 
     Parameters
@@ -66,9 +73,13 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         S(y, p), shape (n_voxel, n_p); p in any order, duplicates allowed.
     p_max : float, optional
         Fixed fit window |p| <= p_max, s/m; default: automatic (module notes).
-    model : {"gaussian", "parabola", "rotation"}
-        Attenuation model: exp(-p^2 V/2) (Eq. 6), 1 - p^2 V/2 (Eq. 7/13), or
-        exp(-p^2 <u^2>/2) Rot(p; R, <omega^2>) with the exact isotropic Rot.
+    model : {"gaussian", "parabola", "rotation", "cumulant"}
+        Attenuation model: exp(-p^2 V/2) (Eq. 6), 1 - p^2 V/2 (Eq. 7/13),
+        exp(-p^2 <u^2>/2) Rot(p; R, <omega^2>) with the exact isotropic Rot, or the cumulant
+        estimator (:mod:`~granmri_core.processing.cumulant_scan`): the second cumulant k2 of
+        the spin velocities with k4 as a nuisance where the data need it, the window and order
+        chosen per voxel with the truncation error in the uncertainty, the excess kurtosis,
+        and the velocity as the first cumulant.
     radius : float, optional
         Particle radius R, m; default the file's ``particle_radius_m``. Needed by
         ``rotation`` and by a decomposition.
@@ -101,7 +112,10 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     s0_points : int
         Lowest-|p| points of the S0 estimate when p = 0 was not sampled.
     model_tol : float
-        Misfits below this fraction of S0 are not flagged (noise-free data).
+        Misfits below this fraction of S0 are not flagged (noise-free data); for the cumulant
+        model, shifts below this fraction of k2 pass the truncation test.
+    n_sigma_cumulant : float
+        Truncation-test threshold of the cumulant model, in standard errors of the shift.
 
     Returns
     -------
@@ -126,15 +140,20 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     trans = _resolve_translational(translational)
     radius, radius_source = _resolve_radius(sig, radius, model == "rotation" or trans is not None)
     v_mode = _translation_mode(model, joint, trans, sig)
-    cfg.update(radius=radius, v_mode=v_mode)
+    cfg.update(radius=radius, v_mode=v_mode, n_sigma_cumulant=float(n_sigma_cumulant))
 
     # Diverging fits and near-total attenuation overflow to inf/NaN on purpose: such voxels
     # are flagged (fit_failed, low_snr, ...), so numpy's warnings would only be noise.
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=_check_noise(
-            noise_sigma, sig.n_voxel), min_snr=min_snr, s0_points=s0_points)
-        cfg["noise_dof"] = None if noise_sigma is not None else max(len(prep.p) - 2, 1)
+        noise, recorded = _noise_of(sig, _check_noise(noise_sigma, sig.n_voxel))
+        prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=noise,
+                              min_snr=min_snr, s0_points=s0_points)
+        if recorded:
+            prep.noise_method = ("recorded in the file (attrs noise_sigma: the noise the "
+                                 "simulation or acquisition added)")
+        cfg["noise_dof"] = None if noise is not None else max(len(prep.p) - 2, 1)
         settings = _settings(sig, cfg, prep, radius_source, trans)
+        settings["_position"] = sig.position
 
         trans_v = trans_err = covered = t_res = t_prep = None
         if isinstance(trans, PFGSignal):
@@ -163,6 +182,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
                                       "extrapolation to p = 0)")
         extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
                            flags, settings)
+        settings.pop("_position")
     return Profile(
         position=sig.position.copy(), velocity=res["velocity"], velocity_err=res["velocity_err"],
         variance=res["variance"], variance_err=res["variance_err"], p_max=res["p_max"],
@@ -171,14 +191,22 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         chi2_red=res["chi2_red"], p=prep.p, signal_normalised=res["normalised"],
         phase_unwrapped=res["phase_unwrapped"], velocity_pointwise=res["velocity_pointwise"],
         scan_p_max=res["grid"], scan_variance=res["scan_variance"],
-        scan_variance_err=res["scan_variance_err"], settings=settings, **extra)
+        scan_variance_err=res["scan_variance_err"], settings=settings,
+        **_cumulant_fields(res), **extra)
+
+
+def _cumulant_fields(res) -> dict:
+    if "kurtosis" not in res:
+        return {}
+    return {key: res[key] for key in ("kurtosis", "kurtosis_err", "cumulant_order",
+                                      "variance_truncation_err")}
 
 
 # --------------------------------------------------------------------------- validation
 def _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
                 max_windows, min_snr, s0_points, model_tol) -> dict:
-    if model not in fitting.MODELS:
-        raise InputError("model", model, f"one of {fitting.MODELS}")
+    if model not in MODELS:
+        raise InputError("model", model, f"one of {MODELS}")
     if fit_on not in ("real", "magnitude"):
         raise InputError("fit_on", fit_on, "'real' or 'magnitude'")
     if amplitude not in ("free", "fixed"):
@@ -209,6 +237,22 @@ def _check_noise(noise_sigma, n_voxel):
         raise InputError("noise_sigma", noise_sigma,
                          f"a finite non-negative number or {n_voxel} of them (signal units)")
     return arr
+
+
+def _noise_of(sig, noise_sigma):
+    """The noise to use: given, else recorded in the file's attrs, else None (estimate).
+
+    A simulated (or synthetic) signal records the noise it was given; its noise-free
+    mixture voxels have a real non-linear phase that an estimate from the data would count
+    as noise (issue: 0.2-11 % of S0 on the bundled noise-free files).
+    """
+    if noise_sigma is not None:
+        return noise_sigma, False
+    rec = sig.attrs.get("noise_sigma")
+    if isinstance(rec, (int, float, np.floating, np.integer)) and not isinstance(rec, bool) \
+            and np.isfinite(rec) and rec >= 0:
+        return np.float64(rec), True
+    return None, False
 
 
 def _resolve_translational(translational):
@@ -274,6 +318,11 @@ def _settings(sig, cfg, prep, radius_source, trans) -> dict:
     rule = ("fixed p_max" if cfg["p_max"] is not None else
             "auto: widest window j of the run from the smallest in which |V_j - V_i| <= "
             "max(n_sigma sqrt(err_i^2 - err_j^2), rel_tol |V_i|) for every smaller window i")
+    if cfg["model"] == "cumulant":
+        rule = ("cumulant: per voxel the (order, window) of smallest total error among those "
+                "where the next order moves k2 by <= n_sigma_cumulant sd + model_tol |k2| and "
+                "k2 agrees with every smaller window; truncation part in the error"
+                + ("; window fixed" if cfg["p_max"] is not None else ""))
     trans_src = None
     if isinstance(trans, TranslationalProfile):
         trans_src = trans.source
@@ -285,6 +334,7 @@ def _settings(sig, cfg, prep, radius_source, trans) -> dict:
         "n_sigma": cfg["n_sigma"], "rel_tol": cfg["rel_tol"], "min_points": cfg["min_points"],
         "max_windows": cfg["max_windows"], "min_snr": cfg["min_snr"],
         "model_tol": cfg["model_tol"], "chi2_pvalue": _CHI2_PVALUE,
+        "n_sigma_cumulant": cfg["n_sigma_cumulant"],
         "s0_method": prep.s0_method, "noise_method": prep.noise_method,
         "phase": "line phi0 + v p, unwrapped outward from p = 0 then against the line, "
                  "weights |S|^2/sigma^2, points above min_snr in the fit window",
@@ -305,6 +355,8 @@ def _free_params(cfg, v_mode):
 
 def _analyse(prep, cfg, prior=None) -> dict:
     """Fit one prepared signal: normalise, scan windows, velocity, flags."""
+    if cfg["model"] == "cumulant":
+        return _analyse_cumulant(prep, cfg)
     n_vox, n_u = prep.data.shape
     p, mult = prep.p, prep.mult
     model, v_mode = cfg["model"], cfg["v_mode"]
@@ -398,6 +450,73 @@ def _analyse(prep, cfg, prior=None) -> dict:
     return out
 
 
+def _analyse_cumulant(prep, cfg) -> dict:
+    """The cumulant estimator: k1 and k2 (+k4) per voxel, window and order by the rule."""
+    n_vox, n_u = prep.data.shape
+    p, mult = prep.p, prep.mult
+    flags = {name: np.zeros(n_vox, dtype=bool) for name in FLAGS}
+    s0, sigma = prep.s0, prep.sigma
+    with np.errstate(invalid="ignore"):
+        s0_ok = np.isfinite(s0) & (s0 > 0)
+        valid = ~prep.empty & np.isfinite(prep.velocity) & s0_ok
+        flags["empty"] = prep.empty.copy()
+        flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg["min_snr"] * sigma))
+    grid, fixed_index = _grid(p, cfg, 4)
+    out = _empty_result(n_vox, n_u, len(grid))
+    out.update(grid=grid, flags=flags, n_params=3)
+    for key in ("kurtosis", "kurtosis_err", "variance_truncation_err"):
+        out[key] = np.full(n_vox, np.nan)
+    out["cumulant_order"] = np.zeros(n_vox, dtype=int)
+    idx = np.flatnonzero(valid)
+    if len(grid) == 0:
+        flags["too_few_points"] |= ~prep.empty
+        return out
+    if len(idx) == 0:
+        return out
+    data = prep.data[idx]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unw = unwrap_against_line(p, np.angle(data), prep.phase_offset[idx], prep.velocity[idx])
+        sig = sigma[idx, None]
+        mag = np.abs(data)
+        weight = mult[None, :] * (s0[idx, None] / sig) ** 2
+        phase_w = np.where(mag * np.sqrt(mult) >= cfg["min_snr"] * sig,
+                           mult * (mag / sig) ** 2, 0.0)
+    cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid,
+                        n_sigma=cfg["n_sigma_cumulant"], rel_tol=cfg["model_tol"],
+                        fixed_index=fixed_index)
+    fail = ~cs.ok
+    flags["fit_failed"][idx] = fail
+    flags["truncation"][idx] = ~cs.admissible & ~fail
+    flags["nonlinear_phase"][idx] = cs.k1_nonlinear
+    pm = grid[cs.index]
+    inwin = np.abs(p)[None, :] <= pm[:, None] * (1 + 1e-12)
+    with np.errstate(invalid="ignore"):
+        dof = np.maximum(cs.dof, 1)
+        flags["zero_variance"][idx] = ~fail & (cs.k2 <= 2 * cs.k2_err)
+        phi0 = wrap(cs.offset)
+    out.update(p_max=_put(out["p_max"], idx, np.where(fail, np.nan, pm)),
+               n_points=_put(out["n_points"], idx, np.count_nonzero(inwin, axis=1)))
+    for key, value in (("variance", cs.k2), ("variance_err", cs.k2_err),
+                       ("amplitude", cs.amplitude), ("chi2_red", cs.chi2 / dof),
+                       ("velocity", cs.k1), ("velocity_err", cs.k1_err), ("phase_offset", phi0),
+                       ("kurtosis", cs.kurtosis), ("kurtosis_err", cs.kurtosis_err),
+                       ("variance_truncation_err", cs.k2_trunc_err),
+                       ("cumulant_order", cs.order)):
+        out[key][idx] = value
+    out["scan_variance"][idx] = cs.scan_k2
+    out["scan_variance_err"][idx] = cs.scan_err
+    out["params"][idx, 0] = cs.amplitude
+    out["params"][idx, 1] = cs.k2
+    out["params"][idx, 2] = 0.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ph = out["phase_offset"]
+        unw_all = unwrap_against_line(p, np.angle(prep.data), ph, out["velocity"]) - ph[:, None]
+        out["phase_unwrapped"] = unw_all
+        out["velocity_pointwise"] = np.where(p != 0, unw_all / np.where(p != 0, p, 1.0), np.nan)
+        out["normalised"] = prep.data * np.exp(-1j * ph)[:, None] / s0[:, None]
+    return out
+
+
 def _velocity(prep, idx, use, weight, cfg) -> dict:
     """Final phase line over the fit window; falls back to the preparation's points."""
     p, mult = prep.p, prep.mult
@@ -483,7 +602,25 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
                     out[key] = np.where(sep, out[key], np.nan)
                 weak = scale * out["omega_variance_err"] > np.abs(res["variance"])
                 flags["unseparated"] |= valid & (~sep | weak)
-    if isinstance(trans, PFGSignal):
+    if model == "cumulant" and trans is not None:
+        # second cumulants subtract exactly; what is left is rotation plus the cross term
+        cross, cross_err = rolling_cross_term(prep_position(settings), res["velocity"], radius)
+        with np.errstate(invalid="ignore"):
+            rot = res["variance"] - trans_v - cross
+            rot_err = np.sqrt(res["variance_err"]**2 + trans_err**2 + cross_err**2)
+        out["omega_variance"], out["omega_variance_err"] = rot / scale, rot_err / scale
+        out["translational_variance"] = trans_v.copy()
+        out["translational_variance_err"] = trans_err.copy()
+        out["cross_term"] = cross
+        flags["decomposition_failed"] |= np.isfinite(res["variance"]) & covered \
+            & ~np.isfinite(out["omega_variance"])
+        settings["decomposition"] = (
+            "second cumulants: <omega^2> = (k2_total - k2_translational - cross) / (0.4 R^2); "
+            "cross term from the measured shear rate, grains rolling at half the vorticity "
+            f"(-gamma_dot^2 R^2 / 5, +-{CROSS_TERM_REL_ERR:.0%} of it in the error); "
+            + ("translational k2 from the translational signal (same estimator)"
+               if isinstance(trans, PFGSignal) else "translational variance from the CSV"))
+    elif isinstance(trans, PFGSignal):
         ratio = _ratio_fit(cfg, prep, res, t_prep, t_res)
         with np.errstate(invalid="ignore"):
             out["omega_variance"] = ratio["total"] / scale
@@ -520,9 +657,14 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
     with np.errstate(invalid="ignore"):
         out["rotational_variance"] = scale * out["omega_variance"]
         out["rotational_variance_err"] = scale * out["omega_variance_err"]
+    out.pop("cross_term", None)
     for key in out:
         out[key] = np.asarray(out[key], dtype=np.float64).reshape(n_vox)
     return out
+
+
+def prep_position(settings) -> np.ndarray:
+    return settings["_position"]
 
 
 def _ratio_fit(cfg, prep, res, t_prep, t_res) -> dict:

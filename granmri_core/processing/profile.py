@@ -36,6 +36,9 @@ FLAGS = {
                      "errors scaled by sqrt(reduced chi-square)",
     "nonlinear_phase": "the phase is not linear in p beyond noise (skewed velocity "
                        "distribution?); velocity error scaled by sqrt(reduced chi-square)",
+    "truncation": "cumulant model: no window passed the truncation test (the next order moves "
+                  "the variance beyond its error even in the smallest window); value from the "
+                  "highest order in the smallest window, its error includes the shift",
     "zero_variance": "variance consistent with zero (e.g. wall-glued particles); value kept",
     "unseparated": "joint fit: the data do not separate <u^2> from <omega^2> (the error of "
                    "(2/5) R^2 <omega^2> exceeds the total variance; NaN where singular); "
@@ -89,6 +92,13 @@ class Profile:
     omega_variance(_err) : (n_voxel,) rad^2/s^2 or None
     u_omega_correlation : (n_voxel,) or None
         Correlation of fitted <u^2> and <omega^2> (rotation model with free or prior <u^2>).
+    kurtosis, kurtosis_err : (n_voxel,) or None
+        ``model="cumulant"``: excess kurtosis k4/k2^2 of the spin velocities (0 for a Gaussian
+        ensemble; heterogeneous agitation makes it positive, SPEC section 8) and its error.
+    cumulant_order : (n_voxel,) int or None
+        ``model="cumulant"``: even order chosen per voxel (1 Gaussian, 2 with k4).
+    variance_truncation_err : (n_voxel,) m^2/s^2 or None
+        ``model="cumulant"``: the truncation part of ``variance_err`` (next order's shift).
     settings : dict
         How the profile was made (JSON-serialisable).
     """
@@ -120,6 +130,10 @@ class Profile:
     omega_variance: np.ndarray | None = None
     omega_variance_err: np.ndarray | None = None
     u_omega_correlation: np.ndarray | None = None
+    kurtosis: np.ndarray | None = None
+    kurtosis_err: np.ndarray | None = None
+    cumulant_order: np.ndarray | None = None
+    variance_truncation_err: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -154,6 +168,11 @@ class Profile:
             cols["omega_variance_err_rad2_per_s2"] = self.omega_variance_err
         if self.u_omega_correlation is not None:
             cols["u_omega_correlation"] = self.u_omega_correlation
+        if self.kurtosis is not None:
+            cols["kurtosis"] = self.kurtosis
+            cols["kurtosis_err"] = self.kurtosis_err
+            cols["cumulant_order"] = self.cumulant_order.astype(int)
+            cols["variance_truncation_err_mm2_per_s2"] = self.variance_truncation_err * 1e6
         cols.update({"s0": self.s0, "noise_sigma": self.noise_sigma,
                      "phase_offset_rad": self.phase_offset, "amplitude": self.amplitude,
                      "chi2_red": self.chi2_red})

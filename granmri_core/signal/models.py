@@ -33,6 +33,7 @@ __all__ = [
     "apparent_rotational_variance",
     "translation_attenuation",
     "signal",
+    "heterogeneous_signal",
 ]
 
 #: Gyromagnetic ratio of 1H, rad s^-1 T^-1.
@@ -323,9 +324,61 @@ def signal(p, velocity=0.0, variance=0.0, radius=0.0, omega_var_y=0.0, omega_var
     Notes
     -----
     S/S0 = exp(i p v) exp(-p^2 <u^2>/2) Rot(p) (Eqs. 6, 11-12 with SPEC's exact Rot).
-    Rotation is real (Appendix A): it never shifts the phase.
+    Rot is real (Appendix A) for whole grains whose spins average to zero over the voxel:
+    then rotation never shifts the phase. In voxels thinner than a grain, a grain slice
+    spinning with a mean spin does shift it (its spins have a non-zero mean (omega x r0)_x;
+    SPEC section 8) - this model, like the paper's, does not describe that case.
     """
     p = np.asarray(p, dtype=np.float64)
     phase = np.exp(1j * p * np.asarray(velocity, dtype=np.float64))
     rot = rotation_attenuation(p, radius, omega_var_y, omega_var_z, n_nodes=n_nodes)
     return phase * translation_attenuation(p, variance) * rot
+
+
+def heterogeneous_signal(p, velocity=0.0, variance=0.0, radius=0.0, omega_var=0.0,
+                         log_sd=0.0, *, n_nodes: int = 48) -> np.ndarray:
+    """Exact ensemble signal of grains with lognormally distributed agitation.
+
+    Each grain carries a 'temperature' tau, lognormal with E[tau] = 1 and standard deviation
+    ``log_sd`` of ln tau; its translational and angular velocities are Gaussian with variances
+    tau <u^2> and tau <omega^2> (isotropic), so translation and rotation are correlated
+    through tau (SPEC section 8). The voxel holds whole grains.
+
+    Parameters
+    ----------
+    p : array_like
+        s/m.
+    velocity : array_like
+        Mean velocity, m/s.
+    variance : array_like
+        Ensemble-mean translational variance <u^2>, m^2/s^2.
+    radius : array_like
+        Grain radius, m.
+    omega_var : array_like
+        Ensemble-mean <omega^2>, rad^2/s^2.
+    log_sd : float
+        Standard deviation of ln tau (0: the homogeneous Gaussian ensemble).
+    n_nodes : int
+        Gauss-Hermite nodes of the quadrature over ln tau.
+
+    Returns
+    -------
+    ndarray of complex128
+
+    Notes
+    -----
+    S/S0 = exp(i p v) E_tau[exp(-p^2 tau <u^2>/2) Rot(p; R, tau <omega^2>)], with
+    ln tau = log_sd z - log_sd^2/2, z standard normal, by Gauss-Hermite quadrature (no Monte
+    Carlo). The second cumulant is <u^2> + (2/5) R^2 <omega^2> whatever ``log_sd``; for
+    rotation-free grains the excess kurtosis is 3 (exp(log_sd^2) - 1).
+    """
+    z, wz = np.polynomial.hermite_e.hermegauss(int(n_nodes))
+    wz = wz / wz.sum()
+    tau = np.exp(float(log_sd) * z - 0.5 * float(log_sd) ** 2)
+    p = np.asarray(p, dtype=np.float64)[..., None]
+    v2 = np.asarray(variance, dtype=np.float64)[..., None]
+    w2 = np.asarray(omega_var, dtype=np.float64)[..., None]
+    r = np.asarray(radius, dtype=np.float64)[..., None]
+    att = translation_attenuation(p, tau * v2) * rotation_attenuation(p, r, tau * w2)
+    mix = np.sum(wz * att, axis=-1)
+    return np.exp(1j * p[..., 0] * np.asarray(velocity, dtype=np.float64)) * mix

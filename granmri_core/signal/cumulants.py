@@ -1,0 +1,265 @@
+"""Cumulant fits of PFG signals: even cumulants from the attenuation, odd ones from the phase.
+
+The normalised signal of a voxel is the characteristic function of the spin displacements
+(per unit encoding, a velocity): S(p)/S0 = E[exp(i p v)]. Its logarithm is the cumulant series
+
+    ln S/S0 = i k1 p - k2 p^2/2 - i k3 p^3/6 + k4 p^4/24 + ... ,
+
+exact for any velocity distribution as p -> 0 (SPEC section 8): k1 is the volume-weighted
+mean spin velocity, k2 its variance (translation, rotation and their cross term together) and
+k4/k2^2 the excess kurtosis, which measures how heterogeneous the agitation in the voxel is
+(a Gaussian ensemble has 0, homogeneous isotropic rotation 9/7, a mixture of Gaussians
+3 Var(tau)/E[tau]^2 for variances proportional to tau).
+
+Vectorised over a batch of curves, arrays ``(n_batch, n_p)``; weights are inverse variances and
+a weight of 0 removes a point (that is how fit windows are expressed):
+
+- :func:`fit_even` - y = exp(c0 + sum_k c_k (p/s)^(2k)), k = 1..order, on the phase-corrected
+  real part, by Gauss-Newton from the log-linear solution (no Python loop over curves);
+- :func:`fit_odd` - phase(p) = b0 + sum_k b_k (p/s)^(2k-1), linear weighted least squares.
+
+``s`` is each curve's largest weighted |p|, so the coefficients are O(1) whatever the window.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["EvenFit", "OddFit", "fit_even", "fit_odd", "excess_kurtosis"]
+
+#: Signal-to-noise ratio below which a point does not enter the log-linear starting value.
+_START_SNR = 3.0
+_ITERATIONS = 12
+
+
+@dataclass(frozen=True)
+class EvenFit:
+    """Result of :func:`fit_even` (arrays of shape (n_batch,) unless noted).
+
+    Attributes
+    ----------
+    amplitude : ndarray
+        exp(c0): the fitted S/S0 at p = 0.
+    k2, k2_err : ndarray
+        Second cumulant (variance of the spin velocities), m^2/s^2, and its standard error.
+    k4, k4_err, cov24 : ndarray
+        Fourth cumulant, m^4/s^4 (NaN for order 1), its error and cov(k2, k4).
+    chi2 : ndarray
+        Weighted residual sum of squares.
+    dof : ndarray of int
+        Points used minus parameters.
+    ok : ndarray of bool
+        Finite parameters and covariance, enough points.
+    """
+
+    amplitude: np.ndarray
+    k2: np.ndarray
+    k2_err: np.ndarray
+    k4: np.ndarray
+    k4_err: np.ndarray
+    cov24: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    ok: np.ndarray
+
+
+@dataclass(frozen=True)
+class OddFit:
+    """Result of :func:`fit_odd` (arrays of shape (n_batch,)).
+
+    Attributes
+    ----------
+    offset : ndarray
+        b0, rad.
+    k1, k1_err : ndarray
+        First cumulant (mean spin velocity), m/s, and its standard error.
+    k3 : ndarray
+        Third cumulant, m^3/s^3 (NaN for order 1).
+    chi2 : ndarray
+    dof : ndarray of int
+    ok : ndarray of bool
+    """
+
+    offset: np.ndarray
+    k1: np.ndarray
+    k1_err: np.ndarray
+    k3: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    ok: np.ndarray
+
+
+def _scale(p, w):
+    """Largest |p| with weight > 0 per curve (1 where none)."""
+    s = np.max(np.where(w > 0, np.abs(p)[None, :], 0.0), axis=1)
+    return np.where(s > 0, s, 1.0)
+
+
+def _normal(w, jac, r):
+    """Normal equations J^T W J and J^T W r of a batch: (n, k, k) and (n, k)."""
+    wj = jac * w[..., None]
+    return np.matmul(wj.transpose(0, 2, 1), jac), np.matmul(wj.transpose(0, 2, 1),
+                                                            r[..., None])[..., 0]
+
+
+def _solve(m, g):
+    """Batched solve of m x = g with Jacobi scaling; singular systems give NaN."""
+    d = np.sqrt(np.abs(np.diagonal(m, axis1=1, axis2=2)))
+    good = np.all((d > 0) & np.isfinite(d), axis=1)
+    d = np.where(good[:, None], d, 1.0)
+    ms = m / (d[:, :, None] * d[:, None, :])
+    gs = g / d
+    ms = np.where(good[:, None, None] & np.isfinite(ms), ms, np.eye(m.shape[-1]))
+    gs = np.where(good[:, None] & np.isfinite(gs), gs, 0.0)
+    cond_ok = np.abs(np.linalg.det(ms)) > 1e-14
+    ms = np.where(cond_ok[:, None, None], ms, np.eye(m.shape[-1]))
+    inv = np.linalg.inv(ms)
+    x = np.matmul(inv, gs[..., None])[..., 0] / d
+    inv = inv / (d[:, :, None] * d[:, None, :])
+    ok = good & cond_ok
+    x[~ok] = np.nan
+    inv[~ok] = np.nan
+    return x, inv
+
+
+def fit_even(p, y, w, order: int) -> EvenFit:
+    """Fit y = a exp(-k2 p^2/2 + k4 p^4/24 - k6 p^6/720 ...) up to p^(2 order).
+
+    Parameters
+    ----------
+    p : ndarray, shape (n_p,)
+        s/m.
+    y : ndarray, shape (n_batch, n_p)
+        Phase-corrected real part of S/S0.
+    w : ndarray, shape (n_batch, n_p)
+        Inverse variances of ``y`` (0 excludes a point).
+    order : {1, 2, 3}
+        Highest even cumulant order / 2 (1: Gaussian, 2: with k4, 3: with k6).
+
+    Returns
+    -------
+    EvenFit
+
+    Notes
+    -----
+    The starting value is the weighted log-linear fit of ln y (weights w y^2, points above
+    3 noise standard deviations); Gauss-Newton with Levenberg damping then fits y itself, so
+    points near the noise floor carry their proper weight and no log bias remains.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    w = np.where(np.isfinite(y), np.asarray(w, dtype=np.float64), 0.0)
+    y = np.where(w > 0, y, 0.0)
+    n, n_p = y.shape
+    k = order + 1
+    s = _scale(p, w)
+    u = (p[None, :] / s[:, None]) ** 2
+    basis = u[..., None] ** np.arange(k)                       # (n, n_p, k)
+    use = (w > 0) & (y * np.sqrt(w) > _START_SNR)
+    wl = np.where(use, w * y * y, 0.0)
+    z = np.log(np.where(use, y, 1.0))
+    m, g = _normal(wl, basis, z)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        theta, _ = _solve(m, g)
+        theta = np.where(np.isfinite(theta), theta, 0.0)
+        lam = np.full(n, 1e-3)
+        f = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, theta), -700, 700))
+        cost = np.sum(w * (y - f) ** 2, axis=1)
+        for _ in range(_ITERATIONS):
+            jac = f[..., None] * basis
+            m, g = _normal(w, jac, y - f)
+            damp = m + lam[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] \
+                * np.eye(k)
+            step, _ = _solve(damp, g)
+            step = np.where(np.isfinite(step), step, 0.0)
+            trial = theta + step
+            f_new = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, trial), -700, 700))
+            c_new = np.sum(w * (y - f_new) ** 2, axis=1)
+            better = np.isfinite(c_new) & (c_new <= cost)
+            theta = np.where(better[:, None], trial, theta)
+            f = np.where(better[:, None], f_new, f)
+            cost = np.where(better, c_new, cost)
+            lam = np.where(better, lam * 0.3, lam * 10.0)
+        m, _ = _normal(w, f[..., None] * basis, y)
+        _, cov = _solve(m, np.zeros((n, k)))
+        n_pts = np.count_nonzero(w > 0, axis=1)
+        dof = n_pts - k
+        ok = np.all(np.isfinite(theta), axis=1) & np.all(np.isfinite(cov), axis=(1, 2)) \
+            & (dof >= 0) & np.isfinite(cost)
+        s2 = s * s
+        k2 = -2.0 * theta[:, 1] / s2
+        k2_err = 2.0 * np.sqrt(np.maximum(cov[:, 1, 1], 0.0)) / s2
+        if order >= 2:
+            k4 = 24.0 * theta[:, 2] / s2**2
+            k4_err = 24.0 * np.sqrt(np.maximum(cov[:, 2, 2], 0.0)) / s2**2
+            cov24 = -48.0 * cov[:, 1, 2] / s2**3
+        else:
+            k4 = k4_err = cov24 = np.full(n, np.nan)
+        amp = np.exp(theta[:, 0])
+    bad = ~ok
+    for arr in (amp, k2, k2_err, k4, k4_err, cov24):
+        arr[bad] = np.nan
+    return EvenFit(amplitude=amp, k2=k2, k2_err=k2_err, k4=k4, k4_err=k4_err, cov24=cov24,
+                   chi2=cost, dof=dof, ok=ok)
+
+
+def fit_odd(p, phase, w, order: int) -> OddFit:
+    """Weighted least squares phase = b0 + k1 p - k3 p^3/6 (order 2) or b0 + k1 p (order 1).
+
+    Parameters
+    ----------
+    p : ndarray, shape (n_p,)
+        s/m.
+    phase : ndarray, shape (n_batch, n_p)
+        Unwrapped phase, rad.
+    w : ndarray, shape (n_batch, n_p)
+        Inverse variances of the phase (|S|^2 / sigma^2 per point; 0 excludes).
+    order : {1, 2}
+
+    Returns
+    -------
+    OddFit
+    """
+    p = np.asarray(p, dtype=np.float64)
+    w = np.where(np.isfinite(phase), np.asarray(w, dtype=np.float64), 0.0)
+    phase = np.where(w > 0, phase, 0.0)
+    n = phase.shape[0]
+    s = _scale(p, w)
+    x = p[None, :] / s[:, None]
+    cols = [np.ones_like(x), x] + ([x**3] if order >= 2 else [])
+    basis = np.stack(cols, axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        m, g = _normal(w, basis, phase)
+        b, cov = _solve(m, g)
+        res = phase - np.einsum("bjk,bk->bj", basis, b)
+        chi2 = np.sum(w * res * res, axis=1)
+        dof = np.count_nonzero(w > 0, axis=1) - basis.shape[-1]
+        ok = np.all(np.isfinite(b), axis=1) & (dof >= 0)
+        k1 = b[:, 1] / s
+        k1_err = np.sqrt(np.maximum(cov[:, 1, 1], 0.0)) / s
+        k3 = -6.0 * b[:, 2] / s**3 if order >= 2 else np.full(n, np.nan)
+    return OddFit(offset=b[:, 0], k1=np.where(ok, k1, np.nan), k1_err=np.where(ok, k1_err, np.nan),
+                  k3=np.where(ok, k3, np.nan), chi2=chi2, dof=dof, ok=ok)
+
+
+def excess_kurtosis(k2, k2_err, k4, k4_err, cov24):
+    """k4 / k2^2 and its standard error (first-order propagation).
+
+    Parameters
+    ----------
+    k2, k2_err, k4, k4_err, cov24 : ndarray
+        As in :class:`EvenFit`.
+
+    Returns
+    -------
+    kurtosis, kurtosis_err : ndarray
+        Dimensionless.
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        kurt = k4 / k2**2
+        d2 = -2.0 * k4 / k2**3
+        d4 = 1.0 / k2**2
+        var = d2**2 * k2_err**2 + d4**2 * k4_err**2 + 2.0 * d2 * d4 * cov24
+        return kurt, np.sqrt(np.maximum(var, 0.0))
