@@ -34,9 +34,10 @@ import numpy as np
 from ..errors import FileFormatError, InputError
 from ..formats.hdf5 import PFGSignal, read_signal
 from ..signal import fitting
+from .cumulant_scan import scan_cumulants
 from .decompose import (
-    TranslationalProfile,
     CROSS_TERM_REL_ERR,
+    TranslationalProfile,
     interpolate_translational,
     linear_decomposition,
     read_translational_profile,
@@ -48,7 +49,6 @@ from .windows import CHI2_PVALUE as _CHI2_PVALUE
 from .windows import fit_windows as _fit_windows
 from .windows import misfit_pvalue as _misfit_pvalue
 from .windows import scan_grid as _grid
-from .cumulant_scan import scan_cumulants
 
 #: Models :func:`process` accepts: the batch-fit models and the cumulant estimator.
 MODELS = (*fitting.MODELS, "cumulant")
