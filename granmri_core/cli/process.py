@@ -21,8 +21,11 @@ def register(subparsers) -> None:
                         help="output CSV (one header row; settings in PROFILE.csv.json)")
     parser.add_argument("--p-max", metavar="S_PER_M", default=None,
                         help="fixed fit window |p| <= p_max in s/m (default: automatic plateau)")
-    parser.add_argument("--model", choices=("gaussian", "parabola", "rotation"),
-                        default="gaussian", help="attenuation model (default: gaussian)")
+    parser.add_argument("--model", choices=("cumulant", "gaussian", "parabola", "rotation"),
+                        default="cumulant",
+                        help="attenuation model (default: cumulant - the second cumulant with "
+                        "the fourth as a nuisance where the data need it, truncation error "
+                        "included, and the excess kurtosis)")
     parser.add_argument("--radius-mm", metavar="R", default=None,
                         help="particle radius in mm (default: the file's particle_radius_m)")
     parser.add_argument("--translational", metavar="FILE", default=None,

@@ -25,16 +25,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..signal.cumulants import excess_kurtosis, fit_even, fit_odd
+from ..signal.cumulants import excess_kurtosis, fit_even, solve_normal
 from ..signal.fitting import plateau_index
 
 __all__ = ["CumulantScan", "scan_cumulants", "ORDERS"]
 
 #: Even orders the rule chooses from (the third is only the check of the second).
 ORDERS = (1, 2)
-_BLOCK = 2**19
-_FULL_SHIFT = True
-_PLATEAU = True
+_SHIFT_DEBIAS = 0.0
 
 
 @dataclass(frozen=True)
@@ -90,33 +88,112 @@ class CumulantScan:
     scan_err: np.ndarray
 
 
-def _window_fits(p, data, s0, weight, phase, phase_w, masks):
-    """Odd and even fits of every window for a block of curves: dict of (m, n_w) arrays."""
-    m, n_u = data.shape
-    n_w = masks.shape[0]
-    rep = (m * n_w, n_u)
-    pw = (phase_w[:, None, :] * masks[None]).reshape(rep)
-    ph = np.broadcast_to(phase[:, None, :], (m, n_w, n_u)).reshape(rep)
-    odd2 = fit_odd(p, ph, pw, 2)
-    odd1 = fit_odd(p, ph, pw, 1)
-    use2 = odd2.ok & (odd2.dof >= 1)
-    b0 = np.where(use2, odd2.offset, odd1.offset)
-    k1 = np.where(use2, odd2.k1, odd1.k1)
-    k3 = np.where(use2, odd2.k3, 0.0)
-    k3 = np.where(np.isfinite(k3), k3, 0.0)
-    model_phase = b0[:, None] + k1[:, None] * p - k3[:, None] * p**3 / 6.0
-    dat = np.broadcast_to(data[:, None, :], (m, n_w, n_u)).reshape(rep)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        y = np.real(dat * np.exp(-1j * model_phase)) / np.repeat(s0, n_w)[:, None]
-    w = (weight[:, None, :] * masks[None]).reshape(rep)
-    out = {"odd1": odd1, "odd2": odd2, "b0": b0, "k3": k3}
+def _window_moments(masks, weight, work, basis):
+    """Normal equations of every nested window at once: (n, n_w, k, k), (n, n_w, k), ...
+
+    The linearised problems of all windows share their weights and working response, so each
+    window's normal matrix is a masked sum over the same points (one matrix product).
+    """
+    wi = weight[:, None, :] * masks[None]                          # (n, n_w, n_u)
+    k = basis.shape[1]
+    outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), k * k)
+    m = np.matmul(wi, outer).reshape(*wi.shape[:2], k, k)
+    g = np.matmul(wi * work[:, None, :], basis)
+    zz = np.sum(wi * work[:, None, :] ** 2, axis=-1)
+    n_pts = np.count_nonzero(wi > 0, axis=-1)
+    return m, g, zz, n_pts
+
+
+def _linear_fits(m, g, zz, n_pts, s):
+    """Even fits of orders 1-3 of every window from the shared normal equations."""
+    n, n_w = zz.shape
+    out = {}
     for order in (1, 2, 3):
-        out[order] = fit_even(p, y, w, order)
+        k = order + 1
+        mk = m[..., :k, :k].reshape(-1, k, k)
+        gk = g[..., :k].reshape(-1, k)
+        theta, cov = solve_normal(mk, gk)
+        chi2 = zz.reshape(-1) - np.einsum("bk,bk->b", theta, gk)
+        theta = theta.reshape(n, n_w, k)
+        cov = cov.reshape(n, n_w, k, k)
+        s2 = s * s
+        with np.errstate(invalid="ignore"):
+            res = {"theta": theta, "k2": -2.0 * theta[..., 1] / s2,
+                   "k2_err": 2.0 * np.sqrt(np.maximum(cov[..., 1, 1], 0.0)) / s2,
+                   "chi2": chi2.reshape(n, n_w), "dof": n_pts - k}
+        res["ok"] = np.isfinite(res["k2"]) & np.isfinite(res["k2_err"]) & (res["dof"] >= 1)
+        out[order] = res
+    return out
+
+
+def _select(fits, n_sigma, rel_tol, fixed_index):
+    """Per-voxel (order, window) of smallest total error among the admissible (module notes)."""
+    n, n_w = fits[1]["k2"].shape
+    total, run = {}, {}
+    with np.errstate(invalid="ignore"):
+        for o in ORDERS:
+            k, e = fits[o]["k2"], fits[o]["k2_err"]
+            kn, en = fits[o + 1]["k2"], fits[o + 1]["k2_err"]
+            testable = fits[o + 1]["ok"]
+            d = kn - k
+            var_d = np.maximum(en**2 - e**2, 0.0)
+            passed = np.abs(d) <= n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k)
+            t2 = np.where(testable, np.maximum(d**2 - _SHIFT_DEBIAS * var_d, 0.0), 0.0)
+            acc = fits[o]["ok"] & (passed | ~testable)
+            _, consistent = plateau_index(np.where(fits[o]["ok"], k, np.nan), e,
+                                          n_sigma=n_sigma, rel_tol=rel_tol)
+            run[o] = np.cumprod(acc & consistent, axis=1).astype(bool)
+            total[o] = np.sqrt(e**2 + t2)
+    cand = np.stack([np.where(run[o], total[o], np.inf) for o in ORDERS])
+    if fixed_index is not None:
+        keep = np.zeros(n_w, bool)
+        keep[fixed_index] = True
+        cand = np.where(keep[None, None, :], cand, np.inf)
+    flat = cand.transpose(1, 0, 2).reshape(n, -1)
+    best = np.argmin(flat, axis=1)
+    admissible = np.isfinite(flat[np.arange(n), best])
+    o_idx, index = np.divmod(best, n_w)
+    order = np.asarray(ORDERS)[o_idx]
+    top = ORDERS[-1]
+    first_ok = np.argmax(fits[top]["ok"], axis=1) if fixed_index is None else \
+        np.full(n, fixed_index)
+    order = np.where(admissible, order, top)
+    index = np.where(admissible, index, first_ok)
+    r2 = run[2]
+    kwin = np.where(r2.any(axis=1), n_w - 1 - np.argmax(r2[:, ::-1], axis=1), index)
+    return order, index, admissible, kwin, total
+
+
+def _odd_all(p, phase, phase_w, masks, s):
+    """Odd fits (orders 1, 2) of every window from shared normal equations: (n, n_w) arrays.
+
+    phase = b0 + b1 x (+ b3 x^3), x = p / s: k1 = b1 / s, k3 = -6 b3 / s^3.
+    """
+    x = p / s
+    basis = np.stack([np.ones_like(x), x, x**3], axis=1)
+    m, g, zz, n_pts = _window_moments(masks, phase_w, np.where(phase_w > 0, phase, 0.0), basis)
+    n, n_w = zz.shape
+    out = {}
+    for order in (1, 2):
+        k = order + 1
+        b, cov = solve_normal(m[..., :k, :k].reshape(-1, k, k), g[..., :k].reshape(-1, k))
+        b = b.reshape(n, n_w, k)
+        cov = cov.reshape(n, n_w, k, k)
+        dof = n_pts - k
+        ok = np.all(np.isfinite(b), axis=-1) & (dof >= 0)
+        with np.errstate(invalid="ignore"):
+            out[order] = {
+                "offset": b[..., 0], "k1": np.where(ok, b[..., 1] / s, np.nan),
+                "k1_err": np.where(ok, np.sqrt(np.maximum(cov[..., 1, 1], 0.0)) / s, np.nan),
+                "k3": np.where(ok, -6.0 * b[..., 2] / s**3, np.nan) if order == 2
+                else np.full((n, n_w), np.nan),
+                "dof": dof, "ok": ok}
     return out
 
 
 def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: float = 3.0,
-                   rel_tol: float = 1e-3, fixed_index: int | None = None) -> CumulantScan:
+                   rel_tol: float = 1e-3, fixed_index: int | None = None,
+                   magnitude: bool = False) -> CumulantScan:
     """Cumulant fits in every window of ``grid`` and the per-voxel choice (module notes).
 
     Parameters
@@ -139,6 +216,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
         Truncation test thresholds.
     fixed_index : int, optional
         Use this window for every voxel (orders still chosen by the rule).
+    magnitude : bool
+        Fit |S|/S0 (the paper's choice; Rician-biased at low SNR) instead of the real part.
 
     Returns
     -------
@@ -147,106 +226,131 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     n, n_u = data.shape
     n_w = len(grid)
     masks = (np.abs(p)[None, :] <= grid[:, None] * (1 + 1e-12)).astype(np.float64)
-    fields = ("k2", "k2_err", "k4", "k4_err", "cov24", "amplitude", "chi2", "dof", "ok")
-    ev = {o: {f: np.full((n, n_w), np.nan) for f in fields} for o in (1, 2, 3)}
-    odd = {f: np.full((n, n_w), np.nan) for f in ("b0", "k3", "k1_1", "e1_1", "k1_2", "e1_2",
-                                                  "dof2")}
-    block = max(1, _BLOCK // max(n_w * n_u, 1))
-    for lo in range(0, n, block):
-        sl = slice(lo, min(n, lo + block))
-        m = sl.stop - lo
-        res = _window_fits(p, data[sl], s0[sl], weight[sl], phase[sl], phase_weight[sl], masks)
-        for o in (1, 2, 3):
-            for f in fields:
-                ev[o][f][sl] = getattr(res[o], f).reshape(m, n_w)
-        odd["b0"][sl] = res["b0"].reshape(m, n_w)
-        odd["k3"][sl] = res["k3"].reshape(m, n_w)
-        odd["k1_1"][sl] = res["odd1"].k1.reshape(m, n_w)
-        odd["e1_1"][sl] = res["odd1"].k1_err.reshape(m, n_w)
-        odd["k1_2"][sl] = res["odd2"].k1.reshape(m, n_w)
-        odd["e1_2"][sl] = res["odd2"].k1_err.reshape(m, n_w)
-        odd["dof2"][sl] = res["odd2"].dof.reshape(m, n_w)
-
-    def good(o):
-        return (ev[o]["ok"] > 0) & (ev[o]["dof"] >= 1) & np.isfinite(ev[o]["k2"])
-
-    total = {}
-    run = {}
-    stat = {}
-    trunc = {}
-    with np.errstate(invalid="ignore"):
-        for o in ORDERS:
-            k, e = ev[o]["k2"], ev[o]["k2_err"]
-            kn, en = ev[o + 1]["k2"], ev[o + 1]["k2_err"]
-            testable = good(o + 1)
-            d = kn - k
-            var_d = np.maximum(en**2 - e**2, 0.0)
-            passed = np.abs(d) <= n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k)
-            t2 = np.where(testable, d**2 if _FULL_SHIFT else np.maximum(d**2 - var_d, 0.0), 0.0)
-            acc = good(o) & (passed | ~testable)
-            if _PLATEAU:
-                _, consistent = plateau_index(k, e, n_sigma=n_sigma, rel_tol=rel_tol)
-                acc &= consistent
-            run[o] = np.cumprod(acc, axis=1).astype(bool)
-            stat[o] = e
-            trunc[o] = np.sqrt(t2)
-            total[o] = np.sqrt(e**2 + t2)
-    cand = np.stack([np.where(run[o], total[o], np.inf) for o in ORDERS])  # (n_o, n, n_w)
-    if fixed_index is not None:
-        keep = np.zeros(n_w, bool)
-        keep[fixed_index] = True
-        cand = np.where(keep[None, None, :], cand, np.inf)
-    flat = cand.transpose(1, 0, 2).reshape(n, -1)
-    best = np.argmin(flat, axis=1)
-    admissible = np.isfinite(flat[np.arange(n), best])
-    o_idx, index = np.divmod(best, n_w)
-    order = np.asarray(ORDERS)[o_idx]
-    # nothing admissible: the highest order in the smallest (or the fixed) window that fits
-    fallback_o = ORDERS[-1]
-    first_ok = np.argmax(good(fallback_o), axis=1) if fixed_index is None else \
-        np.full(n, fixed_index)
-    order = np.where(admissible, order, fallback_o)
-    index = np.where(admissible, index, first_ok)
+    s = float(grid[-1]) if n_w else 1.0
+    u = (p / s) ** 2
+    basis = u[:, None] ** np.arange(4)[None, :]                       # (n_u, 4)
     rows = np.arange(n)
-
-    def pick(table):
-        return np.select([order == o for o in ORDERS], [table[o][rows, index] for o in ORDERS])
-
-    k2 = pick({o: ev[o]["k2"] for o in ORDERS})
-    stat_e = pick(stat)
-    trunc_e = pick(trunc)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        inv_s0 = 1.0 / s0
+        odd = _odd_all(p, phase, phase_weight, masks, s)
+        # pass A: the classical weighted log fit (ln y, weights w y^2) of the line-corrected
+        # real part, which only chooses the reference window of pass B
+        y = _real(data, inv_s0, odd, p, None, magnitude)
+        use = (weight > 0) & (y * np.sqrt(weight) > 3.0)
+        w_a = np.where(use, weight * y * y, 0.0)
+        z_a = np.log(np.where(use, y, 1.0))
+        fits = _linear_fits(*_window_moments(masks, w_a, z_a, basis), s)
+        _, ref_index, *_ = _select(fits, n_sigma, rel_tol, fixed_index)
+        # pass B: phase corrected with the reference window's cubic, Gauss-Newton linearised
+        # about one smooth reference curve (the widest order-3 fit) shared by every window
+        y = _real(data, inv_s0, odd, p, ref_index, magnitude)
+        widest = n_w - 1 - np.argmax(fits[3]["ok"][:, ::-1], axis=1)
+        theta = fits[3]["theta"][rows, widest]
+        f_ref = np.exp(np.clip(theta @ basis.T, -50.0, 1.0))
+        floor = 2.0 / np.sqrt(np.where(weight > 0, weight, np.inf))
+        f_ref = np.maximum(np.where(np.isfinite(f_ref), f_ref, 0.0), floor)
+        f_ref = np.where(np.isfinite(f_ref) & (f_ref > 0), f_ref, 1.0)
+        w_b = np.where(weight > 0, weight * f_ref**2, 0.0)
+        z_b = np.log(f_ref) + (y - f_ref) / f_ref
+        fits = _linear_fits(*_window_moments(masks, w_b, np.where(w_b > 0, z_b, 0.0), basis), s)
+        order, index, admissible, kwin, total = _select(fits, n_sigma, rel_tol, fixed_index)
+        # the chosen window, fitted exactly (data domain), with the next order for its
+        # truncation part
+        win = masks[index] * weight
+        fits_exact = {o: fit_even(p, y, win, o, start=fits[o]["theta"][rows, index], scale=s,
+                                  iterations=4) for o in (1, 2, 3)}
+    k2 = np.select([order == o for o in ORDERS], [fits_exact[o].k2 for o in ORDERS], np.nan)
+    stat_e = np.select([order == o for o in ORDERS], [fits_exact[o].k2_err for o in ORDERS],
+                       np.nan)
+    nxt = np.select([order == o for o in ORDERS], [fits_exact[o + 1].k2 for o in ORDERS], np.nan)
+    nxt_ok = np.select([order == o for o in ORDERS], [fits_exact[o + 1].ok & (
+        fits_exact[o + 1].dof >= 1) for o in ORDERS], False)
+    with np.errstate(invalid="ignore"):
+        shift2 = (nxt - k2) ** 2
+        if fixed_index is not None:
+            # one window, no search over windows: the unbiased estimate of the squared shift
+            nxt_e = np.select([order == o for o in ORDERS],
+                              [fits_exact[o + 1].k2_err for o in ORDERS], np.nan)
+            shift2 = np.maximum(shift2 - np.maximum(nxt_e**2 - stat_e**2, 0.0), 0.0)
+        trunc_e = np.where(nxt_ok, np.sqrt(shift2), 0.0)
     tot_e = np.sqrt(stat_e**2 + trunc_e**2)
     ok = np.isfinite(k2) & np.isfinite(tot_e)
-    amp = pick({o: ev[o]["amplitude"] for o in ORDERS})
-    chi2 = pick({o: ev[o]["chi2"] for o in ORDERS})
-    dof = pick({o: ev[o]["dof"] for o in ORDERS})
+
+    def pick(attr):
+        return np.select([order == o for o in ORDERS],
+                         [getattr(fits_exact[o], attr) for o in ORDERS], np.nan)
+
+    amp, chi2, dof = pick("amplitude"), pick("chi2"), pick("dof")
     order = np.where(ok, order, 0)
     # kurtosis: order-2 fit in the widest admissible order-2 window (else the chosen window)
-    r2 = run[2]
-    kwin = np.where(r2.any(axis=1), n_w - 1 - np.argmax(r2[:, ::-1], axis=1), index)
-    kurt, kurt_e = excess_kurtosis(*(ev[2][f][rows, kwin] for f in ("k2", "k2_err", "k4",
-                                                                   "k4_err", "cov24")))
-    # first cumulant: the line unless the cubic term moves it beyond its noise
-    k1a, e1a = odd["k1_1"][rows, index], odd["e1_1"][rows, index]
-    k1b, e1b = odd["k1_2"][rows, index], odd["e1_2"][rows, index]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        kf = fit_even(p, y, masks[kwin] * weight, 2, start=fits[2]["theta"][rows, kwin],
+                      scale=s, iterations=4)
+    kurt, kurt_e = excess_kurtosis(kf.k2, kf.k2_err, kf.k4, kf.k4_err, kf.cov24)
+    # first cumulant: the line unless the cubic term moves it beyond its noise; weights from
+    # the fitted attenuation (a measured |S| as weight would favour upward noise)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        model_mag = np.exp(np.clip(pick_theta(fits, order, index, rows) @ basis.T, -50.0, 1.0))
+        snr_ok = phase_weight > 0
+        w_phi = np.where(snr_ok, weight * model_mag**2, 0.0) * masks[index]
+        w_phi = np.where(np.isfinite(w_phi), w_phi, 0.0)
+        fin = _odd_all(p, phase, w_phi, np.ones((1, n_u)), s)
+    k1a, e1a = fin[1]["k1"][:, 0], fin[1]["k1_err"][:, 0]
+    k1b, e1b = fin[2]["k1"][:, 0], fin[2]["k1_err"][:, 0]
     with np.errstate(invalid="ignore"):
         var_d = np.maximum(e1b**2 - e1a**2, 0.0)
         shift = np.abs(k1b - k1a)
-        cubic = (odd["dof2"][rows, index] >= 1) & np.isfinite(k1b) \
+        cubic = (fin[2]["dof"][:, 0] >= 1) & np.isfinite(k1b) \
             & (shift > n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k1a))
-        t1 = np.where(np.isfinite(k1b) & ~cubic, np.sqrt(np.maximum(shift**2 - var_d, 0.0)), 0.0)
+    # a line the cubic does not move is taken at its own precision (no truncation part: a
+    # shift within the noise of the cubic says nothing about a systematic one)
     k1 = np.where(cubic, k1b, k1a)
-    k1_err = np.where(cubic, e1b, np.sqrt(e1a**2 + t1**2))
-    scan_k2 = np.select([order[:, None] == o for o in ORDERS], [ev[o]["k2"] for o in ORDERS],
+    k1_err = np.where(cubic, e1b, e1a)
+    offset = np.where(cubic, fin[2]["offset"][:, 0], fin[1]["offset"][:, 0])
+    k3 = fin[2]["k3"][:, 0]
+    scan_k2 = np.select([order[:, None] == o for o in ORDERS], [fits[o]["k2"] for o in ORDERS],
                         np.nan)
     scan_err = np.select([order[:, None] == o for o in ORDERS], [total[o] for o in ORDERS],
                          np.nan)
     nan_if = ~ok
     out = dict(k2=k2, k2_err=tot_e, k2_stat_err=stat_e, k2_trunc_err=trunc_e, kurtosis=kurt,
-               kurtosis_err=kurt_e, k1=k1, k1_err=k1_err, amplitude=amp)
+               kurtosis_err=kurt_e, amplitude=amp)
     for key in out:
         out[key] = np.where(nan_if, np.nan, out[key])
+    out.update(k1=k1, k1_err=k1_err)
     return CumulantScan(order=order, index=index, admissible=admissible & ok,
-                        k1_nonlinear=cubic & ok, offset=odd["b0"][rows, index],
-                        k3=odd["k3"][rows, index], chi2=chi2, dof=dof, ok=ok,
-                        scan_k2=scan_k2, scan_err=scan_err, **out)
+                        k1_nonlinear=cubic & np.isfinite(k1), offset=offset, k3=k3, chi2=chi2, dof=dof,
+                        ok=ok, scan_k2=scan_k2, scan_err=scan_err, **out)
+
+
+def pick_theta(fits, order, index, rows):
+    """Coefficients (n, 4) of each voxel's chosen linearised even fit (zero-padded)."""
+    theta = np.zeros((len(rows), 4))
+    for o in ORDERS:
+        sel = order == o
+        theta[sel, : o + 1] = fits[o]["theta"][rows[sel], index[sel]]
+    return np.where(np.isfinite(theta), theta, 0.0)
+
+
+def _real(data, inv_s0, odd, p, index, magnitude):
+    """Normalised attenuation: |S|/S0, or the real part after removing a phase model.
+
+    ``index`` None: the phase line of each voxel's smallest window that fits; else the cubic
+    of that window (the line where the cubic could not be fitted).
+    """
+    if magnitude:
+        return np.abs(data) * inv_s0[:, None]
+    n = len(data)
+    rows = np.arange(n)
+    if index is None:
+        index = np.argmax(odd[1]["ok"], axis=1)
+        b0, k1, k3 = odd[1]["offset"][rows, index], odd[1]["k1"][rows, index], np.zeros(n)
+    else:
+        cub = odd[2]["ok"][rows, index] & (odd[2]["dof"][rows, index] >= 1)
+        b0 = np.where(cub, odd[2]["offset"][rows, index], odd[1]["offset"][rows, index])
+        k1 = np.where(cub, odd[2]["k1"][rows, index], odd[1]["k1"][rows, index])
+        k3 = np.where(cub, odd[2]["k3"][rows, index], 0.0)
+    k3 = np.where(np.isfinite(k3), k3, 0.0)
+    model = np.asarray(b0)[:, None] + np.asarray(k1)[:, None] * p \
+        - np.asarray(k3)[:, None] * p**3 / 6.0
+    return np.real(data * np.exp(-1j * model)) * inv_s0[:, None]

@@ -59,7 +59,7 @@ __all__ = ["FLAGS", "Profile", "process", "read_profile_csv"]  # Profile & co re
 
 # --------------------------------------------------------------------------- entry point
 def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
-            model: str = "gaussian", radius: float | None = None, translational=None,
+            model: str = "cumulant", radius: float | None = None, translational=None,
             fit_on: str = "real", noise_sigma=None, *, joint: bool | None = None,
             amplitude: str = "free", n_sigma: float = 4.0, rel_tol: float = 0.01,
             min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
@@ -483,7 +483,7 @@ def _analyse_cumulant(prep, cfg) -> dict:
                            mult * (mag / sig) ** 2, 0.0)
     cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid,
                         n_sigma=cfg["n_sigma_cumulant"], rel_tol=cfg["model_tol"],
-                        fixed_index=fixed_index)
+                        fixed_index=fixed_index, magnitude=cfg["fit_on"] == "magnitude")
     fail = ~cs.ok
     flags["fit_failed"][idx] = fail
     flags["truncation"][idx] = ~cs.admissible & ~fail

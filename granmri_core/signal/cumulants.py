@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EvenFit", "OddFit", "fit_even", "fit_odd", "excess_kurtosis"]
+__all__ = ["EvenFit", "OddFit", "fit_even", "fit_odd", "excess_kurtosis", "solve_normal"]
 
 #: Signal-to-noise ratio below which a point does not enter the log-linear starting value.
 _START_SNR = 3.0
@@ -104,7 +104,7 @@ def _normal(w, jac, r):
                                                             r[..., None])[..., 0]
 
 
-def _solve(m, g):
+def solve_normal(m, g):
     """Batched solve of m x = g with Jacobi scaling; singular systems give NaN."""
     d = np.sqrt(np.abs(np.diagonal(m, axis1=1, axis2=2)))
     good = np.all((d > 0) & np.isfinite(d), axis=1)
@@ -124,7 +124,8 @@ def _solve(m, g):
     return x, inv
 
 
-def fit_even(p, y, w, order: int) -> EvenFit:
+def fit_even(p, y, w, order: int, *, start=None, scale=None,
+             iterations: int = _ITERATIONS) -> EvenFit:
     """Fit y = a exp(-k2 p^2/2 + k4 p^4/24 - k6 p^6/720 ...) up to p^(2 order).
 
     Parameters
@@ -137,6 +138,13 @@ def fit_even(p, y, w, order: int) -> EvenFit:
         Inverse variances of ``y`` (0 excludes a point).
     order : {1, 2, 3}
         Highest even cumulant order / 2 (1: Gaussian, 2: with k4, 3: with k6).
+    start : ndarray, shape (n_batch, order + 1), optional
+        Starting coefficients c0..c_order for the basis (p/scale)^(2k); default: the
+        weighted log-linear fit.
+    scale : float or ndarray (n_batch,), optional
+        The p scale of the basis (default: each curve's largest weighted |p|).
+    iterations : int
+        Gauss-Newton (Levenberg) iterations.
 
     Returns
     -------
@@ -154,25 +162,27 @@ def fit_even(p, y, w, order: int) -> EvenFit:
     y = np.where(w > 0, y, 0.0)
     n, n_p = y.shape
     k = order + 1
-    s = _scale(p, w)
+    s = _scale(p, w) if scale is None else np.broadcast_to(np.asarray(scale, float), (n,))
     u = (p[None, :] / s[:, None]) ** 2
     basis = u[..., None] ** np.arange(k)                       # (n, n_p, k)
-    use = (w > 0) & (y * np.sqrt(w) > _START_SNR)
-    wl = np.where(use, w * y * y, 0.0)
-    z = np.log(np.where(use, y, 1.0))
-    m, g = _normal(wl, basis, z)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        theta, _ = _solve(m, g)
+        if start is None:
+            use = (w > 0) & (y * np.sqrt(w) > _START_SNR)
+            wl = np.where(use, w * y * y, 0.0)
+            z = np.log(np.where(use, y, 1.0))
+            theta, _ = solve_normal(*_normal(wl, basis, z))
+        else:
+            theta = np.array(start, dtype=np.float64)
         theta = np.where(np.isfinite(theta), theta, 0.0)
         lam = np.full(n, 1e-3)
         f = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, theta), -700, 700))
         cost = np.sum(w * (y - f) ** 2, axis=1)
-        for _ in range(_ITERATIONS):
+        for _ in range(iterations):
             jac = f[..., None] * basis
             m, g = _normal(w, jac, y - f)
             damp = m + lam[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] \
                 * np.eye(k)
-            step, _ = _solve(damp, g)
+            step, _ = solve_normal(damp, g)
             step = np.where(np.isfinite(step), step, 0.0)
             trial = theta + step
             f_new = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, trial), -700, 700))
@@ -183,7 +193,7 @@ def fit_even(p, y, w, order: int) -> EvenFit:
             cost = np.where(better, c_new, cost)
             lam = np.where(better, lam * 0.3, lam * 10.0)
         m, _ = _normal(w, f[..., None] * basis, y)
-        _, cov = _solve(m, np.zeros((n, k)))
+        _, cov = solve_normal(m, np.zeros((n, k)))
         n_pts = np.count_nonzero(w > 0, axis=1)
         dof = n_pts - k
         ok = np.all(np.isfinite(theta), axis=1) & np.all(np.isfinite(cov), axis=(1, 2)) \
@@ -232,7 +242,7 @@ def fit_odd(p, phase, w, order: int) -> OddFit:
     basis = np.stack(cols, axis=-1)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         m, g = _normal(w, basis, phase)
-        b, cov = _solve(m, g)
+        b, cov = solve_normal(m, g)
         res = phase - np.einsum("bjk,bk->bj", basis, b)
         chi2 = np.sum(w * res * res, axis=1)
         dof = np.count_nonzero(w > 0, axis=1) - basis.shape[-1]

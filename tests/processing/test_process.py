@@ -90,7 +90,9 @@ def test_unsorted_duplicated_p_equals_sorted():
 
 
 @pytest.mark.parametrize("kwargs", [dict(), dict(p_max=150.0), dict(fit_on="magnitude"),
-                                    dict(model="parabola", p_max=60.0), dict(noise_sigma=1.0)])
+                                    dict(model="parabola", p_max=60.0), dict(noise_sigma=1.0),
+                                    dict(model="cumulant"), dict(model="cumulant", p_max=150.0),
+                                    dict(model="cumulant", noise_sigma=1.0)])
 def test_errors_are_calibrated(kwargs):
     """z-scores over 300 realisations (voxels): |mean| < 0.22, std within 0.88..1.12.
 
@@ -100,6 +102,7 @@ def test_errors_are_calibrated(kwargs):
     n = 300
     v = rng.uniform(-0.041, 0.041, n)
     var = rng.uniform(1e-6, 4e-5, n)
+    kwargs = {"model": "gaussian", **kwargs}
     prof = process(make(P64, v, var, s0=50.0, sigma=1.0, rng=6), **kwargs)
     zv = (prof.velocity - v) / prof.velocity_err
     zvar = (prof.variance - var) / prof.variance_err
@@ -122,8 +125,8 @@ def test_noisy_voxel_at_13_rad_is_unwrapped():
 def test_real_part_has_no_rician_bias_but_magnitude_does():
     n = 300
     sig = make(P64, 0.02 * np.ones(n), 8e-5, s0=10.0, sigma=1.0, rng=9)
-    real = process(sig, p_max=318.0)
-    mag = process(sig, p_max=318.0, fit_on="magnitude")
+    real = process(sig, p_max=318.0, model="gaussian")
+    mag = process(sig, p_max=318.0, fit_on="magnitude", model="gaussian")
     z_real = (real.variance - 8e-5) / real.variance_err
     z_mag = (mag.variance - 8e-5) / mag.variance_err
     assert abs(z_real.mean()) < 0.22
@@ -132,7 +135,7 @@ def test_real_part_has_no_rician_bias_but_magnitude_does():
 
 def test_p_max_scan_and_automatic_window_on_drifting_signal():
     # Gaussian model on a rotating-particle signal: the variance drifts with p_max
-    prof = process(make(P64, 0.0, 1e-5, radius=R, w=2000.0), radius=R)
+    prof = process(make(P64, 0.0, 1e-5, radius=R, w=2000.0), radius=R, model="gaussian")
     assert prof.scan_variance.shape == (1, len(prof.scan_p_max))
     assert np.all(np.diff(prof.scan_p_max) > 0)
     assert prof.p_max[0] < prof.scan_p_max[-1]
@@ -140,7 +143,7 @@ def test_p_max_scan_and_automatic_window_on_drifting_signal():
     assert abs(prof.variance[0] / small - 1) <= 0.01 + 1e-9
     total = 1e-5 + 0.4 * R**2 * 2000.0
     assert abs(prof.variance[0] / total - 1) < 0.02
-    fixed = process(make(P64, 0.0, 1e-5, radius=R, w=2000.0), p_max=318.0)
+    fixed = process(make(P64, 0.0, 1e-5, radius=R, w=2000.0), p_max=318.0, model="gaussian")
     assert fixed.flagged("beyond_plateau")[0]
     assert fixed.p_max[0] == 318.0
 
@@ -166,7 +169,7 @@ def test_hard_cases_are_flagged_not_hidden():
 
 
 def test_too_few_points_and_non_parabolic_flags():
-    prof = process(make(np.array([-20.0, 0.0, 20.0]), 0.01, 2e-5, sigma=0.5))
+    prof = process(make(np.array([-20.0, 0.0, 20.0]), 0.01, 2e-5, sigma=0.5), model="gaussian")
     assert prof.flagged("too_few_points")[0]
     par = process(make(P64, 0.0, 4e-5), model="parabola", p_max=318.0)
     assert par.flagged("non_parabolic")[0]
@@ -198,7 +201,7 @@ def test_linear_decomposition_from_translational_profile():
     w, var = 1000.0, 1e-5
     sig = make(P64, 0.01, var, radius=R, w=w)
     tp = TranslationalProfile(sig.position, np.full(sig.n_voxel, var), np.full(sig.n_voxel, 1e-7))
-    prof = process(sig, radius=R, translational=tp, p_max=40.0)
+    prof = process(sig, radius=R, translational=tp, p_max=40.0, model="gaussian")
     # truncated (p^2) model on a small window: close to the truth
     assert prof.omega_variance[0] == pytest.approx(w, rel=0.02)
     assert prof.rotational_variance[0] == pytest.approx(0.4 * R**2 * prof.omega_variance[0])
@@ -300,7 +303,7 @@ def test_csv_and_settings_sidecar(tmp_path):
     sig = make(P64, 0.02, np.array([1e-5, 2e-5]), radius=R, w=500.0,
                attrs={"particle_radius_m": R})
     tp = TranslationalProfile(sig.position, np.full(2, 1e-5), np.full(2, 1e-7))
-    prof = process(sig, translational=tp)
+    prof = process(sig, translational=tp, model="gaussian")
     out = prof.to_csv(tmp_path / "prof.csv")
     lines = out.read_text().splitlines()
     assert len(lines) == 3 and not lines[0].startswith("#")
