@@ -319,7 +319,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
         out[key] = np.where(nan_if, np.nan, out[key])
     out.update(k1=k1, k1_err=k1_err)
     return CumulantScan(order=order, index=index, admissible=admissible & ok,
-                        k1_nonlinear=cubic & np.isfinite(k1), offset=offset, k3=k3, chi2=chi2, dof=dof,
+                        k1_nonlinear=cubic & np.isfinite(k1), offset=offset, k3=k3, chi2=chi2,
+                        dof=dof,
                         ok=ok, scan_k2=scan_k2, scan_err=scan_err, **out)
 
 
