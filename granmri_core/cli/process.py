@@ -35,6 +35,10 @@ def register(subparsers) -> None:
     parser.add_argument("--fit-on", choices=("real", "magnitude"), default="real",
                         help="fit the phase-corrected real part (default, no Rician bias) "
                         "or |S| (as the paper)")
+    parser.add_argument("--homogeneous-translation", action="store_true",
+                        help="with --joint: assert that each voxel's translational velocities "
+                        "are one homogeneous Gaussian ensemble (idealised scenes); without it "
+                        "joint results are flagged 'unseparated'")
     parser.add_argument("--joint", action="store_true",
                         help="rotation model: fit <u^2> and <omega^2> jointly from this signal "
                         "(the p^4 signature; also the default for --model rotation without "
@@ -63,7 +67,8 @@ def run(args) -> int:
         sig, p_max=p_max, model=args.model,
         radius=None if radius_mm is None else radius_mm * 1e-3,
         translational=args.translational, fit_on=args.fit_on, noise_sigma=noise,
-        joint=True if args.joint else None)
+        joint=True if args.joint else None,
+        homogeneous_translation=args.homogeneous_translation)
     profile.settings["source"] = str(args.signal)
     profile.to_csv(out)
     n_flag = int(sum(f != "ok" for f in profile.flag))

@@ -64,7 +64,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             amplitude: str = "free", n_sigma: float = 4.0, rel_tol: float = 0.01,
             min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
             s0_points: int = 6, model_tol: float = 1e-3,
-            n_sigma_cumulant: float = 3.0) -> Profile:
+            n_sigma_cumulant: float = 3.0, homogeneous_translation: bool = False) -> Profile:
     """Velocity, variance, fit window, errors (and rotation) per voxel of a PFG signal.
 
     Parameters
@@ -116,6 +116,11 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         model, shifts below this fraction of k2 pass the truncation test.
     n_sigma_cumulant : float
         Truncation-test threshold of the cumulant model, in standard errors of the shift.
+    homogeneous_translation : bool
+        Joint fit only: state that the translational velocities in each voxel are one
+        homogeneous Gaussian ensemble (true of idealised scenes, not of sheared beds). Only
+        then can the p^4 term separate <u^2> from <omega^2>; without it every joint voxel is
+        flagged ``unseparated`` (values kept, never ``ok``).
 
     Returns
     -------
@@ -140,7 +145,10 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     trans = _resolve_translational(translational)
     radius, radius_source = _resolve_radius(sig, radius, model == "rotation" or trans is not None)
     v_mode = _translation_mode(model, joint, trans, sig)
-    cfg.update(radius=radius, v_mode=v_mode, n_sigma_cumulant=float(n_sigma_cumulant))
+    if not isinstance(homogeneous_translation, (bool, np.bool_)):
+        raise InputError("homogeneous_translation", homogeneous_translation, "True or False")
+    cfg.update(radius=radius, v_mode=v_mode, n_sigma_cumulant=float(n_sigma_cumulant),
+               homogeneous_translation=bool(homogeneous_translation))
 
     # Diverging fits and near-total attenuation overflow to inf/NaN on purpose: such voxels
     # are flagged (fit_failed, low_snr, ...), so numpy's warnings would only be noise.
@@ -343,6 +351,7 @@ def _settings(sig, cfg, prep, radius_source, trans) -> dict:
                              "joint": "joint fit of <u^2> and <omega^2>",
                              "prior": "independent translational input"}[cfg["v_mode"]],
         "translational_source": trans_src, "n_p_input": int(sig.n_p),
+        "homogeneous_translation": cfg["homogeneous_translation"],
         "n_p_merged": int(len(prep.p)), "flags": FLAGS, "signal_attrs": dict(sig.attrs),
     }
 
@@ -601,7 +610,16 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
                 for key in out:
                     out[key] = np.where(sep, out[key], np.nan)
                 weak = scale * out["omega_variance_err"] > np.abs(res["variance"])
-                flags["unseparated"] |= valid & (~sep | weak)
+                # <u^2> and <omega^2> separate only through p^4, which heterogeneous agitation
+                # moves too (SPEC section 8): the split is trusted only when the user states
+                # that the translation is a homogeneous Gaussian ensemble, and never with an
+                # impossible or unidentifiable pair
+                with np.errstate(invalid="ignore"):
+                    corr = np.abs(out.get("u_omega_correlation", np.zeros(n_vox)))
+                    impossible = (out["translational_variance"] < 0) \
+                        | (out["omega_variance"] < 0) | (corr > 0.99)
+                flags["unseparated"] |= valid & (~sep | weak | impossible
+                                                 | (not cfg["homogeneous_translation"]))
     if model == "cumulant" and trans is not None:
         # second cumulants subtract exactly; what is left is rotation plus the cross term
         cross, cross_err = rolling_cross_term(prep_position(settings), res["velocity"], radius)

@@ -40,9 +40,12 @@ FLAGS = {
                   "the variance beyond its error even in the smallest window); value from the "
                   "highest order in the smallest window, its error includes the shift",
     "zero_variance": "variance consistent with zero (e.g. wall-glued particles); value kept",
-    "unseparated": "joint fit: the data do not separate <u^2> from <omega^2> (the error of "
-                   "(2/5) R^2 <omega^2> exceeds the total variance; NaN where singular); "
-                   "their sum, the variance, stays valid",
+    "unseparated": "joint fit: <u^2> and <omega^2> are not separated - the p^4 term that "
+                   "separates them is moved by heterogeneous agitation too, so the split needs "
+                   "homogeneous_translation=True, and even then the pair is refused where the "
+                   "error of (2/5) R^2 <omega^2> exceeds the total, either part is negative or "
+                   "their correlation exceeds 0.99 (NaN where singular); their sum, the "
+                   "variance, stays valid",
     "no_translational": "the translational profile does not cover this position: "
                         "decomposition NaN",
     "decomposition_failed": "the rotational fit failed: decomposition NaN",

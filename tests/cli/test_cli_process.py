@@ -38,7 +38,7 @@ def _run(capsys, *argv):
 def test_default_run_writes_csv_and_sidecar(tmp_path, capsys):
     sig, pos, _ = _signal(tmp_path)
     out = tmp_path / "prof.csv"
-    code, stdout, err = _run(capsys, sig, "-o", out)
+    code, stdout, err = _run(capsys, sig, "-o", out, "--model", "gaussian")
     assert code == 0 and err == ""
     assert "wrote" in stdout
     df = pd.read_csv(out)
@@ -76,9 +76,20 @@ def test_joint_and_magnitude_and_translational_signal(tmp_path, capsys):
     assert code == 0, err
     assert "u_omega_correlation" in pd.read_csv(tmp_path / "j.csv").columns
     trans, _, _ = _signal(tmp_path, "trans.h5", w=0.0, seed=1)
-    code, _, err = _run(capsys, sig, "-o", tmp_path / "r.csv", "--translational", trans)
+    code, _, err = _run(capsys, sig, "-o", tmp_path / "r.csv", "--translational", trans,
+                        "--model", "gaussian")
     assert code == 0, err
     assert "ratio" in json.loads((tmp_path / "r.csv.json").read_text())["decomposition"]
+    # the default (cumulant) decomposes second cumulants, with the cross term stated
+    code, _, err = _run(capsys, sig, "-o", tmp_path / "c.csv", "--translational", trans)
+    assert code == 0, err
+    settings = json.loads((tmp_path / "c.csv.json").read_text())
+    assert settings["model"] == "cumulant"
+    assert "second cumulants" in settings["decomposition"]
+    assert "cross term" in settings["decomposition"]
+    cols = pd.read_csv(tmp_path / "c.csv").columns
+    assert {"kurtosis", "kurtosis_err", "cumulant_order",
+            "variance_truncation_err_mm2_per_s2"} <= set(cols)
 
 
 def _bad_h5(tmp_path):
