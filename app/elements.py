@@ -1,6 +1,6 @@
-"""HoloViews elements of the granmri dashboard, built from :class:`app.state.AppState` data.
+"""HoloViews elements of the granmri dashboard, built from :class:`app.store.DataStore` data.
 
-Plain functions of the state's plot data (no widgets, no streams): the live
+Plain functions of the store's plot data (no widgets, no streams): the live
 panels of :mod:`app.views` and the static HTML export use the same builders.
 Units on every axis: mm, mm/s, mm^2/s^2, rad^2/s^2, s/m, rad. Non-finite
 values are dropped before plotting (HoloViews warns on all-NaN ranges).
@@ -15,7 +15,7 @@ import math
 import holoviews as hv
 import numpy as np
 
-from .state import AppState
+from .store import DataStore
 
 __all__ = [
     "DIMS",
@@ -212,18 +212,18 @@ def profile_element(data: list[tuple], roles: dict[str, str], panel: int,
         **dict(_PLOT, width=600 if data else 420))
 
 
-def static_figure(state: AppState) -> hv.Layout:
-    """All panels for the current state, as plain elements (HTML export)."""
-    table = state.profile_table()
+def static_figure(store: DataStore) -> hv.Layout:
+    """All panels for the data set shown, as plain elements (HTML export)."""
+    table = store.profile_table()
     names = list(dict.fromkeys(table["dataset"]))
-    roles = {n: state.datasets[n].role for n in names}
-    v = state.voxel_data()
-    heat = heatmap_element(state.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
+    roles = {n: store.datasets[n].role for n in names}
+    v = store.voxel_data()
+    heat = heatmap_element(store.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
     profiles = [profile_element(profile_data(table, names, col, err), roles, k)
                 for k, (col, err, _) in enumerate(PROFILE_PANELS)]
-    panels = [heat, voxel_signal_element(v, state.fit_on == "real"), voxel_phase_element(v),
-              scan_element(state.scan_data()), *profiles]
-    title = f"granmri — {state.dataset}: {state.describe_settings()}"
+    panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
+              voxel_phase_element(v), scan_element(store.scan_data()), *profiles]
+    title = f"granmri — {store.state.dataset}: {store.describe_settings()}"
     return hv.Layout(panels).cols(3).opts(title=title)
 
 

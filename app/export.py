@@ -22,12 +22,12 @@ _PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "mean velocity (mm/s)"
            ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2", "⟨ω²⟩ (rad²/s²)"))
 
 
-def profiles_png(state, dpi: int = 120) -> bytes:
-    """PNG of the velocity, variance (and, if any, <omega^2>) profiles of ``state``.
+def profiles_png(store, dpi: int = 120) -> bytes:
+    """PNG of the velocity, variance (and, if any, <omega^2>) profiles of ``store``.
 
     Parameters
     ----------
-    state : app.state.AppState
+    store : app.store.DataStore
     dpi : int
 
     Raises
@@ -40,7 +40,7 @@ def profiles_png(state, dpi: int = 120) -> bytes:
     except ImportError as err:
         raise InputError("PNG export", "matplotlib not installed",
                          "`pip install matplotlib` (or use the HTML export)") from err
-    table = state.profile_table()
+    table = store.profile_table()
     if table.empty:
         raise InputError("PNG export", "no profiles", "a fitted signal or a loaded profile")
     has_omega = bool(table["omega_variance_rad2_per_s2"].notna().any())
@@ -59,7 +59,7 @@ def profiles_png(state, dpi: int = 120) -> bytes:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[-1].legend(fontsize=7)
-    fig.suptitle(f"{state.dataset}: {state.describe_settings()}", fontsize=9)
+    fig.suptitle(f"{store.state.dataset}: {store.describe_settings()}", fontsize=9)
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return buf.getvalue()

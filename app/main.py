@@ -1,9 +1,10 @@
 """The granmri dashboard: :func:`create_app` builds one session, :func:`serve` serves it.
 
 ``granmri serve [PATH ...] [--port N] [--show]`` calls :func:`serve`. Each
-browser session gets its own :class:`~app.state.AppState` (its own loaded
-data and settings); files named on the command line are loaded at start,
-folders are listed in the file picker.
+browser session gets its own :class:`~app.store.DataStore` (loaded data, fits)
+and :class:`~app.state.SessionState` (settings, one set per data set); files
+named on the command line are loaded at start, folders are listed in the file
+picker.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import panel as pn
 import param
 
 from .data import DEFAULT_MAX_UPLOAD_BYTES
-from .state import AppState
+from .state import SessionState
+from .store import DataStore
 from .views import DataControls, ExportControls, FitControls, Plots, StatusBar
 
 __all__ = ["Dashboard", "create_app", "serve", "DEFAULT_PORT"]
@@ -44,26 +46,31 @@ def _extension() -> None:
 class Dashboard(pn.viewable.Viewer):
     """Sidebar (data, fit, export) and the six plot panels of one session."""
 
-    state = param.ClassSelector(class_=AppState)
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
-        self.data = DataControls(state=s)
-        self.fit = FitControls(state=s)
-        self.export = ExportControls(state=s)
-        self.status = StatusBar(state=s)
-        self.plots = Plots(state=s)
+        s = self.store
+        self.data = DataControls(store=s)
+        self.fit = FitControls(store=s)
+        self.export = ExportControls(store=s)
+        self.status = StatusBar(store=s)
+        self.plots = Plots(store=s)
+
+    @property
+    def state(self) -> SessionState:
+        """The session's choices (``store.state``)."""
+        return self.store.state
 
     def close(self) -> None:
         """Release the session's resources: worker thread, private upload folder."""
         self.data.close()
-        self.state.close()
+        self.store.close()
 
     def __panel__(self):
         header = pn.pane.Markdown(
             "## granmri — rheo-NMR velocimetry of granular flows\n"
-            f"Serving {self.state.catalog.description}.", sizing_mode="stretch_width")
+            f"Serving {self.store.catalog.description}.", sizing_mode="stretch_width")
         sidebar = pn.Column(self.data, self.fit, self.export, width=330,
                             styles={"background": "#f6f6f6", "padding": "4px"})
         main = pn.Column(header, self.status, self.plots, sizing_mode="stretch_width")
@@ -88,17 +95,18 @@ def create_app(paths: Iterable[str | os.PathLike] | None = None, *,
     Returns
     -------
     Dashboard
-        A Panel viewer; ``dashboard.state`` is its :class:`AppState`.
+        A Panel viewer; ``dashboard.store`` is its :class:`~app.store.DataStore`,
+        ``dashboard.state`` its :class:`~app.state.SessionState`.
     """
     _extension()
-    state = AppState(paths, max_upload_bytes=max_upload_bytes)
+    store = DataStore(paths, max_upload_bytes=max_upload_bytes)
     if load is None:
-        load = list(state.catalog.files)
+        load = list(store.catalog.files)
     elif load is True:
-        load = state.catalog.keys()
+        load = store.catalog.keys()
     for key in load or ():
-        state.load_file(key)
-    return Dashboard(state=state)
+        store.load_file(key)
+    return Dashboard(store=store)
 
 
 def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_PORT,
@@ -121,7 +129,7 @@ def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_
         Run the server in a background thread and return it (``server.stop()``).
     """
     paths = [Path(p) for p in (paths or [])]
-    AppState(paths).close()  # validate the paths (raises InputError) before binding
+    DataStore(paths).close()  # validate the paths (raises InputError) before binding
     _extension()
     if port == 0:  # pick the port now: the websocket origin check needs it
         with socket.socket() as sock:

@@ -1,10 +1,15 @@
-"""Layout of the granmri dashboard: Panel viewers over :class:`app.state.AppState`.
+"""Layout of the granmri dashboard: Panel viewers over :class:`app.store.DataStore`.
 
-Plots are HoloViews ``DynamicMap`` objects fed from the state's plot data: a
+Plots are HoloViews ``DynamicMap`` objects fed from the store's plot data: a
 setting change updates the Bokeh data sources in place, and a panel whose data
-did not change is not touched at all. Widgets are made from the state's
-parameters (``from_param``). The elements themselves come from
-:mod:`app.elements`.
+did not change is not touched at all. Widgets are made from the parameters of
+:class:`app.state.SessionState` and of the shown data set's
+:class:`app.state.FitSettings` (``from_param``). The elements themselves come
+from :mod:`app.elements`.
+
+In a served session, every trigger of one user action (a new revision, a new
+voxel, a new data set shown) is coalesced into one update on the next tick,
+under :func:`panel.io.hold`, so one change is one recomputation and one push.
 """
 
 from __future__ import annotations
@@ -33,7 +38,8 @@ from .elements import (
     voxel_signal_element,
     voxel_summary,
 )
-from .state import AppState
+from .state import FitSettings
+from .store import DataStore
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
@@ -68,11 +74,10 @@ class _Live:
 class Plots(pn.viewable.Viewer):
     """The seven plot panels, updated in place (and only when their data change)."""
 
-    state = param.ClassSelector(class_=AppState)
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
         self.heatmap = _Live(heatmap_element)
         self.marker = _Live(lambda d: voxel_marker(math.nan if d is None else d))
         self.signal = _Live(lambda d: voxel_signal_element(*(d or (None, True))))
@@ -83,34 +88,39 @@ class Plots(pn.viewable.Viewer):
         self._inventory = None
         self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
         self._heat_key, self._heat = None, None
-        self._voxel_pending = False
+        self._pending = False
         self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
                                         css_classes=["granmri-voxel"])
         self.last_profiles_s = self.last_render_s = 0.0
-        s.param.watch(self.update, ["revision", "voxel"])  # fit_on changes re-fit: revision
+        # fit_on changes re-fit, hence a new revision
+        self.store.param.watch(self._schedule, ["revision"])
+        self.store.state.param.watch(self._schedule, ["dataset", "voxel"])
         self.update()
 
-    def update(self, *events) -> None:
-        """Push the state's current plot data to every panel (changed ones re-render).
+    def _schedule(self, *events) -> None:
+        """Update now (headless) or once on the next tick (served: triggers coalesce)."""
+        doc = pn.state.curdoc
+        if doc is None or doc.session_context is None:
+            self.update()
+        elif not self._pending:
+            self._pending = True
+            doc.add_next_tick_callback(lambda: self._held_update(doc))
 
-        The profiles go first; in a served session the per-voxel panels follow
-        on the next tick, so the profiles reach the browser without waiting for them.
-        """
+    def _held_update(self, doc) -> None:
+        self._pending = False
+        with pn.io.hold(doc):  # every changed model in one message
+            self.update()
+
+    def update(self, *events) -> None:
+        """Push the store's current plot data to every panel (changed ones re-render)."""
         start = time.perf_counter()
         self._update_profiles()
         self.last_profiles_s = time.perf_counter() - start
-        doc = pn.state.curdoc
-        if doc is not None and doc.session_context is not None:
-            if not self._voxel_pending:
-                self._voxel_pending = True
-                doc.add_next_tick_callback(self._update_voxel)
-        else:
-            self._update_voxel()
+        self._update_voxel()
         self.last_render_s = time.perf_counter() - start
 
     def _update_voxel(self) -> None:
-        self._voxel_pending = False
-        s = self.state
+        s = self.store
         ds, prof = s.current()
         key = None if ds is None else (ds.version, prof is None)
         if key != self._heat_key:  # |S/S0| depends on the data set only, not the fit
@@ -118,13 +128,13 @@ class Plots(pn.viewable.Viewer):
         v = s.voxel_data()
         self.heatmap.push(self._heat)
         self.marker.push(v["position_mm"] if v else math.nan)
-        self.signal.push((v, s.fit_on == "real"))
+        self.signal.push((v, s.fit_of().fit_on == "real"))
         self.phase.push(v)
         self.scan.push(s.scan_data())
         self.summary.object = voxel_summary(v)
 
     def _update_profiles(self) -> None:
-        s = self.state
+        s = self.store
         inventory = tuple((n, d.role) for n, d in s.datasets.items()
                           if (d.kind == "signal" and n in s.results) or d.kind == "profile")
         table = s.profile_table()
@@ -145,11 +155,11 @@ class Plots(pn.viewable.Viewer):
             pane.object = live.dmap
 
     def _on_tap(self, x=None, y=None) -> None:
-        ds, _ = self.state.current()
+        ds, _ = self.store.current()
         if ds is None or y is None:
             return
         pos = ds.signal.position * 1e3
-        self.state.voxel = int(np.argmin(np.abs(pos - y)))
+        self.store.state.voxel = int(np.argmin(np.abs(pos - y)))
 
     def __panel__(self):
         def pane(live):
@@ -167,12 +177,13 @@ class Plots(pn.viewable.Viewer):
 class DataControls(pn.viewable.Viewer):
     """Served-file picker, upload, loaded data sets, simulate/average trajectories."""
 
-    state = param.ClassSelector(class_=AppState)
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
-        self.picker = pn.widgets.Select.from_param(s.param.file, sizing_mode="stretch_width")
+        s = self.store
+        self.picker = pn.widgets.Select.from_param(s.state.param.file,
+                                                   sizing_mode="stretch_width")
         self.load_button = pn.widgets.Button(label="Load", color="primary", width=80)
         self.load_button.on_click(lambda e: s.load_file())
         self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
@@ -196,6 +207,7 @@ class DataControls(pn.viewable.Viewer):
         self.inventory = pn.pane.Markdown("", sizing_mode="stretch_width")
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="granmri-task")
         s.param.watch(self._on_revision, ["revision"])
+        s.state.param.watch(self._on_revision, ["busy"])
         self._on_revision()
         self._upload_limit = cap
 
@@ -205,15 +217,15 @@ class DataControls(pn.viewable.Viewer):
 
     def _on_upload(self, event) -> None:
         for filename, data in (event.new or {}).items():
-            self.state.upload(filename, data)
+            self.store.upload(filename, data)
 
     def _on_revision(self, *events) -> None:
-        s = self.state
+        s = self.store
         trajs = s.names("trajectories")
         self.trajectory.options = trajs
         if self.trajectory.value not in trajs:
             self.trajectory.value = trajs[0] if trajs else None
-        disabled = not trajs or s.busy
+        disabled = not trajs or s.state.busy
         self.simulate_button.disabled = self.average_button.disabled = disabled
         lines = []
         for name, ds in s.datasets.items():
@@ -229,7 +241,7 @@ class DataControls(pn.viewable.Viewer):
 
     async def _run(self, what: str) -> None:
         """Run a long computation in a worker thread, polling its progress into the page."""
-        s, name = self.state, self.trajectory.value
+        s, st, name = self.store, self.store.state, self.trajectory.value
         if not name:
             return
         shared = {"fraction": 0.0, "text": "starting"}
@@ -238,7 +250,7 @@ class DataControls(pn.viewable.Viewer):
             shared.update(fraction=fraction, text=text)
 
         func = s.simulate_products if what == "simulate" else s.average_products
-        s.busy = True
+        st.busy = True
         self.simulate_button.disabled = self.average_button.disabled = True
         self.progress.visible = self.progress_text.visible = True
         future = self._executor.submit(func, name, report)
@@ -252,10 +264,10 @@ class DataControls(pn.viewable.Viewer):
                 await asyncio.sleep(0.2)
             products = future.result()
         except Exception as err:  # noqa: BLE001 - any failure must reach the page
-            s.error = f"{what.capitalize()} of {name} failed: {err}"
+            st.error = f"{what.capitalize()} of {name} failed: {err}"
             products = []
         finally:
-            s.busy = False
+            st.busy = False
             self.progress.visible = self.progress_text.visible = False
         if products:
             s.add_products(products)
@@ -279,41 +291,67 @@ class DataControls(pn.viewable.Viewer):
 
 
 class FitControls(pn.viewable.Viewer):
-    """Window, model, fit target, radius, translational reference, voxel."""
+    """Data set shown and its own fit settings (window, model, fit target, radius, reference).
 
-    state = param.ClassSelector(class_=AppState)
+    The fit widgets are made from the shown data set's
+    :class:`~app.state.FitSettings`; showing another data set swaps in that data
+    set's widgets (made once per data set and kept), so no setting is copied
+    from one data set to another. "Apply to all signals" copies window, model
+    and fit target explicitly.
+    """
+
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
+        st = self.store.state
         wide = dict(sizing_mode="stretch_width")
-        self.dataset = pn.widgets.Select.from_param(s.param.dataset, **wide)
-        self.auto = pn.widgets.Checkbox.from_param(s.param.auto_window)
-        self.p_max = pn.widgets.FloatSlider.from_param(s.param.p_max, format="0.[0]",
-                                                       throttled=True, **wide)
-        self.p_max_input = pn.widgets.FloatInput.from_param(s.param.p_max,
-                                                            label="p_max (s/m)", **wide)
-        self.model = pn.widgets.RadioButtonGroup.from_param(s.param.model, **wide)
-        self.fit_on = pn.widgets.RadioButtonGroup.from_param(s.param.fit_on, **wide)
-        self.radius = pn.widgets.FloatInput.from_param(s.param.radius_mm, **wide)
-        self.reference = pn.widgets.Select.from_param(s.param.translational, **wide)
-        self.voxel = pn.widgets.IntSlider.from_param(s.param.voxel, **wide)
+        self.dataset = pn.widgets.Select.from_param(st.param.dataset, **wide)
+        self.voxel = pn.widgets.IntSlider.from_param(st.param.voxel, **wide)
+        self.apply_all = pn.widgets.Button(label="Apply window & model to all signals", **wide)
+        self.apply_all.on_click(lambda e: self.store.apply_to_all())
+        self.settings = pn.Column(**wide)
+        self._widgets: dict[int, tuple[FitSettings, list]] = {}
+        st.param.watch(self._show, ["fit"])
+        self._show()
+
+    def _show(self, *events) -> None:
+        fit = self.store.state.fit
+        known = self._widgets.get(id(fit))
+        if known is None or known[0] is not fit:
+            known = self._widgets[id(fit)] = (fit, self._make(fit))
+        live = set(map(id, self.store.state.fits.values()))
+        self._widgets = {k: v for k, v in self._widgets.items() if k in live or k == id(fit)}
+        self.settings.objects = known[1]
+        self.apply_all.disabled = len(self.store.state.fits) < 2
+
+    @staticmethod
+    def _make(fit: FitSettings) -> list:
+        wide = dict(sizing_mode="stretch_width")
+        p = fit.param
+        return [pn.widgets.Checkbox.from_param(p.auto_window),
+                pn.widgets.FloatSlider.from_param(p.p_max, format="0.[0]", throttled=True,
+                                                  **wide),
+                pn.widgets.FloatInput.from_param(p.p_max, label="p_max (s/m)", **wide),
+                pn.pane.Markdown("Model"), pn.widgets.RadioButtonGroup.from_param(p.model, **wide),
+                pn.pane.Markdown("Fit on"),
+                pn.widgets.RadioButtonGroup.from_param(p.fit_on, **wide),
+                pn.widgets.FloatInput.from_param(p.radius_mm, **wide),
+                pn.widgets.Select.from_param(p.translational, **wide)]
 
     def __panel__(self):
-        return pn.Column(
-            pn.pane.Markdown("### Fit"), self.dataset, self.auto, self.p_max, self.p_max_input,
-            pn.pane.Markdown("Model"), self.model, pn.pane.Markdown("Fit on"), self.fit_on,
-            self.radius, self.reference, self.voxel, sizing_mode="stretch_width")
+        return pn.Column(pn.pane.Markdown("### Fit"), self.dataset, self.settings,
+                         self.apply_all, self.voxel, sizing_mode="stretch_width")
 
 
 class ExportControls(pn.viewable.Viewer):
     """Downloads: profile CSV (``granmri process`` format), figure HTML, profiles PNG."""
 
-    state = param.ClassSelector(class_=AppState)
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
+        s = self.store
         common = dict(embed=False, auto=True, sizing_mode="stretch_width")
         self.csv = pn.widgets.FileDownload(callback=self._csv, filename="profile.csv",
                                            label="Profile CSV", color="success", **common)
@@ -321,11 +359,12 @@ class ExportControls(pn.viewable.Viewer):
                                             label="Figure HTML", **common)
         self.png = pn.widgets.FileDownload(callback=self._png, filename="profiles.png",
                                            label="Profiles PNG", **common)
-        s.param.watch(self._names, ["dataset", "revision"])
+        s.param.watch(self._names, ["revision"])
+        s.state.param.watch(self._names, ["dataset"])
         self._names()
 
     def _names(self, *events) -> None:
-        s = self.state
+        s = self.store
         self.csv.filename = s.export_name(".csv")
         self.html.filename = s.export_name(".html")
         self.png.filename = s.export_name(".png")
@@ -335,28 +374,28 @@ class ExportControls(pn.viewable.Viewer):
 
     def _csv(self):
         try:
-            return io.BytesIO(self.state.export_csv())
+            return io.BytesIO(self.store.export_csv())
         except Exception as err:  # noqa: BLE001 - shown in the page
-            self.state.error = f"CSV export failed: {err}"
+            self.store.state.error = f"CSV export failed: {err}"
             return io.BytesIO(b"")
 
     def _html(self):
         try:
             buf = io.StringIO()
-            hv.save(static_figure(self.state), buf, fmt="html", backend="bokeh",
+            hv.save(static_figure(self.store), buf, fmt="html", backend="bokeh",
                     resources="inline", title="granmri figure")
             return io.BytesIO(buf.getvalue().encode("utf-8"))
         except Exception as err:  # noqa: BLE001
-            self.state.error = f"HTML export failed: {err}"
+            self.store.state.error = f"HTML export failed: {err}"
             return io.BytesIO(b"")
 
     def _png(self):
         from .export import profiles_png
 
         try:
-            return io.BytesIO(profiles_png(self.state))
+            return io.BytesIO(profiles_png(self.store))
         except Exception as err:  # noqa: BLE001
-            self.state.error = f"PNG export failed: {err}"
+            self.store.state.error = f"PNG export failed: {err}"
             return io.BytesIO(b"")
 
     def __panel__(self):
@@ -367,24 +406,25 @@ class ExportControls(pn.viewable.Viewer):
 class StatusBar(pn.viewable.Viewer):
     """Errors (red, persistent until the next success), messages and the last update time."""
 
-    state = param.ClassSelector(class_=AppState)
+    store = param.ClassSelector(class_=DataStore)
 
     def __init__(self, **params):
         super().__init__(**params)
-        s = self.state
+        s = self.store
         self.alert = pn.pane.Alert("", alert_type="danger", visible=False,
                                    sizing_mode="stretch_width", css_classes=["granmri-error"])
         self.info = pn.pane.Markdown("", sizing_mode="stretch_width",
                                      css_classes=["granmri-message"])
         self.timing = pn.pane.Str("", css_classes=["granmri-timing"])
-        s.param.watch(self._update, ["error", "message", "revision"])
+        s.param.watch(self._update, ["revision"])
+        s.state.param.watch(self._update, ["error", "message", "dataset"])
         self._update()
 
     def _update(self, *events) -> None:
-        s = self.state
-        self.alert.object = s.error
-        self.alert.visible = bool(s.error)
-        self.info.object = s.message
+        s = self.store
+        self.alert.object = s.state.error
+        self.alert.visible = bool(s.state.error)
+        self.info.object = s.state.message
         n_vox = sum(d.signal.n_voxel for n, d in s.datasets.items() if n in s.results)
         self.timing.object = (f"last fit: {s.last_update_s * 1e3:.0f} ms "
                               f"({len(s.results)} signal(s), {n_vox} voxels); "

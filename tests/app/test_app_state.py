@@ -1,6 +1,6 @@
-"""Headless tests of the dashboard state (app.state, app.data): no browser, no server.
+"""Headless tests of the dashboard state and store (app.state, app.store, app.data): no browser.
 
-The state must fit exactly as :func:`granmri_core.processing.process.process` does for the same
+The store must fit exactly as :func:`granmri_core.processing.process.process` does for the same
 settings (it is the same code path, so arrays compare equal), keep the file picker
 inside the served folders, and validate uploads. A few checks against independent
 truth (the synthetic signal's known variance) guard the unit conversions.
@@ -25,7 +25,8 @@ from app.data import (
     read_profile_csv,
     save_upload,
 )
-from app.state import NO_REFERENCE, AppState
+from app.state import NO_REFERENCE
+from app.store import DataStore
 from granmri_core.errors import FileFormatError, InputError
 from granmri_core.formats.hdf5 import (
     Geometry,
@@ -52,8 +53,8 @@ def dem_frame(n=30) -> pd.DataFrame:
 
 
 @pytest.fixture
-def state(tmp_path):
-    st = AppState([tmp_path], upload_dir=tmp_path / "uploads")
+def store(tmp_path):
+    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
     yield st
     st.close()
 
@@ -83,47 +84,49 @@ def assert_same_profile(got, want):
     ({"auto_window": False, "p_max": 200.0, "model": "rotation"},
      {"p_max": 200.0, "model": "rotation", "fit_on": "real", "radius": RADIUS}),
 ])
-def test_settings_change_profile_exactly_as_core(state, changes, core_kwargs):
-    sig = add_signal(state)
-    state.param.update(**changes)
-    assert state.error == ""
+def test_settings_change_profile_exactly_as_core(store, changes, core_kwargs):
+    sig = add_signal(store)
+    store.state.fit.param.update(**changes)
+    assert store.state.error == ""
     want = process(sig, radius=core_kwargs.pop("radius", None), **core_kwargs)
-    assert_same_profile(state.results["exp"], want)
-    table = state.profile_table()
+    assert_same_profile(store.results["exp"], want)
+    table = store.profile_table()
     frame = want.to_dataframe()
     for col in ("position_mm", "velocity_mm_per_s", "variance_mm2_per_s2",
                 "variance_err_mm2_per_s2"):
         np.testing.assert_array_equal(table[col].to_numpy(), frame[col].to_numpy())
 
 
-def test_window_change_changes_profile(state):
-    add_signal(state)
-    state.p_max = 300.0
-    wide = state.results["exp"].variance.copy()
-    state.p_max = 60.0
-    narrow = state.results["exp"].variance
-    assert state.auto_window is False
-    assert np.all(state.results["exp"].p_max == 60.0)
+def test_window_change_changes_profile(store):
+    add_signal(store)
+    fit = store.state.fit
+    fit.p_max = 300.0
+    wide = store.results["exp"].variance.copy()
+    fit.p_max = 60.0
+    narrow = store.results["exp"].variance
+    assert fit.auto_window is False
+    assert np.all(store.results["exp"].p_max == 60.0)
     assert not np.array_equal(wide, narrow)
 
 
-def test_moving_the_slider_leaves_auto_mode(state):
-    add_signal(state)
-    assert state.auto_window and state.settings()["p_max"] is None
-    state.p_max = 140.0
-    assert not state.auto_window and state.settings()["p_max"] == 140.0
-    state.auto_window = True
-    assert state.settings()["p_max"] is None
+def test_moving_the_slider_leaves_auto_mode(store):
+    add_signal(store)
+    fit = store.state.fit
+    assert fit.auto_window and store.settings()["p_max"] is None
+    fit.p_max = 140.0
+    assert not fit.auto_window and store.settings()["p_max"] == 140.0
+    fit.auto_window = True
+    assert store.settings()["p_max"] is None
 
 
-def test_variance_in_display_units_matches_truth(state):
+def test_variance_in_display_units_matches_truth(store):
     """Independent truth: the synthetic scene's variance, in mm^2/s^2 (noise-free signal)."""
-    sig = add_signal(state, sig=scene_signal(noise=0.0))
-    state.p_max = 100.0
-    table = state.profile_table()
+    sig = add_signal(store, sig=scene_signal(noise=0.0))
+    store.state.fit.p_max = 100.0
+    table = store.profile_table()
     _, var = scene_profile(sig.position)
     np.testing.assert_allclose(table["variance_mm2_per_s2"], var * 1e6, rtol=1e-3)
-    v = state.voxel_data()
+    v = store.voxel_data()
     i = v["voxel"]
     assert v["variance_mm2_per_s2"] == pytest.approx(var[i] * 1e6, rel=1e-3)
     vel, _ = scene_profile(sig.position[i])
@@ -135,37 +138,38 @@ def test_variance_in_display_units_matches_truth(state):
     assert slope == pytest.approx(vel, rel=1e-6)
 
 
-def test_plot_data_come_from_the_profile(state):
-    add_signal(state)
-    state.param.update(p_max=150.0, voxel=7)
-    prof = state.results["exp"]
-    heat = state.heatmap()
+def test_plot_data_come_from_the_profile(store):
+    add_signal(store)
+    store.state.fit.p_max = 150.0
+    store.state.voxel = 7
+    prof = store.results["exp"]
+    heat = store.heatmap()
     np.testing.assert_array_equal(heat["magnitude"], np.abs(prof.signal_normalised))
     np.testing.assert_array_equal(heat["p"], prof.p)
-    scan = state.scan_data()
+    scan = store.scan_data()
     np.testing.assert_array_equal(scan["variance_mm2_per_s2"], prof.scan_variance[7] * 1e6)
     assert scan["p_max"] == 150.0
-    np.testing.assert_array_equal(state.voxel_data()["phase"], prof.phase_unwrapped[7])
+    np.testing.assert_array_equal(store.voxel_data()["phase"], prof.phase_unwrapped[7])
 
 
-def test_translational_reference_gives_omega_profile(state, tmp_path):
-    sig = add_signal(state)
+def test_translational_reference_gives_omega_profile(store, tmp_path):
+    sig = add_signal(store)
     frame = dem_frame()
     csv = tmp_path / "dem.csv"
     frame.to_csv(csv, index=False)
-    assert state.load_file(f"{tmp_path.name}/dem.csv") is not None
-    assert state.datasets["dem"].role == "DEM average"
-    assert "dem" in state.reference_names()
-    state.param.update(translational="dem", model="rotation", p_max=150.0)
-    assert state.error == ""
+    assert store.load_file(f"{tmp_path.name}/dem.csv") is not None
+    assert store.datasets["dem"].role == "DEM average"
+    assert "dem" in store.reference_names()
+    store.state.fit.param.update(translational="dem", model="rotation", p_max=150.0)
+    assert store.state.error == ""
     ref = TranslationalProfile(position=frame["position_mm"].to_numpy() * 1e-3,
                                variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
                                variance_err=frame["variance_err_mm2_per_s2"].to_numpy() * 1e-6)
     want = process(sig, p_max=150.0, model="rotation", radius=RADIUS, translational=ref)
-    got = state.results["exp"]
+    got = store.results["exp"]
     assert_same_profile(got, want)
     np.testing.assert_array_equal(got.omega_variance, want.omega_variance)
-    table = state.profile_table()
+    table = store.profile_table()
     exp_rows = table[table["dataset"] == "exp"]
     np.testing.assert_array_equal(exp_rows["omega_variance_rad2_per_s2"], want.omega_variance)
     # the DEM rows overlay as loaded
@@ -173,34 +177,34 @@ def test_translational_reference_gives_omega_profile(state, tmp_path):
     np.testing.assert_array_equal(dem_rows["variance_mm2_per_s2"], frame["variance_mm2_per_s2"])
 
 
-def test_export_csv_is_the_core_csv(state, tmp_path):
-    sig = add_signal(state)
-    state.param.update(p_max=120.0, model="parabola")
+def test_export_csv_is_the_core_csv(store, tmp_path):
+    sig = add_signal(store)
+    store.state.fit.param.update(p_max=120.0, model="parabola")
     out = tmp_path / "core.csv"
     process(sig, p_max=120.0, model="parabola").to_csv(out)
-    assert state.export_csv() == out.read_bytes()
-    assert state.export_name(".csv") == "exp_profile.csv"
+    assert store.export_csv() == out.read_bytes()
+    assert store.export_name(".csv") == "exp_profile.csv"
 
 
-def test_failed_fit_is_reported_and_app_continues(state):
-    add_signal(state)
-    state.p_max = 1.0  # holds one p value: the core refuses
-    assert "Fit failed" in state.error and "p_max" in state.error
-    assert "exp" in state.fit_errors and "exp" not in state.results
-    assert state.voxel_data()["flag"] == "no fit"
+def test_failed_fit_is_reported_and_app_continues(store):
+    add_signal(store)
+    store.state.fit.p_max = 1.0  # holds one p value: the core refuses
+    assert "Fit failed" in store.state.error and "p_max" in store.state.error
+    assert "exp" in store.fit_errors and "exp" not in store.results
+    assert store.voxel_data()["flag"] == "no fit"
     with pytest.raises(InputError, match="fitted signal"):
-        state.export_csv()
-    state.p_max = 150.0
-    assert state.error == "" and "exp" in state.results
+        store.export_csv()
+    store.state.fit.p_max = 150.0
+    assert store.state.error == "" and "exp" in store.results
 
 
-def test_cache_returns_same_profile_object(state):
-    add_signal(state)
-    state.p_max = 150.0
-    first = state.results["exp"]
-    state.p_max = 200.0
-    state.p_max = 150.0
-    assert state.results["exp"] is first
+def test_cache_returns_same_profile_object(store):
+    add_signal(store)
+    store.state.fit.p_max = 150.0
+    first = store.results["exp"]
+    store.state.fit.p_max = 200.0
+    store.state.fit.p_max = 150.0
+    assert store.results["exp"] is first
 
 
 # --------------------------------------------------------------------------- catalog
@@ -258,22 +262,22 @@ def test_catalog_single_files_and_missing_paths(tree, tmp_path):
 
 def test_state_file_picker_goes_through_the_catalog(tree):
     root, _ = tree
-    st = AppState([root])
+    st = DataStore([root])
     try:
-        assert st.param.file.objects == FileCatalog([root]).keys()
+        assert st.state.param.file.objects == FileCatalog([root]).keys()
         assert st.load_file("served/../secret.h5") is None
-        assert "'..' is refused" in st.error
+        assert "'..' is refused" in st.state.error
         assert st.load_file("served/a.h5").kind == "signal"
-        assert st.error == ""
+        assert st.state.error == ""
     finally:
         st.close()
 
 
 def test_empty_served_folder_gives_a_message(tmp_path):
-    st = AppState([tmp_path])
+    st = DataStore([tmp_path])
     try:
-        assert st.file is None and "No data files" in st.message
-        assert st.load_file() is None and "No served file" in st.error
+        assert st.state.file is None and "No data files" in st.state.message
+        assert st.load_file() is None and "No served file" in st.state.error
     finally:
         st.close()
 
@@ -337,19 +341,20 @@ def test_load_dataset_kinds_and_roles(tmp_path):
 
 
 def test_bad_upload_sets_error_and_app_keeps_working(tmp_path):
-    st = AppState([tmp_path], upload_dir=tmp_path / "up", max_upload_bytes=10_000_000)
+    st = DataStore([tmp_path], upload_dir=tmp_path / "up", max_upload_bytes=10_000_000)
     try:
         assert st.upload("broken.h5", b"\x89HDF\r\n\x1a\n" + b"\0" * 100) is None
-        assert "Upload of 'broken.h5' refused" in st.error and "unreadable" in st.error
+        error = st.state.error
+        assert "Upload of 'broken.h5' refused" in error and "unreadable" in error
         assert not st.datasets and not list((tmp_path / "up").iterdir())
         good = tmp_path / "good.h5"
         write_signal(good, scene_signal())
         ds = st.upload("good.h5", good.read_bytes())
-        assert ds is not None and st.error == "" and st.dataset == "good"
+        assert ds is not None and st.state.error == "" and st.state.dataset == "good"
         assert "good" in st.results
-        small = AppState([tmp_path], upload_dir=tmp_path / "up2", max_upload_bytes=100)
+        small = DataStore([tmp_path], upload_dir=tmp_path / "up2", max_upload_bytes=100)
         assert small.upload("good.h5", good.read_bytes()) is None
-        assert "at most 100 bytes" in small.error
+        assert "at most 100 bytes" in small.state.error
         small.close()
     finally:
         st.close()
@@ -372,7 +377,7 @@ def tiny_trajectories() -> Trajectories:
 
 def test_simulate_trajectories_adds_three_cases(tmp_path):
     write_trajectories(tmp_path / "traj.h5", tiny_trajectories())
-    st = AppState([tmp_path])
+    st = DataStore([tmp_path])
     try:
         ds = st.load_file(f"{tmp_path.name}/traj.h5")
         assert ds.kind == "trajectories"
@@ -392,25 +397,25 @@ def test_average_trajectories_adds_the_core_dem_profile(tmp_path):
     from granmri_core.dem.average import average
 
     write_trajectories(tmp_path / "traj.h5", tiny_trajectories())
-    st = AppState([tmp_path])
+    st = DataStore([tmp_path])
     try:
         st.load_file(f"{tmp_path.name}/traj.h5")
         products = st.run_products("average", "traj")
-        assert [p.name for p in products] == ["traj DEM average"] and st.error == ""
-        assert products[0].role == "DEM average" and not st.busy
+        assert [p.name for p in products] == ["traj DEM average"] and st.state.error == ""
+        assert products[0].role == "DEM average" and not st.state.busy
         want = average(tmp_path / "traj.h5", progress=False).to_dataframe()
         pd.testing.assert_frame_equal(st.datasets["traj DEM average"].frame, want)
         assert "traj DEM average" in st.reference_names()
         # a failing core is reported, not raised
         assert st.run_products("average", "traj", voxel_size=-1.0) == []
-        assert "Average of traj failed" in st.error and not st.busy
+        assert "Average of traj failed" in st.state.error and not st.state.busy
     finally:
         st.close()
 
 
 # --------------------------------------------------------------------------- boundaries
 def test_state_and_core_do_not_import_panel():
-    code = ("import sys, app.state, app.data, app.export, granmri_core.cli; "
+    code = ("import sys, app.state, app.store, app.data, app.export, granmri_core.cli; "
             "granmri_core.cli.build_parser(); "
             "bad = [m for m in ('panel', 'holoviews', 'bokeh') if m in sys.modules]; "
             "sys.exit(f'imported {bad}' if bad else 0)")
@@ -432,12 +437,12 @@ def test_serve_cli_validates_before_serving(tmp_path, capsys):
     assert "--port" in help_text and "127.0.0.1" in help_text and "--show" in help_text
 
 
-def test_no_reference_default(state):
-    assert state.translational == NO_REFERENCE and state.reference_for("x") is None
+def test_no_reference_default(store):
+    assert store.state.fit.translational == NO_REFERENCE and store.reference_for("x") is None
 
 
 # --------------------------------------------------------------------------- headless layout
-# (Panel imported here only: the state above never needs it.)
+# (Panel imported here only: the state and store above never need it.)
 def test_dashboard_builds_and_exports(tmp_path):
     pytest.importorskip("panel")
     from bokeh.document import Document
@@ -448,12 +453,12 @@ def test_dashboard_builds_and_exports(tmp_path):
     dem_frame().to_csv(tmp_path / "dem.csv", index=False)
     app = create_app([tmp_path / "exp.h5", tmp_path / "dem.csv"])  # named files load at start
     try:
-        st = app.state
-        assert set(st.datasets) == {"exp", "dem"} and st.dataset == "exp"
+        st = app.store
+        assert set(st.datasets) == {"exp", "dem"} and st.state.dataset == "exp"
         import panel as pn
 
         pn.panel(app).get_root(Document())  # the whole layout renders to Bokeh models
-        st.p_max = 150.0
+        st.state.fit.p_max = 150.0
         plots = app.plots
         assert plots._inventory == (("exp", "experiment"), ("dem", "DEM average"))
         assert "v = " in plots.summary.object and "150" in plots.summary.object
@@ -465,9 +470,9 @@ def test_dashboard_builds_and_exports(tmp_path):
         pytest.importorskip("matplotlib")
         png = app.export._png().getvalue()
         assert png[:8] == b"\x89PNG\r\n\x1a\n"
-        assert st.error == ""
+        assert st.state.error == ""
     finally:
-        app.state.close()
+        app.store.close()
 
 
 def test_dashboard_simulates_in_a_worker_thread(tmp_path):
@@ -479,11 +484,11 @@ def test_dashboard_simulates_in_a_worker_thread(tmp_path):
     write_trajectories(tmp_path / "traj.h5", tiny_trajectories())
     app = create_app([tmp_path])
     try:
-        app.state.load_file(f"{tmp_path.name}/traj.h5")
+        app.store.load_file(f"{tmp_path.name}/traj.h5")
         controls = app.data
         assert controls.trajectory.options == ["traj"] and not controls.simulate_button.disabled
         asyncio.run(controls._run("simulate"))
-        assert app.state.names("signal") == ["traj case 1 (translation)", "traj case 2 (rotation)",
+        assert app.store.names("signal") == ["traj case 1 (translation)", "traj case 2 (rotation)",
                                              "traj case 3 (both)"]
         assert not app.state.busy and not controls.progress.visible
         assert "case 3 (both)" in controls.inventory.object
@@ -519,7 +524,7 @@ def test_serve_binds_localhost_and_serves_the_page(tmp_path):
         serve([tmp_path / "missing"], port=port, threaded=True)
 
 
-def test_case2_omega_from_apparent_variance_and_reference_rules(state):
+def test_case2_omega_from_apparent_variance_and_reference_rules(store):
     """Independent truth: a rotation-only signal with known <omega^2> (Eq. 14 inverse)."""
     y = np.linspace(0.1e-3, 7.5e-3, 16)
     omega2 = 800.0 * np.exp(-y / 2e-3)
@@ -527,15 +532,18 @@ def test_case2_omega_from_apparent_variance_and_reference_rules(state):
     s = 1000.0 * model_signal(p[None, :], 0.01, 0.0, RADIUS, omega2[:, None])
     rot = PFGSignal(signal=s, p=p, position=y, attrs={"source": "simulation", "case": "rotation",
                                                        "particle_radius_m": RADIUS})
-    state.add(DataSet(name="c2", kind="signal", role="case 2 (rotation)", signal=rot))
-    add_signal(state)
+    store.add(DataSet(name="c2", kind="signal", role="case 2 (rotation)", signal=rot))
+    add_signal(store)
     frame = dem_frame()
-    state.add(DataSet(name="dem", kind="profile", role="DEM average", frame=frame))
-    state.param.update(p_max=60.0, translational="dem")
-    assert state.reference_for("c2") is None and state.reference_for("exp") is not None
-    table = state.profile_table()
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=frame))
+    # settings are per data set: the shown experiment's window goes to every signal
+    # explicitly ("Apply window & model to all signals"), the reference stays its own
+    store.state.fit.param.update(p_max=60.0, translational="dem")
+    store.apply_to_all()
+    assert store.reference_for("c2") is None and store.reference_for("exp") is not None
+    table = store.profile_table()
     got = table[table["dataset"] == "c2"]["omega_variance_rad2_per_s2"].to_numpy()
     # parabolic regime at |p| <= 60 s/m: Rot ~ 1 - p^2 R^2 <w^2>/5, so V_app = 0.4 R^2 <w^2>
     np.testing.assert_allclose(got, omega2, rtol=0.01)
     want = process(rot, p_max=60.0, radius=RADIUS)
-    assert_same_profile(state.results["c2"], want)  # fitted without the reference
+    assert_same_profile(store.results["c2"], want)  # fitted without the reference

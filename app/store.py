@@ -1,0 +1,697 @@
+"""The data of one dashboard session (headless: no Panel import).
+
+:class:`DataStore` owns the served-file catalog, the private upload folder, the
+loaded data sets and a cache of fits per data set and settings. It fits every
+signal data set with :func:`granmri_core.processing.process.process` - the
+code path of ``granmri process`` - under *that data set's*
+:class:`~app.state.FitSettings`, re-fitting one data set when its settings
+change, and serves the arrays the plots show in display units (mm, mm/s,
+mm^2/s^2, rad^2/s^2, s/m). The user's choices are in
+:class:`~app.state.SessionState` (:attr:`DataStore.state`); tests drive both
+without a browser.
+
+The processing, simulation and averaging cores are reached only through the
+narrow adapters :func:`compute_profile`, :func:`simulate_cases` and
+:func:`average_trajectories` (imported lazily), so a missing or failing core
+shows up as a message in the page, never as a dead dashboard.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import shutil
+import tempfile
+import threading
+import time
+import weakref
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import param
+
+from granmri_core.errors import GranmriError, InputError
+from granmri_core.formats import hdf5 as gio
+
+from .data import (
+    CASE_ROLES,
+    DEFAULT_MAX_UPLOAD_BYTES,
+    PROFILE_COLUMNS,
+    DataSet,
+    FileCatalog,
+    load_dataset,
+    safe_name,
+    save_upload,
+    signal_role,
+)
+from .state import (
+    EXAMPLE_DIR,
+    FIT_PARAMETERS,
+    NO_REFERENCE,
+    SHARED_FIT_PARAMETERS,
+    FitSettings,
+    SessionState,
+)
+
+__all__ = [
+    "SIM_CASES",
+    "DataStore",
+    "compute_profile",
+    "simulate_cases",
+    "average_trajectories",
+    "profile_csv_bytes",
+]
+
+SIM_CASES = ("translation", "rotation", "both")
+_CACHE_SIZE = 64
+_FINE_POINTS = 241
+
+Progress = Callable[[float, str], None]
+
+
+# --------------------------------------------------------------------------- adapters
+def compute_profile(signal: gio.PFGSignal, *, p_max: float | None, model: str,
+                    radius: float | None, translational=None, fit_on: str = "real"):
+    """Fit one signal with :func:`granmri_core.processing.process.process`.
+
+    Parameters
+    ----------
+    signal : PFGSignal
+    p_max : float or None
+        Fit window |p| <= p_max, s/m (``None``: the core's automatic window).
+    model : {"gaussian", "parabola", "rotation"}
+    radius : float or None
+        Particle radius, m (``None``: the file's, if any).
+    translational : TranslationalProfile or PFGSignal, optional
+        Independent translational reference for the rotational decomposition.
+    fit_on : {"real", "magnitude"}
+
+    Returns
+    -------
+    granmri_core.processing.process.Profile
+    """
+    from granmri_core.processing.process import process
+
+    return process(signal, p_max=p_max, model=model, radius=radius,
+                   translational=translational, fit_on=fit_on)
+
+
+def simulate_cases(trajectories, cases: Iterable[str] = SIM_CASES,
+                   **options) -> dict[str, gio.PFGSignal]:
+    """Simulated acquisition of loaded trajectories: case name -> PFGSignal.
+
+    All three cases come from one pass (``simulate(case="all")``) when all are wanted.
+    """
+    from granmri_core.simulation.simulate import simulate
+
+    cases = list(cases)
+    if sorted(cases) == sorted(SIM_CASES):
+        out = simulate(trajectories, case="all", progress=False, **options)
+        return {c: out[c] for c in cases}
+    return {c: simulate(trajectories, case=c, progress=False, **options) for c in cases}
+
+
+def average_trajectories(trajectories, **options) -> pd.DataFrame:
+    """DEM direct averages as a table in CSV units (``position_mm``, ...).
+
+    ``trajectories`` may be a trajectory file path: the core then reads it in
+    chunks of samples instead of loading it whole.
+    """
+    from granmri_core.dem.average import average
+
+    out = average(trajectories, progress=False, **options)
+    if hasattr(out, "to_dataframe"):
+        out = out.to_dataframe()
+    if not isinstance(out, pd.DataFrame) or "position_mm" not in out.columns:
+        raise InputError("average result", type(out).__name__, "a table with position_mm")
+    return out
+
+
+def profile_csv_bytes(profile) -> bytes:
+    """Exactly the CSV bytes ``Profile.to_csv`` writes (what ``granmri process -o`` writes)."""
+    with tempfile.TemporaryDirectory(prefix="granmri-export-") as tmp:
+        path = Path(tmp) / "profile.csv"
+        profile.to_csv(path)
+        return path.read_bytes()
+
+
+# --------------------------------------------------------------------------- store
+class DataStore(param.Parameterized):
+    """Served files, uploads, loaded data sets and their fits for one session.
+
+    Each signal data set is fitted with its own :class:`~app.state.FitSettings`
+    (``state.fits[name]``); a change re-fits that data set only, and switching
+    the data set shown re-fits nothing. Fits are cached per data set and
+    settings, so returning to earlier settings is free. :attr:`revision` is
+    bumped once per published change (the views' single trigger).
+
+    Parameters
+    ----------
+    paths : iterable of path-like, optional
+        Served folders and files (default: :data:`~app.state.EXAMPLE_DIR` if it exists).
+    state : SessionState, optional
+        The session's choices (default: a new one).
+    max_upload_bytes : int
+        Upload size cap.
+    upload_dir : path-like, optional
+        Where uploads are stored (default: a private temporary folder).
+    """
+
+    state = param.ClassSelector(class_=SessionState, instantiate=False)
+    results = param.Dict(default={}, doc="Signal data set name -> fitted Profile.")
+    fit_errors = param.Dict(default={}, doc="Data set name -> why its fit failed.")
+    revision = param.Integer(default=0, doc="Bumped after every published change.")
+    last_update_s = param.Number(default=0.0, doc="Wall time of the last re-fit, s.")
+
+    def __init__(self, paths: Iterable[str | os.PathLike] | None = None, *,
+                 state: SessionState | None = None,
+                 max_upload_bytes: int = DEFAULT_MAX_UPLOAD_BYTES,
+                 upload_dir: str | os.PathLike | None = None, **params):
+        super().__init__(state=SessionState() if state is None else state, **params)
+        paths = list(paths or [])
+        self.catalog = FileCatalog(paths or ([EXAMPLE_DIR] if EXAMPLE_DIR.is_dir() else []))
+        self.max_upload_bytes = int(max_upload_bytes)
+        self._cleanup = None
+        if upload_dir is None:  # private folder, removed with the session (or at exit)
+            upload_dir = tempfile.mkdtemp(prefix="granmri-uploads-")
+            self._cleanup = weakref.finalize(self, shutil.rmtree, upload_dir, ignore_errors=True)
+        self.upload_dir = Path(upload_dir)
+        self.datasets: OrderedDict[str, DataSet] = OrderedDict()
+        self._cache: OrderedDict[tuple, Any] = OrderedDict()
+        self._fitted: dict[str, tuple] = {}  # name -> key of its published fit
+        self._watchers: dict[str, Any] = {}
+        self._lock = threading.RLock()
+        self._syncing = False
+        self.state.param.watch(self._on_shown, ["dataset"])
+        self.refresh_files()
+
+    # ---------------------------------------------------------------- files
+    def refresh_files(self) -> list[str]:
+        """Re-scan the served folders; say so if there is nothing to load."""
+        st, keys = self.state, self.catalog.keys()
+        st.param.file.objects = list(keys)  # param may extend the list it gets
+        if st.file not in keys:
+            st.file = keys[0] if keys else None
+        if not keys:
+            st.message = (f"No data files (.h5, .hdf5, .csv) in the served folders "
+                          f"({self.catalog.description}). Upload a file, or run "
+                          "`granmri serve FILE_OR_FOLDER ...`.")
+        return keys
+
+    def load_file(self, key: str | None = None) -> DataSet | None:
+        """Load a served file by key (default: the picked one); errors go to ``state.error``."""
+        key = self.state.file if key is None else key
+        if key is None:
+            self.state.error = "No served file selected."
+            return None
+        return self._guarded(lambda: self.add(load_dataset(self.catalog.resolve(key),
+                                                           name=Path(key).stem)),
+                             f"Cannot load {key}")
+
+    def upload(self, filename: str, data: bytes | str) -> DataSet | None:
+        """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
+        def work():
+            path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
+            try:
+                return self.add(load_dataset(path, name=Path(str(filename)).stem))
+            except GranmriError:
+                path.unlink(missing_ok=True)
+                raise
+        return self._guarded(work, f"Upload of {Path(str(filename)).name!r} refused")
+
+    def _guarded(self, func: Callable[[], Any], what: str):
+        try:
+            result = func()
+        except GranmriError as err:
+            self.state.error = f"{what}: {err}"
+            return None
+        self.state.error = ""
+        return result
+
+    # ---------------------------------------------------------------- data sets
+    def add(self, ds: DataSet, *, refit: bool = True) -> DataSet:
+        """Add a data set (renamed ``name (2)``... if the name is taken).
+
+        A signal gets its own :class:`~app.state.FitSettings`: defaults, its
+        file's particle radius, a window range from its p values. It becomes the
+        data set shown if no experiment is shown yet.
+        """
+        with self._lock:
+            base, n = ds.name, 2
+            while ds.name in self.datasets:
+                ds.name, n = f"{base} ({n})", n + 1
+            self.datasets[ds.name] = ds
+            if ds.kind == "signal":
+                fit = _new_fit(ds)
+                self.state.fits[ds.name] = fit
+                self._watchers[ds.name] = fit.param.watch(  # after FitSettings' own
+                    functools.partial(self._on_fit, ds.name), list(FIT_PARAMETERS),
+                    precedence=1)
+            self._sync_objects()
+            if ds.kind == "signal" and ds.role == "experiment" \
+                    and self._role(self.state.dataset) != "experiment":
+                self.state.dataset = ds.name
+            if refit:
+                self.refit(publish=True)
+            self.state.message = f"Loaded {ds.name} ({ds.kind}, {ds.role})."
+        return ds
+
+    def remove(self, name: str) -> None:
+        """Forget a data set (data sets referring to it fall back to no reference)."""
+        with self._lock:
+            self.datasets.pop(name, None)
+            fit = self.state.fits.pop(name, None)
+            if fit is not None:
+                fit.param.unwatch(self._watchers.pop(name))
+            self._sync_objects()
+            self.refit(publish=True)
+
+    def _role(self, name: str | None) -> str | None:
+        ds = self.datasets.get(name) if name else None
+        return ds.role if ds else None
+
+    def names(self, kind: str) -> list[str]:
+        """Names of the loaded data sets of one kind ("signal", "trajectories", "profile")."""
+        return [n for n, d in self.datasets.items() if d.kind == kind]
+
+    def reference_names(self) -> list[str]:
+        """Possible translational references: profiles with a variance, case-1 signals."""
+        out = [n for n, d in self.datasets.items() if d.kind == "profile"
+               and "variance_mm2_per_s2" in d.frame.columns]
+        return out + [n for n, d in self.datasets.items()
+                      if d.kind == "signal" and d.role == CASE_ROLES["translation"]]
+
+    def fit_of(self, name: str | None = None) -> FitSettings:
+        """Fit settings of signal data set ``name`` (default: the data set shown)."""
+        name = self.state.dataset if name is None else name
+        return self.state.fits.get(name, self.state.fit) if name else self.state.fit
+
+    def _sync_objects(self) -> None:
+        """Selector choices after a data set came or went (no re-fit here: the caller's)."""
+        st = self.state
+        self._syncing = True
+        try:
+            signals = self.names("signal")
+            st.param.dataset.objects = list(signals)
+            refs = self.reference_names()
+            for name, fit in st.fits.items():
+                own = [NO_REFERENCE, *(r for r in refs if r != name)]
+                fit.param.translational.objects = own
+                if fit.translational not in own:
+                    fit.translational = NO_REFERENCE
+        finally:
+            self._syncing = False
+        if st.dataset not in signals:
+            st.dataset = signals[0] if signals else None
+
+    def _on_shown(self, event) -> None:
+        """Show another data set: its own settings, a voxel inside it; nothing is re-fitted."""
+        st = self.state
+        ds = self.datasets.get(event.new) if event.new else None
+        if ds is None:  # a slider needs start < end
+            st.param.voxel.bounds = (0, 1)
+            st.param.update(fit=FitSettings(name="no data set"), voxel=0)
+            return
+        sig = ds.signal
+        st.param.voxel.bounds = (0, max(sig.n_voxel - 1, 1))
+        voxel = st.voxel
+        if event.old is None or voxel >= sig.n_voxel:
+            voxel = _most_attenuated(sig)
+        st.param.update(fit=st.fits[ds.name], voxel=voxel)  # one batch of events
+
+    # ---------------------------------------------------------------- fitting
+    def _on_fit(self, name: str, *events) -> None:
+        if not self._syncing:
+            self.refit([name])
+
+    def settings(self, name: str | None = None) -> dict[str, Any]:
+        """The core's keyword arguments for data set ``name`` (default: shown), SI units."""
+        return self.fit_of(name).core_kwargs()
+
+    def reference_for(self, name: str):
+        """The translational reference given to the core for data set ``name`` (or None).
+
+        The reference is the one chosen in ``name``'s own settings. Applied to
+        signals that carry both motions (experiment, case 3, unlabelled
+        simulations); not to case 1 (no rotation to isolate) nor case 2 (no
+        translation to remove: its apparent variance is rotational, Eq. 14).
+        """
+        ref = self._reference_dataset(name)
+        target = self.datasets.get(name)
+        if ref is None or ref.name == name or (target is not None and target.role in (
+                CASE_ROLES["translation"], CASE_ROLES["rotation"])):
+            return None
+        if ref.kind == "signal":
+            return ref.signal
+        from granmri_core.processing.decompose import TranslationalProfile
+
+        frame = ref.frame.dropna(subset=["position_mm", "variance_mm2_per_s2"])
+        err = frame.get("variance_err_mm2_per_s2")
+        return TranslationalProfile(
+            position=frame["position_mm"].to_numpy() * 1e-3,
+            variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
+            variance_err=None if err is None else err.fillna(0.0).to_numpy() * 1e-6,
+            source=ref.name)
+
+    def _reference_dataset(self, name: str) -> DataSet | None:
+        fit = self.state.fits.get(name)
+        return None if fit is None else self.datasets.get(fit.translational)
+
+    def _fit_key(self, name: str) -> tuple:
+        """What a fit of ``name`` depends on: data, core arguments, reference data."""
+        ref = self._reference_dataset(name)
+        ref_key = None if self.reference_for(name) is None else (ref.name, ref.version)
+        return (self.datasets[name].version, tuple(sorted(self.settings(name).items())), ref_key)
+
+    def profile(self, name: str):
+        """The fitted profile of signal data set ``name`` under its settings (cached)."""
+        ds = self.datasets[name]
+        key = self._fit_key(name)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        prof = compute_profile(ds.signal, translational=self.reference_for(name),
+                               **self.settings(name))
+        with self._lock:
+            self._cache[key] = prof
+            while len(self._cache) > _CACHE_SIZE:
+                self._cache.popitem(last=False)
+        return prof
+
+    def refit(self, names: Iterable[str] | None = None, *, publish: bool = False) -> bool:
+        """Bring the fits of ``names`` (default: every signal) up to date and publish them.
+
+        A data set whose data, settings and reference are those of its published
+        fit is skipped, so a change that leaves every fit as it is publishes
+        nothing (unless ``publish``: the list of data sets changed); otherwise
+        :attr:`results`, :attr:`fit_errors` and :attr:`revision` change in one
+        batch. Returns whether anything was published.
+        """
+        start = time.perf_counter()
+        signals = self.names("signal")
+        wanted = signals if names is None else [n for n in names if n in signals]
+        results = {n: p for n, p in self.results.items() if n in signals}
+        errors = {n: e for n, e in self.fit_errors.items() if n in signals}
+        changed = len(results) != len(self.results) or len(errors) != len(self.fit_errors)
+        for name in wanted:
+            state = (self._fit_key(name), tuple(self.fit_of(name).values().items()))
+            if self._fitted.get(name) == state:
+                continue
+            changed = True
+            self._fitted[name] = state
+            results.pop(name, None)
+            errors.pop(name, None)
+            try:
+                results[name] = self.profile(name)
+            except (GranmriError, ValueError) as err:
+                errors[name] = str(err)
+            except ImportError as err:
+                errors[name] = f"processing core unavailable ({err})"
+        for name in set(self._fitted) - set(signals):
+            del self._fitted[name]
+        if not (changed or publish):
+            return False
+        ordered = {n: results[n] for n in signals if n in results}
+        self.param.update(results=ordered, fit_errors={n: errors[n] for n in signals
+                                                       if n in errors},
+                          last_update_s=time.perf_counter() - start, revision=self.revision + 1)
+        if errors:
+            self.state.error = "Fit failed: " + "; ".join(f"{n}: {e}" for n, e in errors.items())
+        elif self.state.error.startswith("Fit failed: "):
+            self.state.error = ""
+        return True
+
+    def apply_to_all(self, source: str | None = None,
+                     parameters: Iterable[str] = SHARED_FIT_PARAMETERS) -> None:
+        """Copy window, model and fit target of ``source`` (default: shown) to every signal.
+
+        The experiment and its simulated cases are then compared like with like,
+        as in the paper. Radius and reference stay each data set's own. One re-fit.
+        """
+        source_fit = self.fit_of(source)
+        values = {k: getattr(source_fit, k) for k in parameters}
+        self._syncing = True
+        try:
+            for fit in self.state.fits.values():
+                if fit is not source_fit:
+                    own = dict(values)
+                    if "p_max" in own:  # inside this data set's p range
+                        own["p_max"] = min(own["p_max"], fit.param.p_max.bounds[1])
+                    fit.param.update(**own)
+        finally:
+            self._syncing = False
+        self.refit()
+
+    # ---------------------------------------------------------------- trajectories
+    def simulate_products(self, name: str, progress: Progress | None = None,
+                          cases: Iterable[str] = SIM_CASES, **options) -> list[DataSet]:
+        """Simulated signals (cases 1-3) of a trajectory data set.
+
+        Pure computation (safe in a worker thread): returns the new data sets
+        without adding them. ``progress(fraction, text)`` is called between
+        steps; ``fraction`` is ``None`` while the core runs (indeterminate).
+        """
+        ds = self.datasets[name]
+        report = progress or (lambda f, t: None)
+        report(0.0, f"reading {ds.name}")
+        traj = gio.read_trajectories(ds.path)
+        report(None, f"simulating {len(list(cases))} case(s) of {ds.name} "
+                     f"({traj.n_sample} samples x {traj.n_particle} particles)")
+        signals = simulate_cases(traj, cases, **options)
+        report(1.0, "simulation done")
+        return [DataSet(name=f"{ds.name} {CASE_ROLES.get(c, c)}", kind="signal",
+                        role=signal_role(sig), signal=sig) for c, sig in signals.items()]
+
+    def average_products(self, name: str, progress: Progress | None = None,
+                         **options) -> list[DataSet]:
+        """DEM direct averages of a trajectory data set (pure computation, see above)."""
+        ds = self.datasets[name]
+        report = progress or (lambda f, t: None)
+        report(None, f"averaging {ds.name} ({ds.info['n_sample']} samples x "
+                     f"{ds.info['n_particle']} particles)")
+        frame = average_trajectories(ds.path, **options)
+        report(1.0, "averaging done")
+        return [DataSet(name=f"{ds.name} DEM average", kind="profile", role="DEM average",
+                        frame=frame)]
+
+    def add_products(self, products: Iterable[DataSet]) -> None:
+        """Add computed data sets and re-fit once."""
+        products = list(products)
+        for item in products:
+            self.add(item, refit=False)
+        self.refit(publish=True)
+        self.state.message = f"Added {', '.join(p.name for p in products)}."
+
+    def run_products(self, what: str, name: str, **options) -> list[DataSet]:
+        """``what`` = "simulate" or "average": compute and add, errors to ``state.error``."""
+        func = self.simulate_products if what == "simulate" else self.average_products
+        self.state.busy = True
+        try:
+            products = func(name, progress=self.state.report, **options)
+        except (GranmriError, ImportError) as err:
+            self.state.error = f"{what.capitalize()} of {name} failed: {err}"
+            return []
+        finally:
+            self.state.busy = False
+        self.add_products(products)
+        return products
+
+    # ---------------------------------------------------------------- plot data
+    def current(self):
+        """(DataSet, Profile or None) of the data set shown, or (None, None)."""
+        name = self.state.dataset
+        ds = self.datasets.get(name) if name else None
+        return (ds, self.results.get(ds.name)) if ds is not None else (None, None)
+
+    def heatmap(self) -> dict[str, np.ndarray] | None:
+        """|S/S0| of the data set shown: ``p`` (s/m, sorted), ``position_mm``, ``magnitude``."""
+        ds, prof = self.current()
+        if ds is None:
+            return None
+        p, norm = _normalised(ds, prof)
+        return {"p": p, "position_mm": ds.signal.position * 1e3, "magnitude": np.abs(norm)}
+
+    def voxel_data(self) -> dict[str, Any] | None:
+        """The selected voxel against p: data, fitted model, window, phase and velocity line."""
+        ds, prof = self.current()
+        if ds is None:
+            return None
+        i = min(self.state.voxel, ds.signal.n_voxel - 1)
+        p, norm = _normalised(ds, prof)
+        out = {"voxel": i, "position_mm": float(ds.signal.position[i] * 1e3), "p": p,
+               "magnitude": np.abs(norm[i]), "real": np.full_like(p, np.nan),
+               "phase": np.unwrap(np.angle(norm[i])), "phase_line": np.full_like(p, np.nan),
+               "fit_p": p, "fit_y": np.full_like(p, np.nan), "p_max": math.nan,
+               "velocity_mm_per_s": math.nan, "variance_mm2_per_s2": math.nan, "flag": "no fit"}
+        if prof is None:
+            return out
+        v = float(prof.velocity[i])
+        with np.errstate(invalid="ignore"):
+            out["real"] = np.real(norm[i] * np.exp(-1j * v * p)) if np.isfinite(v) \
+                else out["real"]
+        out["phase"] = np.asarray(prof.phase_unwrapped[i], dtype=np.float64)
+        out["phase_line"] = v * p
+        fine = np.linspace(p.min(), p.max(), _FINE_POINTS)
+        out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine),
+                   p_max=float(prof.p_max[i]), velocity_mm_per_s=v * 1e3,
+                   variance_mm2_per_s2=float(prof.variance[i]) * 1e6, flag=str(prof.flag[i]))
+        return out
+
+    def scan_data(self) -> dict[str, Any] | None:
+        """Fitted variance against p_max for the selected voxel (the paper's Figs. 7, 9).
+
+        ``reference_mm2_per_s2`` is the variance, at the voxel, of the DEM (or
+        other) profile chosen as the shown data set's reference; NaN if none.
+        """
+        ds, prof = self.current()
+        if ds is None or prof is None:
+            return None
+        i = min(self.state.voxel, ds.signal.n_voxel - 1)
+        return {"p_max_grid": np.asarray(prof.scan_p_max, dtype=np.float64),
+                "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * 1e6,
+                "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * 1e6,
+                "p_max": float(prof.p_max[i]),
+                "reference_mm2_per_s2": self._reference_variance_at(ds.name,
+                                                                    ds.signal.position[i])}
+
+    def _reference_variance_at(self, name: str, position_m: float) -> float:
+        """Variance of ``name``'s reference profile at a position, mm^2/s^2 (NaN: none)."""
+        ref = self._reference_dataset(name)
+        if ref is None or ref.kind != "profile" or "variance_mm2_per_s2" not in ref.frame:
+            return math.nan
+        f = ref.frame.dropna(subset=["variance_mm2_per_s2"]).sort_values("position_mm")
+        if not len(f):
+            return math.nan
+        return float(np.interp(position_m * 1e3, f["position_mm"], f["variance_mm2_per_s2"],
+                               left=np.nan, right=np.nan))
+
+    def profile_table(self) -> pd.DataFrame:
+        """Every profile to overlay, long format, CSV units.
+
+        Columns ``dataset``, ``role`` and :data:`app.data.PROFILE_COLUMNS`
+        (NaN where a data set has no such quantity), data sets in load order.
+        A case-2 (rotation only) signal's apparent variance is all rotational, so
+        its <omega^2> column is V / (0.4 R^2) (Eq. 14) with its own radius.
+        """
+        parts = []
+        for name, ds in self.datasets.items():
+            if ds.kind == "signal" and name in self.results:
+                frame = self.results[name].to_dataframe()
+            elif ds.kind == "profile":
+                frame = ds.frame
+            else:
+                continue
+            part = pd.DataFrame({c: (frame[c].to_numpy(dtype=np.float64) if c in frame.columns
+                                     else np.full(len(frame), np.nan)) for c in PROFILE_COLUMNS})
+            omega = part["omega_variance_rad2_per_s2"]
+            if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
+                scale = 0.4 * (self.fit_of(name).radius_mm * 1e-3) ** 2
+                part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
+                part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
+                                                          * 1e-6 / scale)
+            part.insert(0, "role", ds.role)
+            part.insert(0, "dataset", name)
+            parts.append(part)
+        if not parts:
+            return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role")
+                                              else np.float64)
+                                 for c in ("dataset", "role", *PROFILE_COLUMNS)})
+        return pd.concat(parts, ignore_index=True)
+
+    # ---------------------------------------------------------------- export
+    def export_csv(self) -> bytes:
+        """CSV of the shown data set's current fit (byte for byte ``granmri process``'s)."""
+        _, prof = self.current()
+        if prof is None:
+            raise InputError("export", self.state.dataset,
+                             "a successfully fitted signal data set")
+        return profile_csv_bytes(prof)
+
+    def export_name(self, suffix: str) -> str:
+        """File name for an export of the shown data set."""
+        return f"{safe_name(self.state.dataset or 'granmri')}_profile{suffix}"
+
+    def describe_settings(self) -> str:
+        """One line: the shown data set's model, window, fit target, radius, reference."""
+        return self.fit_of().describe()
+
+    def close(self) -> None:
+        """Remove the private upload folder (if this store created it)."""
+        if self._cleanup is not None:
+            self._cleanup()
+
+
+# --------------------------------------------------------------------------- helpers
+def _new_fit(ds: DataSet) -> FitSettings:
+    """Default settings of a new signal data set: its radius, a window range from its p."""
+    top = float(np.max(np.abs(ds.signal.p)))
+    step = _nice_step(top)
+    default = FitSettings.param.p_max.default
+    fit = FitSettings(name=ds.name,
+                      p_max=default if 0 < default <= top else round(top / 3.0 / step) * step,
+                      **({"radius_mm": ds.radius_m * 1e3} if ds.radius_m else {}))
+    fit.param.p_max.bounds = (0.0, math.ceil(top / step) * step)
+    fit.param.p_max.step = step
+    return fit
+
+
+def _normalised(ds: DataSet, prof) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted, merged p (s/m) and S/S0 (n_voxel, n_p), receiver phase removed.
+
+    The core's normalisation once fitted; before that (or if the fit failed) a
+    rough one by the smallest-|p| point, for the heat map only.
+    """
+    if prof is not None:
+        return (np.asarray(prof.p, dtype=np.float64),
+                np.asarray(prof.signal_normalised, dtype=np.complex128))
+    order = np.argsort(ds.signal.p, kind="stable")
+    p = ds.signal.p[order]
+    sig = ds.signal.signal[:, order]
+    ref = sig[:, np.argmin(np.abs(p))]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        norm = sig / np.where(np.abs(ref) > 0, ref, np.nan)[:, None]
+    return p, norm
+
+
+def _model_curve(prof, i: int, p: np.ndarray) -> np.ndarray:
+    """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised)."""
+    from granmri_core.signal.fitting import model_curve
+
+    model = prof.settings.get("model", "gaussian")
+    radius = prof.settings.get("radius_m") or 0.0
+    trans, omega = prof.translational_variance, prof.omega_variance
+    if model == "rotation" and trans is not None and omega is not None:
+        var, w = float(trans[i]), float(omega[i])
+    else:  # the total apparent variance in a Gaussian is what was fitted
+        model = "gaussian" if model == "rotation" else model
+        var, w = float(prof.variance[i]), 0.0
+    curve = model_curve(model, p, np.array([float(prof.amplitude[i])]), np.array([var]),
+                        np.array([w]), np.array([radius]))
+    return np.asarray(curve[0] if isinstance(curve, tuple) else curve).reshape(-1)
+
+
+def _most_attenuated(sig: gio.PFGSignal) -> int:
+    """Voxel whose |S| at the largest |p| is smallest relative to its smallest-|p| value.
+
+    The high-shear region the paper inspects (its Fig. 10b); a cheap first choice
+    before any fit.
+    """
+    absp = np.abs(sig.p)
+    lo, hi = np.argmin(absp), np.argmax(absp)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.abs(sig.signal[:, hi]) / np.abs(sig.signal[:, lo])
+    ratio = np.where(np.isfinite(ratio) & (np.abs(sig.signal[:, lo]) > 0), ratio, np.inf)
+    return int(np.argmin(ratio)) if np.isfinite(ratio).any() else sig.n_voxel // 2
+
+
+def _nice_step(x: float) -> float:
+    """A slider step about 1/100 of ``x``, a power of ten."""
+    if x <= 0 or not math.isfinite(x):
+        return 1.0
+    return 10.0 ** math.floor(math.log10(x) - 2)
