@@ -67,11 +67,12 @@ class FitSettings(param.Parameterized):
         super().__init__(**params)
         # Listeners that need auto_window and p_max consistent watch with a
         # precedence above 0 (app.store does), so they run after this one.
-        self.param.watch(self._window_moved, ["p_max", "auto_window"])
+        # onlychanged=False: an explicit auto_window=True set with p_max wins.
+        self.param.watch(self._window_moved, ["p_max", "auto_window"], onlychanged=False)
 
     def _window_moved(self, *events) -> None:
-        names = {e.name for e in events}
-        if "p_max" in names and "auto_window" not in names and self.auto_window:
+        moved = any(e.name == "p_max" and e.old != e.new for e in events)
+        if moved and all(e.name != "auto_window" for e in events) and self.auto_window:
             self.auto_window = False
 
     def values(self) -> dict[str, Any]:

@@ -400,7 +400,9 @@ class DataStore(param.Parameterized):
         errors = {n: e for n, e in self.fit_errors.items() if n in signals}
         changed = len(results) != len(self.results) or len(errors) != len(self.fit_errors)
         for name in wanted:
-            state = (self._fit_key(name), tuple(self.fit_of(name).values().items()))
+            # a case-2 table also shows <omega^2> = V / (0.4 R^2): its radius counts too
+            state = (self._fit_key(name), self.fit_of(name).radius_mm
+                     if self.datasets[name].role == CASE_ROLES["rotation"] else None)
             if self._fitted.get(name) == state:
                 continue
             changed = True

@@ -1,0 +1,210 @@
+"""Per-data-set settings of the dashboard store (app.store, app.state): headless.
+
+Issue 16 item 1: settings used to be global, so showing another data set
+re-fitted every data set with that data set's radius and the reference chosen
+for another one, and the variance-vs-window panel's DEM line came from the first
+DEM file loaded. Each data set now keeps its own settings; these tests compare
+against the core's fit of each data set with *its* settings, computed here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import scene_profile, scene_signal
+
+import app.store as store_module
+from app.data import DataSet
+from app.state import NO_REFERENCE, FitSettings, SessionState
+from app.store import DataStore
+from granmri_core.formats.hdf5 import write_signal
+from granmri_core.processing.decompose import TranslationalProfile
+from granmri_core.processing.process import process
+
+R060, R044 = 0.30e-3, 0.22e-3
+
+
+def dem_frame(scale: float = 1.0, n: int = 30) -> pd.DataFrame:
+    """A DEM-average CSV table: translational variance 0.7 of the scene's total."""
+    y = np.linspace(0.1e-3, 7.5e-3, n)
+    v, var = scene_profile(y)
+    trans = 0.7 * scale * var
+    return pd.DataFrame({"position_mm": y * 1e3, "velocity_mm_per_s": v * 1e3,
+                         "variance_mm2_per_s2": trans * 1e6,
+                         "variance_err_mm2_per_s2": 0.02 * trans * 1e6})
+
+
+def reference(frame: pd.DataFrame) -> TranslationalProfile:
+    return TranslationalProfile(position=frame["position_mm"].to_numpy() * 1e-3,
+                                variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
+                                variance_err=frame["variance_err_mm2_per_s2"].to_numpy() * 1e-6)
+
+
+@pytest.fixture
+def store(tmp_path):
+    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
+    yield st
+    st.close()
+
+
+@pytest.fixture
+def two_experiments(tmp_path, store):
+    """The issue's session: d060 experiment.h5 + dem_profile.csv, then d044 experiment.h5."""
+    sigs = {"d060": scene_signal(radius=R060, rng=1), "d044": scene_signal(radius=R044, rng=2)}
+    for folder, sig in sigs.items():
+        (tmp_path / folder).mkdir()
+        write_signal(tmp_path / folder / "experiment.h5", sig)
+    dem = dem_frame()
+    dem.to_csv(tmp_path / "d060" / "dem_profile.csv", index=False)
+    root = tmp_path.name
+    for key in ("d060/experiment.h5", "d060/dem_profile.csv", "d044/experiment.h5"):
+        assert store.load_file(f"{root}/{key}") is not None, store.state.error
+    # same file name in both folders: the second is renamed
+    assert store.names("signal") == ["experiment", "experiment (2)"]
+    assert store.state.dataset == "experiment"  # the first experiment stays shown
+    return sigs["d060"], sigs["d044"], dem
+
+
+def test_switching_the_shown_data_set_changes_no_other_data_set(store, two_experiments):
+    sig060, sig044, dem = two_experiments
+    d060, d044 = "experiment", "experiment (2)"
+    assert store.state.fit is store.fit_of(d060)
+    assert store.fit_of(d060).radius_mm == pytest.approx(R060 * 1e3)  # from each file
+    assert store.fit_of(d044).radius_mm == pytest.approx(R044 * 1e3)
+    store.state.fit.param.update(translational="dem_profile", model="rotation", p_max=150.0)
+    assert store.state.error == ""
+    want060 = process(sig060, p_max=150.0, model="rotation", radius=R060,
+                      translational=reference(dem))
+    np.testing.assert_array_equal(store.results[d060].omega_variance, want060.omega_variance)
+    before = store.results[d060]
+    table_before = store.profile_table()
+    revision = store.revision
+
+    store.state.dataset = d044
+
+    # the shown data set's own settings: its file's radius, no reference, defaults
+    fit044 = store.state.fit
+    assert fit044 is store.fit_of(d044)
+    assert fit044.radius_mm == pytest.approx(R044 * 1e3)
+    assert fit044.translational == NO_REFERENCE and fit044.model == "gaussian"
+    assert fit044.auto_window
+    assert store.reference_for(d044) is None
+    # d060 untouched: same settings, same fit object, same numbers in every table row
+    fit060 = store.fit_of(d060)
+    assert fit060.radius_mm == pytest.approx(R060 * 1e3)
+    assert (fit060.translational, fit060.model, fit060.p_max) == ("dem_profile", "rotation",
+                                                                  150.0)
+    assert store.results[d060] is before
+    np.testing.assert_array_equal(store.results[d060].omega_variance, want060.omega_variance)
+    pd.testing.assert_frame_equal(store.profile_table(), table_before)
+    assert store.revision == revision  # nothing re-fitted, nothing published
+    # d044 was fitted with its own settings, never with d060's reference
+    want044 = process(sig044)
+    np.testing.assert_array_equal(store.results[d044].variance, want044.variance)
+    assert store.results[d044].omega_variance is None or \
+        np.isnan(store.results[d044].omega_variance).all()
+
+    # editing d044 leaves d060 alone as well
+    fit044.param.update(model="rotation", radius_mm=0.25, translational="dem_profile")
+    assert store.results[d060] is before
+    want044 = process(sig044, model="rotation", radius=0.25e-3, translational=reference(dem))
+    np.testing.assert_array_equal(store.results[d044].omega_variance, want044.omega_variance)
+    store.state.dataset = d060
+    assert store.state.fit.radius_mm == pytest.approx(R060 * 1e3)
+    assert store.results[d060] is before
+
+
+def test_dem_line_comes_from_the_reference_chosen_for_the_data_set(store):
+    first, second = dem_frame(1.0), dem_frame(2.0)
+    store.add(DataSet(name="a", kind="signal", role="experiment", signal=scene_signal(rng=3)))
+    store.add(DataSet(name="dem first", kind="profile", role="DEM average", frame=first))
+    store.add(DataSet(name="dem second", kind="profile", role="DEM average", frame=second))
+    store.add(DataSet(name="b", kind="signal", role="experiment", signal=scene_signal(rng=4)))
+    assert store.state.dataset == "a"
+
+    def line(frame):
+        y_mm = store.heatmap()["position_mm"][store.voxel_data()["voxel"]]
+        return np.interp(y_mm, frame["position_mm"], frame["variance_mm2_per_s2"])
+
+    assert math.isnan(store.scan_data()["reference_mm2_per_s2"])  # no reference chosen
+    store.fit_of("a").translational = "dem second"
+    store.fit_of("b").translational = "dem first"
+    assert store.scan_data()["reference_mm2_per_s2"] == pytest.approx(line(second), rel=1e-12)
+    store.state.dataset = "b"
+    assert store.scan_data()["reference_mm2_per_s2"] == pytest.approx(line(first), rel=1e-12)
+    assert line(second) == pytest.approx(2 * line(first))  # the two lines differ
+
+
+def test_one_change_is_one_fit_and_one_revision(store, monkeypatch):
+    calls = []
+    real = store_module.compute_profile
+
+    def counting(signal, **kwargs):
+        calls.append(kwargs["p_max"])
+        return real(signal, **kwargs)
+
+    monkeypatch.setattr(store_module, "compute_profile", counting)
+    store.add(DataSet(name="a", kind="signal", role="experiment", signal=scene_signal(rng=5)))
+    store.add(DataSet(name="b", kind="signal", role="experiment", signal=scene_signal(rng=6)))
+    assert calls == [None, None]  # each fitted once, on arrival
+    fit = store.state.fit
+    revision = store.revision
+    # moving the window in automatic mode also switches auto off: still one fit
+    fit.p_max = 150.0
+    assert not fit.auto_window
+    assert calls[2:] == [150.0] and store.revision == revision + 1
+    # several settings at once: one fit
+    fit.param.update(p_max=120.0, model="parabola", fit_on="magnitude")
+    assert calls[3:] == [120.0] and store.revision == revision + 2
+    # a radius that the fit does not use: no fit, nothing published
+    fit.radius_mm = 0.3
+    assert len(calls) == 4 and store.revision == revision + 2
+    # showing another data set: no fit at all
+    store.state.dataset = "b"
+    store.state.dataset = "a"
+    assert len(calls) == 4 and store.revision == revision + 2
+    # explicit "apply to all": the other data set re-fitted, once, one revision
+    store.apply_to_all()
+    assert calls[4:] == [120.0] and store.revision == revision + 3
+    fit_b = store.fit_of("b")
+    assert (fit_b.auto_window, fit_b.p_max, fit_b.model, fit_b.fit_on) == (
+        False, 120.0, "parabola", "magnitude")
+    assert fit_b.radius_mm == pytest.approx(0.22)  # radius and reference stay its own
+    np.testing.assert_array_equal(
+        store.results["b"].variance,
+        process(store.datasets["b"].signal, p_max=120.0, model="parabola",
+                fit_on="magnitude").variance)
+
+
+def test_reference_choices_and_removal(store):
+    store.add(DataSet(name="a", kind="signal", role="experiment", signal=scene_signal(rng=7)))
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=dem_frame()))
+    fit = store.fit_of("a")
+    assert fit.param.translational.objects == [NO_REFERENCE, "dem"]
+    fit.translational = "dem"
+    with_ref = store.results["a"]
+    store.remove("dem")
+    assert fit.translational == NO_REFERENCE and store.reference_for("a") is None
+    assert store.results["a"] is not with_ref
+    np.testing.assert_array_equal(store.results["a"].variance,
+                                  process(store.datasets["a"].signal).variance)
+
+
+def test_fit_settings_alone():
+    """The state layer: no data, no store (core arguments in SI units)."""
+    fit = FitSettings(radius_mm=0.3)
+    assert fit.core_kwargs() == {"p_max": None, "model": "gaussian", "fit_on": "real",
+                                 "radius": None}
+    fit.param.update(auto_window=True, p_max=50.0)  # both at once: auto stays on
+    assert fit.auto_window
+    fit.p_max = 60.0
+    assert not fit.auto_window
+    fit.model = "rotation"
+    assert fit.core_kwargs() == {"p_max": 60.0, "model": "rotation", "fit_on": "real",
+                                 "radius": pytest.approx(0.3e-3)}
+    assert fit.describe() == "model rotation, window |p| ≤ 60 s/m, fit on real, R = 0.3 mm"
+    state = SessionState()
+    assert state.fit.translational == NO_REFERENCE and state.fits == {}
