@@ -313,6 +313,7 @@ class FitControls(pn.viewable.Viewer):
         self.settings = pn.Column(**wide)
         self._widgets: dict[int, tuple[FitSettings, list]] = {}
         st.param.watch(self._show, ["fit"])
+        self.store.param.watch(self._enable, ["revision"])
         self._show()
 
     def _show(self, *events) -> None:
@@ -323,6 +324,9 @@ class FitControls(pn.viewable.Viewer):
         live = set(map(id, self.store.state.fits.values()))
         self._widgets = {k: v for k, v in self._widgets.items() if k in live or k == id(fit)}
         self.settings.objects = known[1]
+        self._enable()
+
+    def _enable(self, *events) -> None:
         self.apply_all.disabled = len(self.store.state.fits) < 2
 
     @staticmethod

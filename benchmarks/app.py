@@ -11,7 +11,7 @@ a served session sends these one tick after the profiles). The baseline is the c
 alone, ``process()`` with the same settings, timed in the same run. Browser-side
 drawing is not included (it runs in parallel on the client).
 
-Every timed change uses settings not seen before (the state caches fits), except the
+Every timed change uses settings not seen before (the store caches fits), except the
 "revisit" row, which returns to cached settings. The target is 150 ms per change.
 
 Run alone with ``python -m benchmarks.app [--quick]``.
@@ -68,9 +68,9 @@ def _app():
     from app.main import create_app
 
     app = create_app([])
-    state = app.state
-    state.add(DataSet(name="experiment", kind="signal", role="experiment", signal=_signal()))
-    state.add(DataSet(name="dem", kind="profile", role="DEM average", frame=_dem()))
+    store = app.store
+    store.add(DataSet(name="experiment", kind="signal", role="experiment", signal=_signal()))
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=_dem()))
     pn.panel(app).get_root(Document())
     return app
 
@@ -105,27 +105,36 @@ def _changes(n: int):
 
 def _time_change(app, steps) -> tuple[float, float, float, float]:
     """Apply the set-up steps, then time the last one: (total, fit, profiles, voxel panels)."""
-    state, plots = app.state, app.plots
+    store, plots = app.store, app.plots
     steps = steps if isinstance(steps, list) else [steps]
     for setup in steps[:-1]:
-        state.param.update(**setup)
-    state._cache.clear()  # an unseen setting: the fit is really computed
-    state.last_update_s = 0.0
+        _apply(store, setup)
+    store._cache.clear()  # an unseen setting: the fit is really computed
+    store.last_update_s = 0.0
     start = time.perf_counter()
-    state.param.update(**steps[-1])
+    _apply(store, steps[-1])
     total = time.perf_counter() - start
-    fit = state.last_update_s
+    fit = store.last_update_s
     profiles = plots.last_profiles_s
     return total, fit, profiles, max(plots.last_render_s - profiles, 0.0)
 
 
-def _core_time(app) -> float:
-    from app.state import compute_profile
+def _apply(store, setup: dict) -> None:
+    """One change: the voxel is a session choice, the rest the shown data set's settings."""
+    setup = dict(setup)
+    if "voxel" in setup:
+        store.state.voxel = setup.pop("voxel")
+    if setup:
+        store.state.fit.param.update(**setup)
 
-    state = app.state
-    ds = state.datasets[state.dataset]
+
+def _core_time(app) -> float:
+    from app.store import compute_profile
+
+    store = app.store
+    ds = store.datasets[store.state.dataset]
     start = time.perf_counter()
-    compute_profile(ds.signal, translational=state.reference_for(ds.name), **state.settings())
+    compute_profile(ds.signal, translational=store.reference_for(ds.name), **store.settings())
     return time.perf_counter() - start
 
 
@@ -133,7 +142,6 @@ def run(quick: bool = False) -> str:
     """Time every kind of setting change; print and return the table, write the PNG."""
     n = 3 if quick else 9
     app = _app()
-    state = app.state
     rows, bars = [], []
     for label, steps_list, _kind in _changes(n):
         samples, cores = [], []
@@ -148,14 +156,15 @@ def run(quick: bool = False) -> str:
                      "yes" if med[1] + med[2] <= TARGET_S else "no"))
         bars.append((label, med[1], med[2], med[3]))
     # revisiting cached settings: no fit, only the plots
-    state.param.update(model="gaussian", fit_on="real", translational="none",
+    fit = app.state.fit
+    fit.param.update(model="gaussian", fit_on="real", translational="none",
                        auto_window=False, p_max=150.0)
-    state.p_max = 151.0
+    fit.p_max = 151.0
     samples = []
     for i in range(n):
         start = time.perf_counter()
-        state.p_max = 150.0 if i % 2 == 0 else 151.0
-        samples.append((time.perf_counter() - start, state.last_update_s,
+        fit.p_max = 150.0 if i % 2 == 0 else 151.0
+        samples.append((time.perf_counter() - start, app.store.last_update_s,
                         app.plots.last_profiles_s))
     med = [statistics.median(s[k] for s in samples) for k in range(3)]
     rows.append(("revisit cached window", fmt(1e3 * med[0]),
@@ -163,7 +172,7 @@ def run(quick: bool = False) -> str:
                  fmt(1e3 * max(med[0] - med[1] - med[2], 0.0)), "0",
                  "yes" if med[1] + med[2] <= TARGET_S else "no"))
     bars.append(("revisit cached window", med[1], med[2], max(med[0] - med[1] - med[2], 0.0)))
-    state.close()
+    app.store.close()
 
     headers = ["change (512 voxels × 64 p)", "total median (ms)", "total best (ms)",
                "re-fit (ms)", "profile panels (ms)", "voxel panels (ms)", "core alone (ms)",
