@@ -5,11 +5,11 @@ fit target, the radius with the rotation model, the translational reference, or
 the selected voxel), measured server-side on the real layout: the Panel app is
 rendered into a Bokeh document (as ``granmri serve`` does for a browser) and each
 change goes through the same parameter watchers. Split into the re-fit
-(``AppState.refit``: :func:`granmri_core.processing.process.process` for every loaded signal),
-the profile panels, and the per-voxel panels (heat map, signal, phase, p_max scan;
-a served session sends these one tick after the profiles). The baseline is the core
-alone, ``process()`` with the same settings, timed in the same run. Browser-side
-drawing is not included (it runs in parallel on the client).
+(``DataStore.refit``: :func:`granmri_core.processing.process.process` for the data set
+whose settings changed), the profile panels, and the per-voxel panels (heat map, signal,
+phase, p_max scan; a served session sends all panels in one message on the next tick). The
+baseline is the core alone, ``process()`` with the same settings, timed in the same run.
+Browser-side drawing is not included (it runs in parallel on the client).
 
 Every timed change uses settings not seen before (the store caches fits), except the
 "revisit" row, which returns to cached settings. The target is 150 ms per change.
