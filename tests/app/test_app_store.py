@@ -10,6 +10,7 @@ against the core's fit of each data set with *its* settings, computed here.
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -208,3 +209,42 @@ def test_fit_settings_alone():
     assert fit.describe() == "model rotation, window |p| ≤ 60 s/m, fit on real, R = 0.3 mm"
     state = SessionState()
     assert state.fit.translational == NO_REFERENCE and state.fits == {}
+
+
+def test_served_session_sends_one_update_per_change(tmp_path, monkeypatch):
+    """In a served session every trigger of one change is coalesced: one tick, one update."""
+    pytest.importorskip("panel")
+    import panel as pn
+    from bokeh.document import Document
+
+    from app.main import create_app
+
+    write_signal(tmp_path / "a.h5", scene_signal(rng=8))
+    write_signal(tmp_path / "b.h5", scene_signal(n_voxel=12, rng=9))
+    app = create_app([tmp_path / "a.h5", tmp_path / "b.h5"])
+    try:
+        doc = Document()
+        pn.panel(app).get_root(doc)
+        served = SimpleNamespace(request=SimpleNamespace(arguments={}, headers={}, cookies={}),
+                                 id="test-session")
+        doc._session_context = lambda: served  # what a served document has
+        ticks, updates = [], []
+        monkeypatch.setattr(doc, "add_next_tick_callback", ticks.append)
+        real_update = app.plots.update
+        monkeypatch.setattr(app.plots, "update", lambda *e: updates.append(real_update()))
+        pn.state.curdoc = doc
+        try:
+            # shown data set, its settings and the voxel all change: one update
+            app.state.dataset = "b"
+            assert len(ticks) == 1 and updates == []
+            ticks.pop()()
+            assert len(updates) == 1 and app.plots.summary.object.startswith("**Voxel")
+            # a window move that also leaves automatic mode: one update
+            app.state.fit.p_max = 150.0
+            assert len(ticks) == 1
+            ticks.pop()()
+            assert len(updates) == 2 and "150" in app.plots.summary.object
+        finally:
+            pn.state.curdoc = None
+    finally:
+        app.close()
