@@ -237,9 +237,11 @@ class DataStore(param.Parameterized):
     def add(self, ds: DataSet, *, refit: bool = True) -> DataSet:
         """Add a data set (renamed ``name (2)``... if the name is taken).
 
-        A signal gets its own :class:`~app.state.FitSettings`: defaults, its
-        file's particle radius, a window range from its p values. It becomes the
-        data set shown if no experiment is shown yet.
+        A signal gets its own :class:`~app.state.FitSettings`: window, model and
+        fit target as currently shown (so simulated cases start like the
+        experiment they came from), its file's particle radius, no reference, a
+        window range from its p values. It becomes the data set shown if no
+        experiment is shown yet. No other data set's settings change.
         """
         with self._lock:
             base, n = ds.name, 2
@@ -247,7 +249,7 @@ class DataStore(param.Parameterized):
                 ds.name, n = f"{base} ({n})", n + 1
             self.datasets[ds.name] = ds
             if ds.kind == "signal":
-                fit = _new_fit(ds)
+                fit = _new_fit(ds, self.state.fit)
                 self.state.fits[ds.name] = fit
                 self._watchers[ds.name] = fit.param.watch(  # after FitSettings' own
                     functools.partial(self._on_fit, ds.name), list(FIT_PARAMETERS),
@@ -630,16 +632,37 @@ class DataStore(param.Parameterized):
 
 
 # --------------------------------------------------------------------------- helpers
-def _new_fit(ds: DataSet) -> FitSettings:
-    """Default settings of a new signal data set: its radius, a window range from its p."""
+def _new_fit(ds: DataSet, template: FitSettings) -> FitSettings:
+    """Settings of a new signal data set.
+
+    Parameters
+    ----------
+    ds : DataSet
+        A signal data set.
+    template : FitSettings
+        The settings shown now: window, model and fit target are copied
+        (:data:`~app.state.SHARED_FIT_PARAMETERS`).
+
+    Returns
+    -------
+    FitSettings
+        With the data set's own particle radius (if its file has one), no
+        reference, and window bounds from its p values (a window beyond its
+        largest |p| becomes a third of it).
+    """
     top = float(np.max(np.abs(ds.signal.p)))
     step = _nice_step(top)
-    default = FitSettings.param.p_max.default
-    fit = FitSettings(name=ds.name,
-                      p_max=default if 0 < default <= top else round(top / 3.0 / step) * step,
-                      **({"radius_mm": ds.radius_m * 1e3} if ds.radius_m else {}))
+    values = {k: getattr(template, k) for k in SHARED_FIT_PARAMETERS}
+    if not 0 < values["p_max"] <= top:
+        values["p_max"] = round(top / 3.0 / step) * step
+    if ds.radius_m:
+        values["radius_mm"] = ds.radius_m * 1e3
+    p_max = values.pop("p_max")
+    fit = FitSettings(name=ds.name, **values)
     fit.param.p_max.bounds = (0.0, math.ceil(top / step) * step)
     fit.param.p_max.step = step
+    with param.parameterized.discard_events(fit):  # within the new bounds; not a "move"
+        fit.p_max = p_max
     return fit
 
 

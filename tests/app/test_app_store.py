@@ -180,6 +180,22 @@ def test_one_change_is_one_fit_and_one_revision(store, monkeypatch):
                 fit_on="magnitude").variance)
 
 
+def test_a_new_data_set_starts_from_the_settings_shown(store):
+    store.add(DataSet(name="a", kind="signal", role="experiment", signal=scene_signal(rng=10)))
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=dem_frame()))
+    store.state.fit.param.update(model="parabola", p_max=150.0, translational="dem")
+    before = store.results["a"]
+    sim = scene_signal(radius=0.2e-3, rng=11, source="simulation", case="both")
+    store.add(DataSet(name="case 3", kind="signal", role="case 3 (both)", signal=sim))
+    assert store.state.dataset == "a" and store.results["a"] is before
+    fit = store.fit_of("case 3")
+    assert (fit.auto_window, fit.p_max, fit.model, fit.fit_on) == (False, 150.0, "parabola",
+                                                                   "real")
+    assert fit.radius_mm == pytest.approx(0.2) and fit.translational == NO_REFERENCE
+    np.testing.assert_array_equal(store.results["case 3"].variance,
+                                  process(sim, p_max=150.0, model="parabola").variance)
+
+
 def test_reference_choices_and_removal(store):
     store.add(DataSet(name="a", kind="signal", role="experiment", signal=scene_signal(rng=7)))
     store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=dem_frame()))
