@@ -3,6 +3,7 @@
 - :mod:`app.data` - served files, uploads, data sets (no Panel)
 - :mod:`app.state` - the user's choices: parameters only (no Panel, no I/O)
 - :mod:`app.store` - catalog, uploads, data sets, fits through the core (no Panel)
+- :mod:`app.plotdata` - what each panel plots, in display units (no Panel)
 - :mod:`app.export` - matplotlib PNG of the profiles (no Panel)
 - :mod:`app.elements` - HoloViews elements of every panel
 - :mod:`app.views` - Panel viewers (widgets from the state's parameters, DynamicMaps)

@@ -38,10 +38,10 @@ import param
 from granmri_core.errors import GranmriError, InputError
 from granmri_core.formats import hdf5 as gio
 
+from . import plotdata
 from .data import (
     CASE_ROLES,
     DEFAULT_MAX_UPLOAD_BYTES,
-    PROFILE_COLUMNS,
     DataSet,
     FileCatalog,
     load_dataset,
@@ -69,7 +69,6 @@ __all__ = [
 
 SIM_CASES = ("translation", "rotation", "both")
 _CACHE_SIZE = 64
-_FINE_POINTS = 241
 
 Progress = Callable[[float, str], None]
 
@@ -400,15 +399,14 @@ class DataStore(param.Parameterized):
         wanted = signals if names is None else [n for n in names if n in signals]
         results = {n: p for n, p in self.results.items() if n in signals}
         errors = {n: e for n, e in self.fit_errors.items() if n in signals}
-        changed = len(results) != len(self.results) or len(errors) != len(self.fit_errors)
+        changed = publish or len(results) != len(self.results) \
+            or len(errors) != len(self.fit_errors)
+        self._fitted = {n: k for n, k in self._fitted.items() if n in signals}
         for name in wanted:
-            # a case-2 table also shows <omega^2> = V / (0.4 R^2): its radius counts too
-            state = (self._fit_key(name), self.fit_of(name).radius_mm
-                     if self.datasets[name].role == CASE_ROLES["rotation"] else None)
-            if self._fitted.get(name) == state:
+            key = self._published_key(name)
+            if self._fitted.get(name) == key:
                 continue
-            changed = True
-            self._fitted[name] = state
+            changed, self._fitted[name] = True, key
             results.pop(name, None)
             errors.pop(name, None)
             try:
@@ -417,19 +415,23 @@ class DataStore(param.Parameterized):
                 errors[name] = str(err)
             except ImportError as err:
                 errors[name] = f"processing core unavailable ({err})"
-        for name in set(self._fitted) - set(signals):
-            del self._fitted[name]
-        if not (changed or publish):
+        if not changed:
             return False
-        ordered = {n: results[n] for n in signals if n in results}
-        self.param.update(results=ordered, fit_errors={n: errors[n] for n in signals
-                                                       if n in errors},
+        self.param.update(results={n: results[n] for n in signals if n in results},
+                          fit_errors={n: errors[n] for n in signals if n in errors},
                           last_update_s=time.perf_counter() - start, revision=self.revision + 1)
         if errors:
             self.state.error = "Fit failed: " + "; ".join(f"{n}: {e}" for n, e in errors.items())
         elif self.state.error.startswith("Fit failed: "):
             self.state.error = ""
         return True
+
+    def _published_key(self, name: str) -> tuple:
+        """What the published numbers of ``name`` depend on: its fit key (and case-2 radius)."""
+        # a case-2 table also shows <omega^2> = V / (0.4 R^2): its radius counts too
+        radius = self.fit_of(name).radius_mm \
+            if self.datasets[name].role == CASE_ROLES["rotation"] else None
+        return self._fit_key(name), radius
 
     def apply_to_all(self, source: str | None = None,
                      parameters: Iterable[str] = SHARED_FIT_PARAMETERS) -> None:
@@ -514,99 +516,34 @@ class DataStore(param.Parameterized):
         return (ds, self.results.get(ds.name)) if ds is not None else (None, None)
 
     def heatmap(self) -> dict[str, np.ndarray] | None:
-        """|S/S0| of the data set shown: ``p`` (s/m, sorted), ``position_mm``, ``magnitude``."""
+        """|S/S0| of the data set shown (:func:`app.plotdata.heatmap_data`), or None."""
         ds, prof = self.current()
-        if ds is None:
-            return None
-        p, norm = _normalised(ds, prof)
-        return {"p": p, "position_mm": ds.signal.position * 1e3, "magnitude": np.abs(norm)}
+        return None if ds is None else plotdata.heatmap_data(ds, prof)
 
     def voxel_data(self) -> dict[str, Any] | None:
-        """The selected voxel against p: data, fitted model, window, phase and velocity line."""
+        """The selected voxel of the data set shown (:func:`app.plotdata.voxel_data`)."""
         ds, prof = self.current()
-        if ds is None:
-            return None
-        i = min(self.state.voxel, ds.signal.n_voxel - 1)
-        p, norm = _normalised(ds, prof)
-        out = {"voxel": i, "position_mm": float(ds.signal.position[i] * 1e3), "p": p,
-               "magnitude": np.abs(norm[i]), "real": np.full_like(p, np.nan),
-               "phase": np.unwrap(np.angle(norm[i])), "phase_line": np.full_like(p, np.nan),
-               "fit_p": p, "fit_y": np.full_like(p, np.nan), "p_max": math.nan,
-               "velocity_mm_per_s": math.nan, "variance_mm2_per_s2": math.nan, "flag": "no fit"}
-        if prof is None:
-            return out
-        v = float(prof.velocity[i])
-        with np.errstate(invalid="ignore"):
-            out["real"] = np.real(norm[i] * np.exp(-1j * v * p)) if np.isfinite(v) \
-                else out["real"]
-        out["phase"] = np.asarray(prof.phase_unwrapped[i], dtype=np.float64)
-        out["phase_line"] = v * p
-        fine = np.linspace(p.min(), p.max(), _FINE_POINTS)
-        out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine),
-                   p_max=float(prof.p_max[i]), velocity_mm_per_s=v * 1e3,
-                   variance_mm2_per_s2=float(prof.variance[i]) * 1e6, flag=str(prof.flag[i]))
-        return out
+        return None if ds is None else plotdata.voxel_data(ds, prof, self.state.voxel)
 
     def scan_data(self) -> dict[str, Any] | None:
-        """Fitted variance against p_max for the selected voxel (the paper's Figs. 7, 9).
+        """Variance against p_max, selected voxel (:func:`app.plotdata.scan_data`).
 
-        ``reference_mm2_per_s2`` is the variance, at the voxel, of the DEM (or
-        other) profile chosen as the shown data set's reference; NaN if none.
+        The DEM line is the profile chosen as the shown data set's own reference.
         """
         ds, prof = self.current()
         if ds is None or prof is None:
             return None
-        i = min(self.state.voxel, ds.signal.n_voxel - 1)
-        return {"p_max_grid": np.asarray(prof.scan_p_max, dtype=np.float64),
-                "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * 1e6,
-                "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * 1e6,
-                "p_max": float(prof.p_max[i]),
-                "reference_mm2_per_s2": self._reference_variance_at(ds.name,
-                                                                    ds.signal.position[i])}
-
-    def _reference_variance_at(self, name: str, position_m: float) -> float:
-        """Variance of ``name``'s reference profile at a position, mm^2/s^2 (NaN: none)."""
-        ref = self._reference_dataset(name)
-        if ref is None or ref.kind != "profile" or "variance_mm2_per_s2" not in ref.frame:
-            return math.nan
-        f = ref.frame.dropna(subset=["variance_mm2_per_s2"]).sort_values("position_mm")
-        if not len(f):
-            return math.nan
-        return float(np.interp(position_m * 1e3, f["position_mm"], f["variance_mm2_per_s2"],
-                               left=np.nan, right=np.nan))
+        ref = self._reference_dataset(ds.name)
+        frame = ref.frame if ref is not None and ref.kind == "profile" else None
+        return plotdata.scan_data(ds, prof, self.state.voxel, frame)
 
     def profile_table(self) -> pd.DataFrame:
-        """Every profile to overlay, long format, CSV units.
+        """Every profile to overlay, long format, CSV units (:func:`app.plotdata.profile_table`).
 
-        Columns ``dataset``, ``role`` and :data:`app.data.PROFILE_COLUMNS`
-        (NaN where a data set has no such quantity), data sets in load order.
-        A case-2 (rotation only) signal's apparent variance is all rotational, so
-        its <omega^2> column is V / (0.4 R^2) (Eq. 14) with its own radius.
+        A case-2 signal's <omega^2> (Eq. 14) uses its own radius.
         """
-        parts = []
-        for name, ds in self.datasets.items():
-            if ds.kind == "signal" and name in self.results:
-                frame = self.results[name].to_dataframe()
-            elif ds.kind == "profile":
-                frame = ds.frame
-            else:
-                continue
-            part = pd.DataFrame({c: (frame[c].to_numpy(dtype=np.float64) if c in frame.columns
-                                     else np.full(len(frame), np.nan)) for c in PROFILE_COLUMNS})
-            omega = part["omega_variance_rad2_per_s2"]
-            if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
-                scale = 0.4 * (self.fit_of(name).radius_mm * 1e-3) ** 2
-                part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
-                part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
-                                                          * 1e-6 / scale)
-            part.insert(0, "role", ds.role)
-            part.insert(0, "dataset", name)
-            parts.append(part)
-        if not parts:
-            return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role")
-                                              else np.float64)
-                                 for c in ("dataset", "role", *PROFILE_COLUMNS)})
-        return pd.concat(parts, ignore_index=True)
+        return plotdata.profile_table(self.datasets, self.results,
+                                      lambda name: self.fit_of(name).radius_mm * 1e-3)
 
     # ---------------------------------------------------------------- export
     def export_csv(self) -> bytes:
@@ -664,41 +601,6 @@ def _new_fit(ds: DataSet, template: FitSettings) -> FitSettings:
     with param.parameterized.discard_events(fit):  # within the new bounds; not a "move"
         fit.p_max = p_max
     return fit
-
-
-def _normalised(ds: DataSet, prof) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted, merged p (s/m) and S/S0 (n_voxel, n_p), receiver phase removed.
-
-    The core's normalisation once fitted; before that (or if the fit failed) a
-    rough one by the smallest-|p| point, for the heat map only.
-    """
-    if prof is not None:
-        return (np.asarray(prof.p, dtype=np.float64),
-                np.asarray(prof.signal_normalised, dtype=np.complex128))
-    order = np.argsort(ds.signal.p, kind="stable")
-    p = ds.signal.p[order]
-    sig = ds.signal.signal[:, order]
-    ref = sig[:, np.argmin(np.abs(p))]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        norm = sig / np.where(np.abs(ref) > 0, ref, np.nan)[:, None]
-    return p, norm
-
-
-def _model_curve(prof, i: int, p: np.ndarray) -> np.ndarray:
-    """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised)."""
-    from granmri_core.signal.fitting import model_curve
-
-    model = prof.settings.get("model", "gaussian")
-    radius = prof.settings.get("radius_m") or 0.0
-    trans, omega = prof.translational_variance, prof.omega_variance
-    if model == "rotation" and trans is not None and omega is not None:
-        var, w = float(trans[i]), float(omega[i])
-    else:  # the total apparent variance in a Gaussian is what was fitted
-        model = "gaussian" if model == "rotation" else model
-        var, w = float(prof.variance[i]), 0.0
-    curve = model_curve(model, p, np.array([float(prof.amplitude[i])]), np.array([var]),
-                        np.array([w]), np.array([radius]))
-    return np.asarray(curve[0] if isinstance(curve, tuple) else curve).reshape(-1)
 
 
 def _most_attenuated(sig: gio.PFGSignal) -> int:
