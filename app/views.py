@@ -15,6 +15,7 @@ under :func:`panel.io.hold`, so one change is one recomputation and one push.
 from __future__ import annotations
 
 import asyncio
+import functools
 import io
 import math
 import time
@@ -45,6 +46,15 @@ __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"
 
 
 # --------------------------------------------------------------------------- viewers
+def _held(method):
+    """Run a view update under :func:`panel.io.hold`: its changes go out in one message."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with pn.io.hold():  # no-op outside a session
+            return method(self, *args, **kwargs)
+    return wrapper
+
+
 class _Live:
     """One DynamicMap whose element is rebuilt only when its data change.
 
@@ -219,6 +229,7 @@ class DataControls(pn.viewable.Viewer):
         for filename, data in (event.new or {}).items():
             self.store.upload(filename, data)
 
+    @_held
     def _on_revision(self, *events) -> None:
         s = self.store
         trajs = s.names("trajectories")
@@ -316,6 +327,7 @@ class FitControls(pn.viewable.Viewer):
         self.store.param.watch(self._enable, ["revision"])
         self._show()
 
+    @_held
     def _show(self, *events) -> None:
         fit = self.store.state.fit
         known = self._widgets.get(id(fit))
@@ -367,6 +379,7 @@ class ExportControls(pn.viewable.Viewer):
         s.state.param.watch(self._names, ["dataset"])
         self._names()
 
+    @_held
     def _names(self, *events) -> None:
         s = self.store
         self.csv.filename = s.export_name(".csv")
@@ -424,6 +437,7 @@ class StatusBar(pn.viewable.Viewer):
         s.state.param.watch(self._update, ["error", "message", "dataset"])
         self._update()
 
+    @_held
     def _update(self, *events) -> None:
         s = self.store
         self.alert.object = s.state.error
