@@ -21,6 +21,7 @@ window where k6 does not matter. The choice is recorded per voxel (``order``, ``
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -88,27 +89,26 @@ class CumulantScan:
     scan_err: np.ndarray
 
 
-def _window_moments(masks, weight, work, basis):
-    """Normal equations of every nested window at once: (n, n_w, k, k), (n, n_w, k), ...
+def _window_moments(weight, work, basis):
+    """Normal equations of every window at once from (n, n_w, n_u) weights and responses.
 
-    The linearised problems of all windows share their weights and working response, so each
-    window's normal matrix is a masked sum over the same points (one matrix product).
+    Returns m (n, n_w, k, k), g (n, n_w, k), the weighted sum of squared responses and the
+    number of weighted points (n, n_w); one matrix product over the points.
     """
-    wi = weight[:, None, :] * masks[None]                          # (n, n_w, n_u)
     k = basis.shape[1]
     outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(basis), k * k)
-    m = np.matmul(wi, outer).reshape(*wi.shape[:2], k, k)
-    g = np.matmul(wi * work[:, None, :], basis)
-    zz = np.sum(wi * work[:, None, :] ** 2, axis=-1)
-    n_pts = np.count_nonzero(wi > 0, axis=-1)
+    m = np.matmul(weight, outer).reshape(*weight.shape[:2], k, k)
+    g = np.matmul(weight * work, basis)
+    zz = np.sum(weight * work**2, axis=-1)
+    n_pts = np.count_nonzero(weight > 0, axis=-1)
     return m, g, zz, n_pts
 
 
-def _linear_fits(m, g, zz, n_pts, s):
-    """Even fits of orders 1-3 of every window from the shared normal equations."""
+def _linear_fits(m, g, zz, n_pts, s, orders=(1, 2, 3)):
+    """Even fits of every window from the shared normal equations (leading blocks)."""
     n, n_w = zz.shape
     out = {}
-    for order in (1, 2, 3):
+    for order in orders:
         k = order + 1
         mk = m[..., :k, :k].reshape(-1, k, k)
         gk = g[..., :k].reshape(-1, k)
@@ -121,8 +121,39 @@ def _linear_fits(m, g, zz, n_pts, s):
             res = {"theta": theta, "k2": -2.0 * theta[..., 1] / s2,
                    "k2_err": 2.0 * np.sqrt(np.maximum(cov[..., 1, 1], 0.0)) / s2,
                    "chi2": chi2.reshape(n, n_w), "dof": n_pts - k}
+            if order >= 2:
+                res["k4"] = 24.0 * theta[..., 2] / s2**2
+                res["k4_err"] = 24.0 * np.sqrt(np.maximum(cov[..., 2, 2], 0.0)) / s2**2
         res["ok"] = np.isfinite(res["k2"]) & np.isfinite(res["k2_err"]) & (res["dof"] >= 1)
         out[order] = res
+    return out
+
+
+def _linear_fits_from(fits_a, wm, y, basis, s):
+    """One Gauss-Newton step of every window and order, linearised about its own pass-A fit.
+
+    With f = exp(B theta_A) of that window and order, the step solves the weighted linear
+    problem z = ln f + (y - f) / f with weights w f^2 (the Gauss-Newton normal equations of
+    y ~ exp(B theta)); it removes the log-transform bias of pass A. ``wm`` and ``y`` are
+    (n, n_w, n_u): weights already masked to each window, and each window's attenuation.
+    """
+    out = {}
+    for order in (1, 2, 3):
+        k = order + 1
+        b = basis[:, :k]
+        theta = fits_a[order]["theta"]                                  # (n, n_w, k)
+        with np.errstate(invalid="ignore", over="ignore"):
+            f = np.exp(np.clip(np.einsum("nwk,uk->nwu", theta, b), -50.0, 50.0))
+            wf = wm * f * f
+            good = np.isfinite(wf) & (wf > 0)
+            wf = np.where(good, wf, 0.0)
+            z = np.where(good, np.log(np.where(good, f, 1.0)) + (y - f) / f, 0.0)
+        m, g, zz, n_pts = _window_moments(wf, z, b)
+        pad = 4 - k
+        res = _linear_fits(np.pad(m, ((0, 0), (0, 0), (0, pad), (0, pad))),
+                           np.pad(g, ((0, 0), (0, 0), (0, pad))), zz, n_pts, s,
+                           orders=(order,))
+        out[order] = res[order]
     return out
 
 
@@ -134,14 +165,16 @@ def _select(fits, n_sigma, rel_tol, fixed_index):
         for o in ORDERS:
             k, e = fits[o]["k2"], fits[o]["k2_err"]
             kn, en = fits[o + 1]["k2"], fits[o + 1]["k2_err"]
-            testable = fits[o + 1]["ok"]
+            # a next order with fewer than 3 spare points is too noisy to test against
+            testable = fits[o + 1]["ok"] & (fits[o + 1]["dof"] >= 3)
             d = kn - k
             var_d = np.maximum(en**2 - e**2, 0.0)
             passed = np.abs(d) <= n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k)
             t2 = np.where(testable, np.maximum(d**2 - _SHIFT_DEBIAS * var_d, 0.0), 0.0)
             acc = fits[o]["ok"] & (passed | ~testable)
+            # the plateau test makes ~n_w^2/2 correlated comparisons per voxel: one more sigma
             _, consistent = plateau_index(np.where(fits[o]["ok"], k, np.nan), e,
-                                          n_sigma=n_sigma, rel_tol=rel_tol)
+                                          n_sigma=n_sigma + 1.0, rel_tol=rel_tol)
             run[o] = np.cumprod(acc & consistent, axis=1).astype(bool)
             total[o] = np.sqrt(e**2 + t2)
     cand = np.stack([np.where(run[o], total[o], np.inf) for o in ORDERS])
@@ -154,14 +187,29 @@ def _select(fits, n_sigma, rel_tol, fixed_index):
     admissible = np.isfinite(flat[np.arange(n), best])
     o_idx, index = np.divmod(best, n_w)
     order = np.asarray(ORDERS)[o_idx]
-    top = ORDERS[-1]
-    first_ok = np.argmax(fits[top]["ok"], axis=1) if fixed_index is None else \
-        np.full(n, fixed_index)
-    order = np.where(admissible, order, top)
-    index = np.where(admissible, index, first_ok)
-    r2 = run[2]
-    kwin = np.where(r2.any(axis=1), n_w - 1 - np.argmax(r2[:, ::-1], axis=1), index)
-    return order, index, admissible, kwin, total
+    # nothing admissible: the smallest total error among every fit that worked (flagged)
+    loose = np.stack([np.where(fits[o]["ok"], total[o], np.inf) for o in ORDERS])
+    if fixed_index is not None:
+        loose = np.where(keep[None, None, :], loose, np.inf)
+    best_l = np.argmin(loose.transpose(1, 0, 2).reshape(n, -1), axis=1)
+    o_l, i_l = np.divmod(best_l, n_w)
+    order = np.where(admissible, order, np.asarray(ORDERS)[o_l])
+    index = np.where(admissible, index, i_l)
+    # the kurtosis window: k4 of order 2 tested against order 3 in the same way (k4 is more
+    # sensitive to truncation than k2), smallest total error of k4
+    with np.errstate(invalid="ignore"):
+        k4, e4 = fits[2]["k4"], fits[2]["k4_err"]
+        d4 = fits[3]["k4"] - k4
+        var4 = np.maximum(fits[3]["k4_err"] ** 2 - e4**2, 0.0)
+        test4 = fits[3]["ok"] & (fits[3]["dof"] >= 3)
+        acc4 = fits[2]["ok"] & (~test4 | (np.abs(d4) <= n_sigma * np.sqrt(var4)))
+        _, cons4 = plateau_index(np.where(fits[2]["ok"], k4, np.nan), e4, n_sigma=n_sigma + 1.0,
+                                 rel_tol=rel_tol)
+        run4 = np.cumprod(acc4 & cons4, axis=1).astype(bool)
+        tot4 = np.where(run4, np.sqrt(e4**2 + np.where(test4, d4**2, 0.0)), np.inf)
+    kwin = np.where(run4.any(axis=1), np.argmin(tot4, axis=1), index)
+    shift4 = np.where(test4, np.abs(d4), 0.0)[np.arange(n), kwin]
+    return order, index, admissible, (kwin, shift4), total
 
 
 def _odd_all(p, phase, phase_w, masks, s):
@@ -171,7 +219,9 @@ def _odd_all(p, phase, phase_w, masks, s):
     """
     x = p / s
     basis = np.stack([np.ones_like(x), x, x**3], axis=1)
-    m, g, zz, n_pts = _window_moments(masks, phase_w, np.where(phase_w > 0, phase, 0.0), basis)
+    wm = phase_w[:, None, :] * masks[None]
+    work = np.broadcast_to(np.where(phase_w > 0, phase, 0.0)[:, None, :], wm.shape)
+    m, g, zz, n_pts = _window_moments(wm, work, basis)
     n, n_w = zz.shape
     out = {}
     for order in (1, 2):
@@ -233,32 +283,39 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         inv_s0 = 1.0 / s0
         odd = _odd_all(p, phase, phase_weight, masks, s)
-        # pass A: the classical weighted log fit (ln y, weights w y^2) of the line-corrected
-        # real part, which only chooses the reference window of pass B
-        y = _real(data, inv_s0, odd, p, None, magnitude)
-        use = (weight > 0) & (y * np.sqrt(weight) > 3.0)
-        w_a = np.where(use, weight * y * y, 0.0)
+        # every window's attenuation is the real part after removing that window's own phase
+        # polynomial (cubic where it can be fitted): (n, n_w, n_u)
+        y = _real_windows(data, inv_s0, odd, p, magnitude)
+        # pass A: the classical weighted log fit (ln y, weights w y^2)
+        wm = weight[:, None, :] * masks[None]
+        use = (wm > 0) & (y * np.sqrt(wm) > 3.0)
+        w_a = np.where(use, wm * y * y, 0.0)
         z_a = np.log(np.where(use, y, 1.0))
-        fits = _linear_fits(*_window_moments(masks, w_a, z_a, basis), s)
-        _, ref_index, *_ = _select(fits, n_sigma, rel_tol, fixed_index)
-        # pass B: phase corrected with the reference window's cubic, Gauss-Newton linearised
-        # about one smooth reference curve (the widest order-3 fit) shared by every window
-        y = _real(data, inv_s0, odd, p, ref_index, magnitude)
-        widest = n_w - 1 - np.argmax(fits[3]["ok"][:, ::-1], axis=1)
-        theta = fits[3]["theta"][rows, widest]
-        f_ref = np.exp(np.clip(theta @ basis.T, -50.0, 1.0))
-        floor = 2.0 / np.sqrt(np.where(weight > 0, weight, np.inf))
-        f_ref = np.maximum(np.where(np.isfinite(f_ref), f_ref, 0.0), floor)
-        f_ref = np.where(np.isfinite(f_ref) & (f_ref > 0), f_ref, 1.0)
-        w_b = np.where(weight > 0, weight * f_ref**2, 0.0)
-        z_b = np.log(f_ref) + (y - f_ref) / f_ref
-        fits = _linear_fits(*_window_moments(masks, w_b, np.where(w_b > 0, z_b, 0.0), basis), s)
-        order, index, admissible, kwin, total = _select(fits, n_sigma, rel_tol, fixed_index)
+        fits = _linear_fits(*_window_moments(w_a, z_a, basis), s)
+        # pass B: one Gauss-Newton step of every (window, order) from its own pass-A fit, which
+        # removes the log-transform bias (the normal equations of all windows are one matrix
+        # product whatever their weights)
+        fits = _linear_fits_from(fits, wm, y, basis, s)
+        order, index, admissible, (kwin, shift4), total = _select(fits, n_sigma, rel_tol,
+                                                                   fixed_index)
         # the chosen window, fitted exactly (data domain), with the next order for its
         # truncation part
         win = masks[index] * weight
-        fits_exact = {o: fit_even(p, y, win, o, start=fits[o]["theta"][rows, index], scale=s,
-                                  iterations=4) for o in (1, 2, 3)}
+        y_win = y[rows, index]
+        fits_exact = {o: fit_even(p, y_win, win, o, start=fits[o]["theta"][rows, index],
+                                  scale=s, iterations=4) for o in (1, 2, 3)}
+    # where the exact fit fails (a Gauss-Newton step left the basin), the linearised
+    # estimate of the same window and order stands in
+    for o in (1, 2, 3):
+        fe = fits_exact[o]
+        bad = ~(fe.ok & np.isfinite(fe.k2) & np.isfinite(fe.k2_err))
+        if np.any(bad):
+            lin_k2, lin_e = fits[o]["k2"][rows, index], fits[o]["k2_err"][rows, index]
+            lin_ok = fits[o]["ok"][rows, index]
+            fits_exact[o] = dataclasses.replace(
+                fe, k2=np.where(bad, lin_k2, fe.k2), k2_err=np.where(bad, lin_e, fe.k2_err),
+                ok=np.where(bad, lin_ok, fe.ok),
+                amplitude=np.where(bad, np.exp(fits[o]["theta"][rows, index, 0]), fe.amplitude))
     k2 = np.select([order == o for o in ORDERS], [fits_exact[o].k2 for o in ORDERS], np.nan)
     stat_e = np.select([order == o for o in ORDERS], [fits_exact[o].k2_err for o in ORDERS],
                        np.nan)
@@ -266,12 +323,14 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     nxt_ok = np.select([order == o for o in ORDERS], [fits_exact[o + 1].ok & (
         fits_exact[o + 1].dof >= 1) for o in ORDERS], False)
     with np.errstate(invalid="ignore"):
+        # automatic window: the whole shift, whose noise part compensates the choice of the
+        # (order, window) whose shift happened to be small (a debiased shift under-covers on
+        # heterogeneous data); one fixed window: half the shift's noise variance removed
         shift2 = (nxt - k2) ** 2
         if fixed_index is not None:
-            # one window, no search over windows: the unbiased estimate of the squared shift
             nxt_e = np.select([order == o for o in ORDERS],
                               [fits_exact[o + 1].k2_err for o in ORDERS], np.nan)
-            shift2 = np.maximum(shift2 - np.maximum(nxt_e**2 - stat_e**2, 0.0), 0.0)
+            shift2 = np.maximum(shift2 - 0.5 * np.maximum(nxt_e**2 - stat_e**2, 0.0), 0.0)
         trunc_e = np.where(nxt_ok, np.sqrt(shift2), 0.0)
     tot_e = np.sqrt(stat_e**2 + trunc_e**2)
     ok = np.isfinite(k2) & np.isfinite(tot_e)
@@ -284,9 +343,11 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     order = np.where(ok, order, 0)
     # kurtosis: order-2 fit in the widest admissible order-2 window (else the chosen window)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        kf = fit_even(p, y, masks[kwin] * weight, 2, start=fits[2]["theta"][rows, kwin],
-                      scale=s, iterations=4)
+        kf = fit_even(p, y[rows, kwin], masks[kwin] * weight, 2,
+                      start=fits[2]["theta"][rows, kwin], scale=s, iterations=4)
     kurt, kurt_e = excess_kurtosis(kf.k2, kf.k2_err, kf.k4, kf.k4_err, kf.cov24)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        kurt_e = np.sqrt(kurt_e**2 + np.where(np.isfinite(shift4), shift4, 0.0) ** 2 / kf.k2**4)
     # first cumulant: the line unless the cubic term moves it beyond its noise; weights from
     # the fitted attenuation (a measured |S| as weight would favour upward noise)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -333,25 +394,20 @@ def pick_theta(fits, order, index, rows):
     return np.where(np.isfinite(theta), theta, 0.0)
 
 
-def _real(data, inv_s0, odd, p, index, magnitude):
-    """Normalised attenuation: |S|/S0, or the real part after removing a phase model.
+def _real_windows(data, inv_s0, odd, p, magnitude):
+    """Normalised attenuation of every window: (n, n_w, n_u).
 
-    ``index`` None: the phase line of each voxel's smallest window that fits; else the cubic
-    of that window (the line where the cubic could not be fitted).
+    |S|/S0, or the real part after removing the window's own odd polynomial (the cubic where
+    it could be fitted with a spare degree of freedom, else the line).
     """
+    n_w = odd[1]["k1"].shape[1]
     if magnitude:
-        return np.abs(data) * inv_s0[:, None]
-    n = len(data)
-    rows = np.arange(n)
-    if index is None:
-        index = np.argmax(odd[1]["ok"], axis=1)
-        b0, k1, k3 = odd[1]["offset"][rows, index], odd[1]["k1"][rows, index], np.zeros(n)
-    else:
-        cub = odd[2]["ok"][rows, index] & (odd[2]["dof"][rows, index] >= 1)
-        b0 = np.where(cub, odd[2]["offset"][rows, index], odd[1]["offset"][rows, index])
-        k1 = np.where(cub, odd[2]["k1"][rows, index], odd[1]["k1"][rows, index])
-        k3 = np.where(cub, odd[2]["k3"][rows, index], 0.0)
-    k3 = np.where(np.isfinite(k3), k3, 0.0)
-    model = np.asarray(b0)[:, None] + np.asarray(k1)[:, None] * p \
-        - np.asarray(k3)[:, None] * p**3 / 6.0
-    return np.real(data * np.exp(-1j * model)) * inv_s0[:, None]
+        mag = np.abs(data) * inv_s0[:, None]
+        return np.broadcast_to(mag[:, None, :], (len(data), n_w, len(p)))
+    cub = odd[2]["ok"] & (odd[2]["dof"] >= 1)
+    b0 = np.where(cub, odd[2]["offset"], odd[1]["offset"])
+    k1 = np.where(cub, odd[2]["k1"], odd[1]["k1"])
+    k3 = np.where(cub, odd[2]["k3"], 0.0)
+    b0, k1, k3 = (np.where(np.isfinite(a), a, 0.0) for a in (b0, k1, k3))
+    model = b0[..., None] + k1[..., None] * p - k3[..., None] * p**3 / 6.0
+    return np.real(data[:, None, :] * np.exp(-1j * model)) * inv_s0[:, None, None]

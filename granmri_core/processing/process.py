@@ -470,7 +470,8 @@ def _analyse_cumulant(prep, cfg) -> dict:
         valid = ~prep.empty & np.isfinite(prep.velocity) & s0_ok
         flags["empty"] = prep.empty.copy()
         flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg["min_snr"] * sigma))
-    grid, fixed_index = _grid(p, cfg, 4)
+    # the smallest window holds >= 8 points: the order-3 check (4 parameters) keeps 4 spare
+    grid, fixed_index = _grid(p, cfg, 6)
     out = _empty_result(n_vox, n_u, len(grid))
     out.update(grid=grid, flags=flags, n_params=3)
     for key in ("kurtosis", "kurtosis_err", "variance_truncation_err"):
