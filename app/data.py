@@ -21,12 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import h5py
-import numpy as np
 import pandas as pd
 
 from granmri_core._atomic import atomic_path
 from granmri_core.errors import FileFormatError, InputError
 from granmri_core.formats import hdf5 as gio
+from granmri_core.formats import tables
 
 __all__ = [
     "DATA_SUFFIXES",
@@ -38,7 +38,7 @@ __all__ = [
     "DataSet",
     "signal_role",
     "load_dataset",
-    "read_profile_csv",
+    "read_profile_table",
     "save_upload",
     "safe_name",
 ]
@@ -250,7 +250,7 @@ def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
         info = gio.trajectory_info(path)
         return DataSet(name=name, kind="trajectories", role="simulation", path=path, info=info)
     if suffix == ".csv":
-        frame = read_profile_csv(path)
+        frame = read_profile_table(path)
         return DataSet(name=name, kind="profile", role=_profile_role(frame), path=path, frame=frame)
     raise FileFormatError("file", path.name, f"a {'/'.join(DATA_SUFFIXES)} file", source=src)
 
@@ -272,27 +272,21 @@ def _hdf5_kind(path: Path) -> str:
     return kind
 
 
-def read_profile_csv(path: str | os.PathLike) -> pd.DataFrame:
-    """Read a profile CSV (``granmri process`` or ``granmri average`` output).
+def read_profile_table(path: str | os.PathLike) -> pd.DataFrame:
+    """Read a profile CSV (``granmri process`` or ``granmri average`` output) for plotting.
 
-    Needs a ``position_mm`` column and at least one of ``velocity_mm_per_s``,
-    ``variance_mm2_per_s2``, ``omega_variance_rad2_per_s2``; every column the
-    dashboard plots must be numeric and finite (NaN allowed: a voxel without a
-    value).
+    Unlike :func:`granmri_core.processing.profile.read_profile_csv` (one exact format, and its
+    settings) this takes any table with a ``position_mm`` column and at least one of
+    ``velocity_mm_per_s``, ``variance_mm2_per_s2``, ``omega_variance_rad2_per_s2`` (``#``
+    comment lines allowed); every column the dashboard plots must be numeric and finite (NaN
+    allowed: a voxel without a value).
 
     Raises
     ------
     FileFormatError
     """
     src = str(path)
-    try:
-        frame = pd.read_csv(path, comment="#", nrows=_MAX_CSV_ROWS + 1)
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as err:
-        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
-                              source=src) from None
-    frame.columns = [str(c).strip() for c in frame.columns]
-    if len(frame) > _MAX_CSV_ROWS:
-        raise FileFormatError("rows", f"> {_MAX_CSV_ROWS}", f"at most {_MAX_CSV_ROWS} rows", src)
+    frame = tables.read_csv(path, comment="#", max_rows=_MAX_CSV_ROWS)
     if "position_mm" not in frame.columns:
         raise FileFormatError("columns", list(frame.columns)[:6], "a 'position_mm' column", src)
     plotted = [c for c in _READ_COLUMNS if c in frame.columns]
@@ -303,15 +297,7 @@ def read_profile_csv(path: str | os.PathLike) -> pd.DataFrame:
     if len(frame) == 0:
         raise FileFormatError("rows", 0, "at least one data row", src)
     for col in plotted:
-        values = pd.to_numeric(frame[col], errors="coerce")
-        bad = values.isna() & frame[col].notna() | np.isinf(values.fillna(0.0))
-        if col == "position_mm":
-            bad |= values.isna()
-        if bad.any():
-            row = int(np.flatnonzero(bad.to_numpy())[0])
-            raise FileFormatError(col, frame[col].iloc[row], "finite numbers",
-                                  source=f"{src}:{row + 2}")
-        frame[col] = values.astype(np.float64)
+        frame[col] = tables.column_values(frame, col, src, allow_nan=col != "position_mm")
     return frame
 
 

@@ -38,7 +38,6 @@ one process, :mod:`granmri_core.scale` chunk-wise from a file, serially or on Da
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -49,9 +48,10 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .._atomic import atomic_paths
 from ..errors import InputError
+from ..formats import tables
 from ..formats.hdf5 import Geometry, Trajectories, read_trajectories, trajectory_info
+from ..formats.tables import Column
 from ..geometry.roi import (
     DEFAULT_VOXEL_SIZE,
     QUADRATURE_TOL,
@@ -62,11 +62,12 @@ from ..geometry.roi import (
     rotate_about_z,
     voxel_volumes,
 )
+from ..units import MM, MM2_PER_S2, MM_PER_S
 
 __all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AveragePlan", "plan_average",
-           "average_partial", "merge", "finalise"]
+           "average_partial", "merge", "finalise", "read_dem_profile"]
 
-#: Voxel flags (joined with "|" when several apply).
+#: Voxel flags (joined with ";", :data:`~granmri_core.formats.tables.FLAG_SEPARATOR`).
 FLAGS = {
     "ok": "statistics from more than one effective particle",
     "empty": "no particle overlaps the voxel: statistics NaN",
@@ -75,27 +76,46 @@ FLAGS = {
     "zero_variance": "all velocities equal (e.g. glued particles): variance 0",
     "zero_omega_variance": "all angular velocities equal: angular variances 0",
 }
-#: CSV columns: (name, attribute, factor from SI).
+_MM, _MM_S, _MM2_S2 = 1 / MM, 1 / MM_PER_S, 1 / MM2_PER_S2
+#: CSV columns, in order: name, attribute, factor from SI, unit, description.
 CSV_COLUMNS = (
-    ("position_mm", "position", 1e3),
-    ("n_particles_eff", "n_eff", 1.0),
-    ("n_contributions", "n_contributions", 1.0),
-    ("volume_fraction", "volume_fraction", 1.0),
-    ("volume_fraction_fixed", "volume_fraction_fixed", 1.0),
-    ("velocity_mm_per_s", "velocity", 1e3),
-    ("velocity_err_mm_per_s", "velocity_err", 1e3),
-    ("variance_mm2_per_s2", "variance", 1e6),
-    ("variance_err_mm2_per_s2", "variance_err", 1e6),
-    ("omega_y_mean_rad_per_s", "omega_y_mean", 1.0),
-    ("omega_z_mean_rad_per_s", "omega_z_mean", 1.0),
-    ("omega_y_variance_rad2_per_s2", "omega_y_variance", 1.0),
-    ("omega_z_variance_rad2_per_s2", "omega_z_variance", 1.0),
-    ("omega_variance_rad2_per_s2", "omega_variance", 1.0),
-    ("omega_variance_err_rad2_per_s2", "omega_variance_err", 1.0),
-    ("radius_rms_mm", "radius_rms", 1e3),
-    ("rotational_variance_mm2_per_s2", "rotational_variance", 1e6),
-    ("rotational_variance_err_mm2_per_s2", "rotational_variance_err", 1e6),
+    Column("position_mm", "position", _MM, "mm",
+           "voxel centre along the profile axis (Couette: distance from the inner wall)"),
+    Column("n_particles_eff", "n_eff", 1.0, "",
+           "(sum phi)^2 / sum phi^2 over the particle-samples in the statistics"),
+    Column("n_contributions", "n_contributions", kind="int",
+           description="particle-samples with phi > 0 in the statistics"),
+    Column("volume_fraction", "volume_fraction", 1.0, "",
+           "sum(phi V_particle) / (V_voxel n_sample), all particles"),
+    Column("volume_fraction_fixed", "volume_fraction_fixed", 1.0, "",
+           "the same for wall-glued particles only"),
+    Column("velocity_mm_per_s", "velocity", _MM_S, "mm/s",
+           "Eq. 16 phi-weighted mean window velocity (Eq. 15), encoding axis"),
+    Column("velocity_err_mm_per_s", "velocity_err", _MM_S, "mm/s", "sqrt(variance / n_eff)"),
+    Column("variance_mm2_per_s2", "variance", _MM2_S2, "mm^2/s^2",
+           "Eq. 17 phi-weighted translational velocity variance"),
+    Column("variance_err_mm2_per_s2", "variance_err", _MM2_S2, "mm^2/s^2",
+           "Eq. 20: variance sqrt(2 / (n_eff - 1))"),
+    Column("omega_y_mean_rad_per_s", "omega_y_mean", 1.0, "rad/s",
+           "Eq. 21 phi-weighted mean of the window-mean omega_y"),
+    Column("omega_z_mean_rad_per_s", "omega_z_mean", 1.0, "rad/s",
+           "Eq. 21 phi-weighted mean of the window-mean omega_z"),
+    Column("omega_y_variance_rad2_per_s2", "omega_y_variance", 1.0, "rad^2/s^2",
+           "Eq. 22 <omega_y^2>"),
+    Column("omega_z_variance_rad2_per_s2", "omega_z_variance", 1.0, "rad^2/s^2",
+           "Eq. 22 <omega_z^2>"),
+    Column("omega_variance_rad2_per_s2", "omega_variance", 1.0, "rad^2/s^2",
+           "(<omega_y^2> + <omega_z^2>) / 2"),
+    Column("omega_variance_err_rad2_per_s2", "omega_variance_err", 1.0, "rad^2/s^2",
+           "<omega^2> sqrt(2 / (n_eff - 1))"),
+    Column("radius_rms_mm", "radius_rms", _MM, "mm", "sqrt(phi-weighted mean R^2)"),
+    Column("rotational_variance_mm2_per_s2", "rotational_variance", _MM2_S2, "mm^2/s^2",
+           "Eq. 14 (2/5) R^2 <omega^2>"),
+    Column("rotational_variance_err_mm2_per_s2", "rotational_variance_err", _MM2_S2,
+           "mm^2/s^2", "(2/5) R^2 x omega_variance_err"),
+    Column("flag", "flag", kind="flag", description="voxel flags"),
 )
+_CSV_FLOAT_FORMAT = "%.10g"
 _QUANTITIES = ("v", "wy", "wz")
 # A variance below (this x |mean|)^2 is rounding noise of equal values.
 _ZERO_RTOL = 1e-12
@@ -130,7 +150,7 @@ class DEMProfile:
     rotational_variance, rotational_variance_err : ndarray
         (2/5) R^2 <omega^2> (Eq. 14) and its error, m^2/s^2.
     flag : ndarray of str
-        Keys of :data:`FLAGS`, "|"-joined.
+        Keys of :data:`FLAGS`, ";"-joined.
     settings : dict
         How the profile was made (recorded in the CSV's JSON sidecar).
     """
@@ -162,11 +182,8 @@ class DEMProfile:
         return self.position.size
 
     def to_dataframe(self) -> pd.DataFrame:
-        """The profile with the CSV's column names and units."""
-        data = {name: getattr(self, attr) * factor for name, attr, factor in CSV_COLUMNS}
-        data["n_contributions"] = self.n_contributions.astype(np.int64)
-        data["flag"] = self.flag
-        return pd.DataFrame(data)
+        """The profile with the CSV's column names and units (:data:`CSV_COLUMNS`)."""
+        return tables.frame(CSV_COLUMNS, self)
 
     def to_csv(self, path: str | os.PathLike, *, finite_only: bool = False) -> Path:
         """Write the CSV (one header row) and its settings sidecar ``path + ".json"``, atomically.
@@ -175,59 +192,44 @@ class DEMProfile:
         variance error is NaN (empty, glued-only and single-particle voxels) are left out, so
         that readers requiring finite rows (``granmri process --translational``) accept the file.
         """
-        path = Path(path)
-        sidecar = Path(str(path) + ".json")
-        frame = self.to_dataframe()
         meta = dict(self.settings)
+        keep = None
         if finite_only:
             keep = np.isfinite(self.velocity) & np.isfinite(self.variance) & np.isfinite(
                 self.variance_err)
             meta["rows"] = (f"finite only: {int((~keep).sum())} of {self.n_voxel} voxels left out "
                             f"(flags {sorted(set(self.flag[~keep]))})")
-            frame = frame[keep]
         else:
             meta["rows"] = "every voxel"
-        meta["columns"] = {name: _column_doc(name) for name, _, _ in CSV_COLUMNS}
-        meta["columns"]["flag"] = "voxel flags, '|'-joined: " + "; ".join(
-            f"{k}: {v}" for k, v in FLAGS.items())
-        text = json.dumps(meta, indent=2, default=_json_default) + "\n"
-        with atomic_paths(path, sidecar) as (tmp_csv, tmp_json):  # both or neither
-            frame.to_csv(tmp_csv, index=False, na_rep="nan", float_format="%.10g")
-            tmp_json.write_text(text)
-        return path
+        meta["columns"] = tables.describe(CSV_COLUMNS, FLAGS)
+        return tables.write_table(path, CSV_COLUMNS, self, meta, keep=keep,
+                                  float_format=_CSV_FLOAT_FORMAT)
 
 
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return str(value)
+def read_dem_profile(path: str | os.PathLike) -> DEMProfile:
+    """Read a CSV written by :meth:`DEMProfile.to_csv` (and its sidecar) back into a profile.
 
+    Voxel edges are rebuilt from the centres (midway between edges) and the first voxel's
+    size (the sidecar's ``voxel_size_m``, else the first spacing); flags joined by ``|``
+    (older files) come back ``;``-joined.
 
-def _column_doc(name: str) -> str:
-    docs = {
-        "position_mm": "voxel centre along the profile axis (Couette: distance from the inner "
-                       "wall)",
-        "n_particles_eff": "(sum phi)^2 / sum phi^2 over the particle-samples in the statistics",
-        "n_contributions": "particle-samples with phi > 0 in the statistics",
-        "volume_fraction": "sum(phi V_particle) / (V_voxel n_sample), all particles",
-        "volume_fraction_fixed": "the same for wall-glued particles only",
-        "velocity_mm_per_s": "Eq. 16 phi-weighted mean window velocity (Eq. 15), encoding axis",
-        "velocity_err_mm_per_s": "sqrt(variance / n_eff)",
-        "variance_mm2_per_s2": "Eq. 17 phi-weighted translational velocity variance",
-        "variance_err_mm2_per_s2": "Eq. 20: variance sqrt(2 / (n_eff - 1))",
-        "omega_y_mean_rad_per_s": "Eq. 21 phi-weighted mean of the window-mean omega_y",
-        "omega_z_mean_rad_per_s": "Eq. 21 phi-weighted mean of the window-mean omega_z",
-        "omega_y_variance_rad2_per_s2": "Eq. 22 <omega_y^2>",
-        "omega_z_variance_rad2_per_s2": "Eq. 22 <omega_z^2>",
-        "omega_variance_rad2_per_s2": "(<omega_y^2> + <omega_z^2>) / 2",
-        "omega_variance_err_rad2_per_s2": "<omega^2> sqrt(2 / (n_eff - 1))",
-        "radius_rms_mm": "sqrt(phi-weighted mean R^2)",
-        "rotational_variance_mm2_per_s2": "Eq. 14 (2/5) R^2 <omega^2>",
-        "rotational_variance_err_mm2_per_s2": "(2/5) R^2 x omega_variance_err",
-    }
-    return docs[name]
+    Raises
+    ------
+    FileFormatError
+        Unreadable file or sidecar, a missing column, a value that is not a number.
+    """
+    table, settings = tables.read_table(path, CSV_COLUMNS, what="DEM profile CSV")
+    values = tables.to_si(table, CSV_COLUMNS)
+    position = values["position"]
+    size = settings.get("voxel_size_m")
+    if not (isinstance(size, (int, float)) and size > 0):
+        size = float(position[1] - position[0]) if position.size > 1 else 0.0
+    edges = np.empty(position.size + 1)
+    edges[0] = position[0] - 0.5 * size if position.size else 0.0
+    for k, centre in enumerate(position):  # centres are midway between edges
+        edges[k + 1] = 2.0 * centre - edges[k]
+    values["flag"] = np.asarray(values["flag"], dtype=str)
+    return DEMProfile(edges=edges, settings=settings, **values)
 
 
 # --------------------------------------------------------------------------- partial sums
@@ -330,7 +332,7 @@ def _finalise(sums: dict[str, Any], roi: ROI, settings: dict[str, Any],
                 parts.append("zero_variance")
             if zero_y[i] and zero_z[i]:
                 parts.append("zero_omega_variance")
-        flags.append("|".join(parts) or "ok")
+        flags.append(tables.join_flags(parts))
     omega_err = omega_var * rel_err
     return DEMProfile(
         position=roi.centres, edges=roi.edges.copy(), n_eff=n_eff,

@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from ..errors import FileFormatError, InputError
+from ..formats import tables
+from ..signal.models import apparent_rotational_variance
+from ..units import MM, MM2_PER_S2
 
 __all__ = [
     "TranslationalProfile",
@@ -101,23 +102,8 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
         Missing file, unreadable CSV, missing columns, non-numeric or non-finite values.
     """
     src = str(path)
-    if not Path(path).is_file():
-        raise FileFormatError("file", "not found", "an existing CSV file", source=src)
-    try:
-        with warnings.catch_warnings():
-            # index_col=False: rows longer than the header must not silently turn their first
-            # field into an index and shift every column; pandas warns instead, an error here.
-            warnings.simplefilter("error", pd.errors.ParserWarning)
-            df = pd.read_csv(path, index_col=False)
-    except pd.errors.ParserWarning:
-        raise FileFormatError("file", "rows with more fields than the header",
-                              "a CSV table with one value per header column", source=src) from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
-            ValueError) as err:
-        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
-                              source=src) from None
-    cols = [str(c).strip() for c in df.columns]
-    df.columns = cols
+    df = tables.read_csv(path, what="CSV file")
+    cols = list(df.columns)
     pos_col = _pick(cols, _POSITION_NAMES, lambda c: c.startswith("position") and c.endswith("_mm"))
     var_col = _pick(cols, _VARIANCE_NAMES,
                     lambda c: "variance" in c and c.endswith("mm2_per_s2") and "err" not in c
@@ -132,32 +118,25 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
     if "flag" in cols and len(df):
         # Rows the producer flagged (e.g. 'empty', 'single') may carry NaN: they are
         # gaps, not errors. A NaN in a row flagged 'ok' is still an error below.
-        flagged = df["flag"].astype(str).str.strip().ne("ok").to_numpy()
+        flagged = df["flag"].str.strip().ne("ok").to_numpy()
         var_num = pd.to_numeric(df[var_col], errors="coerce").to_numpy(dtype=np.float64)
         err_num = (pd.to_numeric(df[err_col], errors="coerce").to_numpy(dtype=np.float64)
                    if err_col in cols else np.zeros(len(df)))
         gap = flagged & ~(np.isfinite(var_num) & np.isfinite(err_num))
         if gap.any():
             pos_num = pd.to_numeric(df[pos_col], errors="coerce").to_numpy(dtype=np.float64)
-            excluded = pos_num[gap & np.isfinite(pos_num)] * 1e-3
+            excluded = pos_num[gap & np.isfinite(pos_num)] * MM
             df = df.loc[~gap]
     values = {}
     for name in (pos_col, var_col) + ((err_col,) if err_col in cols else ()):
-        col = pd.to_numeric(df[name], errors="coerce").to_numpy(dtype=np.float64)
-        if len(col) == 0:
+        if len(df) == 0:
             raise FileFormatError(name, "no usable rows", "at least one data row", source=src)
-        bad = ~np.isfinite(col)
-        if bad.any():
-            first = int(np.flatnonzero(bad)[0])
-            row = int(df.index[first]) + 2  # header is line 1
-            raise FileFormatError(name, df[name].iloc[first],
-                                  "finite numbers in every row", source=f"{src}:{row}")
-        values[name] = col
+        values[name] = tables.column_values(df, name, src, allow_nan=False)
     try:
         return TranslationalProfile(
-            position=values[pos_col] * 1e-3, variance=values[var_col] * 1e-6,
-            variance_err=values[err_col] * 1e-6 if err_col in values else None, source=src,
-            excluded=excluded)
+            position=values[pos_col] * MM, variance=values[var_col] * MM2_PER_S2,
+            variance_err=values[err_col] * MM2_PER_S2 if err_col in values else None,
+            source=src, excluded=excluded)
     except InputError as err:
         raise FileFormatError(err.field, err.value, err.expected, source=src) from None
 
@@ -227,7 +206,7 @@ def linear_decomposition(total, total_err, translational, translational_err, rad
     rotational_variance, rotational_variance_err : ndarray
         (2/5) R^2 <omega^2> = V_tot - <u^2>, m^2/s^2.
     """
-    scale = 0.4 * np.asarray(radius, dtype=np.float64) ** 2
+    scale = apparent_rotational_variance(radius, 1.0)
     rot = np.asarray(total) - np.asarray(translational)
     rot_err = np.hypot(total_err, translational_err)
     if np.any(scale <= 0) or not math.isfinite(float(np.max(scale))):

@@ -6,9 +6,7 @@ column names, one header row) and the settings as a JSON sidecar ``path + ".json
 
 from __future__ import annotations
 
-import json
 import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,10 +14,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .._atomic import atomic_paths
-from ..errors import FileFormatError, InputError
+from ..errors import InputError
+from ..formats import tables
+from ..formats.tables import Column
+from ..units import MM, MM2_PER_S2, MM_PER_S
 
-__all__ = ["FLAGS", "OK", "Profile", "read_profile_csv"]
+__all__ = ["FLAGS", "OK", "Profile", "CSV_COLUMNS", "SCAN_COLUMNS", "read_profile_csv"]
 
 #: Flag names and meanings. A voxel's ``flag`` is ``"ok"`` or these joined by ``";"``.
 #: Every NaN in a profile comes with one of empty, low_snr, too_few_points, fit_failed
@@ -46,6 +46,48 @@ FLAGS = {
 }
 OK = "ok"
 
+_MM, _MM_S, _MM2_S2 = 1 / MM, 1 / MM_PER_S, 1 / MM2_PER_S2
+#: Columns of the profile CSV, in order (optional ones only when the profile has them).
+CSV_COLUMNS = (
+    Column("position_mm", "position", _MM, "mm", "voxel centre along the profile axis"),
+    Column("velocity_mm_per_s", "velocity", _MM_S, "mm/s",
+           "slope of the unwrapped phase over the fit window"),
+    Column("velocity_err_mm_per_s", "velocity_err", _MM_S, "mm/s", "its standard error"),
+    Column("variance_mm2_per_s2", "variance", _MM2_S2, "mm^2/s^2",
+           "apparent total velocity variance <u^2> + (2/5) R^2 <omega^2>"),
+    Column("variance_err_mm2_per_s2", "variance_err", _MM2_S2, "mm^2/s^2",
+           "its standard error"),
+    Column("p_max_s_per_m", "p_max", 1.0, "s/m", "half-width of the fit window"),
+    Column("n_points", "n_points", kind="int", description="merged p values in the window"),
+    Column("flag", "flag", kind="flag", description="'ok' or names of FLAGS"),
+    Column("translational_variance_mm2_per_s2", "translational_variance", _MM2_S2,
+           "mm^2/s^2", "<u^2> of the decomposition", optional=True),
+    Column("translational_variance_err_mm2_per_s2", "translational_variance_err", _MM2_S2,
+           "mm^2/s^2", "its standard error", optional=True),
+    Column("rotational_variance_mm2_per_s2", "rotational_variance", _MM2_S2, "mm^2/s^2",
+           "(2/5) R^2 <omega^2> of the decomposition (Eq. 14)", optional=True),
+    Column("rotational_variance_err_mm2_per_s2", "rotational_variance_err", _MM2_S2,
+           "mm^2/s^2", "its standard error", optional=True),
+    Column("omega_variance_rad2_per_s2", "omega_variance", 1.0, "rad^2/s^2", "<omega^2>",
+           optional=True),
+    Column("omega_variance_err_rad2_per_s2", "omega_variance_err", 1.0, "rad^2/s^2",
+           "its standard error", optional=True),
+    Column("u_omega_correlation", "u_omega_correlation",
+           description="correlation of the fitted <u^2> and <omega^2>", optional=True),
+    Column("s0", "s0", description="S0, signal units"),
+    Column("noise_sigma", "noise_sigma", description="noise per component, signal units"),
+    Column("phase_offset_rad", "phase_offset", 1.0, "rad", "receiver phase removed"),
+    Column("amplitude", "amplitude", description="fitted amplitude of the normalised signal"),
+    Column("chi2_red", "chi2_red", description="reduced chi-square of the chosen fit"),
+)
+#: Columns of the long p_max-scan table (:meth:`Profile.scan_dataframe`, Fig. 7 data).
+SCAN_COLUMNS = (
+    Column("position_mm", "position", _MM, "mm", "voxel centre"),
+    Column("p_max_s_per_m", "p_max", 1.0, "s/m", "window half-width"),
+    Column("variance_mm2_per_s2", "variance", _MM2_S2, "mm^2/s^2", "variance in the window"),
+    Column("variance_err_mm2_per_s2", "variance_err", _MM2_S2, "mm^2/s^2",
+           "its standard error"),
+)
 
 
 @dataclass
@@ -130,103 +172,40 @@ class Profile:
         """Boolean mask of voxels carrying flag ``name``."""
         if name not in FLAGS:
             raise InputError("flag", name, f"one of {sorted(FLAGS)}")
-        return np.array([name in f.split(";") for f in self.flag], dtype=bool)
+        return np.array([name in tables.split_flags(f) for f in self.flag], dtype=bool)
 
     def to_dataframe(self) -> pd.DataFrame:
-        """One row per voxel; CSV units in the column names."""
-        cols = {
-            "position_mm": self.position * 1e3,
-            "velocity_mm_per_s": self.velocity * 1e3,
-            "velocity_err_mm_per_s": self.velocity_err * 1e3,
-            "variance_mm2_per_s2": self.variance * 1e6,
-            "variance_err_mm2_per_s2": self.variance_err * 1e6,
-            "p_max_s_per_m": self.p_max,
-            "n_points": self.n_points.astype(int),
-            "flag": self.flag,
-        }
-        for name in ("translational_variance", "rotational_variance"):
-            value = getattr(self, name)
-            if value is not None:
-                cols[f"{name}_mm2_per_s2"] = value * 1e6
-                cols[f"{name}_err_mm2_per_s2"] = getattr(self, f"{name}_err") * 1e6
-        if self.omega_variance is not None:
-            cols["omega_variance_rad2_per_s2"] = self.omega_variance
-            cols["omega_variance_err_rad2_per_s2"] = self.omega_variance_err
-        if self.u_omega_correlation is not None:
-            cols["u_omega_correlation"] = self.u_omega_correlation
-        cols.update({"s0": self.s0, "noise_sigma": self.noise_sigma,
-                     "phase_offset_rad": self.phase_offset, "amplitude": self.amplitude,
-                     "chi2_red": self.chi2_red})
-        return pd.DataFrame(cols)
+        """One row per voxel; CSV units in the column names (:data:`CSV_COLUMNS`)."""
+        return tables.frame(CSV_COLUMNS, self)
 
     def scan_dataframe(self) -> pd.DataFrame:
         """Long table of the p_max scan (Fig. 7 data): one row per voxel and window."""
         n_w = len(self.scan_p_max)
-        return pd.DataFrame({
-            "position_mm": np.repeat(self.position * 1e3, n_w),
-            "p_max_s_per_m": np.tile(self.scan_p_max, self.n_voxel),
-            "variance_mm2_per_s2": self.scan_variance.ravel() * 1e6,
-            "variance_err_mm2_per_s2": self.scan_variance_err.ravel() * 1e6,
+        return tables.frame(SCAN_COLUMNS, {
+            "position": np.repeat(self.position, n_w),
+            "p_max": np.tile(self.scan_p_max, self.n_voxel),
+            "variance": self.scan_variance.ravel(),
+            "variance_err": self.scan_variance_err.ravel(),
         })
 
     def to_csv(self, path: str | os.PathLike) -> Path:
         """Write the CSV (one header row) and ``path + ".json"`` (settings), atomically."""
-        path = Path(path)
-        if not path.parent.resolve().is_dir():
-            raise InputError("output", str(path), "a path in an existing directory")
-        side = Path(str(path) + ".json")
-        text = json.dumps(_jsonable(self.settings), indent=2, sort_keys=True)
-        with atomic_paths(path, side) as (tmp_csv, tmp_json):
-            self.to_dataframe().to_csv(tmp_csv, index=False, na_rep="nan")
-            tmp_json.write_text(text + "\n")
-        return path
+        return tables.write_table(path, CSV_COLUMNS, self, self.settings, sort_keys=True)
 
 
 def read_profile_csv(path: str | os.PathLike) -> tuple[pd.DataFrame, dict]:
     """Read a profile CSV written by :meth:`Profile.to_csv` and its JSON settings.
 
+    Returns
+    -------
+    table : pandas.DataFrame
+        The CSV's columns (CSV units), numbers checked.
+    settings : dict
+
     Raises
     ------
     FileFormatError
-        Missing or unparsable CSV (or rows longer than its header), unreadable sidecar JSON.
+        Missing or unparsable CSV (or rows longer than its header), a missing column of
+        :data:`CSV_COLUMNS`, a value that is not a number, unreadable sidecar JSON.
     """
-    src = str(path)
-    if not Path(path).is_file():
-        raise FileFormatError("file", "not found", "an existing profile CSV", src)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error", pd.errors.ParserWarning)  # see decompose
-            df = pd.read_csv(path, keep_default_na=False, na_values=["nan"], index_col=False)
-    except pd.errors.ParserWarning:
-        raise FileFormatError("file", "rows with more fields than the header",
-                              "a CSV table with one value per header column", src) from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError,
-            ValueError) as err:
-        raise FileFormatError("file", type(err).__name__, "a CSV table with a header row",
-                              src) from None
-    side = Path(str(path) + ".json")
-    settings = {}
-    if side.is_file():
-        try:
-            settings = json.loads(side.read_bytes())
-        except (ValueError, UnicodeDecodeError):
-            raise FileFormatError("sidecar", "unparsable JSON", "the settings JSON written "
-                                  "with the profile", str(side)) from None
-        if not isinstance(settings, dict):
-            raise FileFormatError("sidecar", type(settings).__name__, "a JSON object",
-                                  str(side))
-    return df, settings
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, float) and not np.isfinite(obj):
-        return str(obj)
-    return obj
+    return tables.read_table(path, CSV_COLUMNS, what="profile CSV")

@@ -23,6 +23,7 @@ import numpy as np
 from scipy import special
 
 from ..errors import InputError
+from ..units import EQ14_FACTOR, GAMMA_PROTON
 
 __all__ = [
     "GAMMA_PROTON",
@@ -35,8 +36,7 @@ __all__ = [
     "signal",
 ]
 
-#: Gyromagnetic ratio of 1H, rad s^-1 T^-1.
-GAMMA_PROTON = 2.6752218708e8
+# Gyromagnetic ratio of 1H, rad s^-1 T^-1: defined in granmri_core.units, re-exported here.
 
 #: Gauss-Legendre nodes of the anisotropic azimuthal integral (speed against error:
 #: see benchmarks/models.py; 168 nodes meet 1e-11 relative error up to x^2 = 1e8,
@@ -277,7 +277,8 @@ def rotation_truncated(p, radius, omega_var) -> np.ndarray:
 
 def apparent_rotational_variance(radius, omega_var) -> np.ndarray:
     """Apparent velocity variance of rotation, (2/5) R^2 <w^2> in m^2/s^2 (Eq. 14)."""
-    return 0.4 * np.asarray(radius, dtype=np.float64) ** 2 * np.asarray(omega_var, dtype=np.float64)
+    return (EQ14_FACTOR * np.asarray(radius, dtype=np.float64) ** 2
+            * np.asarray(omega_var, dtype=np.float64))
 
 
 def translation_attenuation(p, variance, truncated: bool = False) -> np.ndarray:

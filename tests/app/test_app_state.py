@@ -22,7 +22,7 @@ from app.data import (
     DataSet,
     FileCatalog,
     load_dataset,
-    read_profile_csv,
+    read_profile_table,
     save_upload,
 )
 from app.state import NO_REFERENCE, AppState
@@ -318,7 +318,7 @@ def test_profile_csv_validation(tmp_path, content, match):
     path = tmp_path / "p.csv"
     path.write_text(content)
     with pytest.raises(FileFormatError, match=match):
-        read_profile_csv(path)
+        read_profile_table(path)
 
 
 def test_load_dataset_kinds_and_roles(tmp_path):

@@ -102,8 +102,8 @@ def test_flags_empty_single_fixed_only_and_zero_variance():
     om = np.zeros((4, 3))
     traj = _traj(start, end, om, om, fixed=np.array([False, True, False, False]))
     prof = average(traj, voxel_size=1e-3)
-    assert list(prof.flag) == ["empty", "single|zero_variance|zero_omega_variance",
-                               "fixed_only", "zero_variance|zero_omega_variance"]
+    assert list(prof.flag) == ["empty", "single;zero_variance;zero_omega_variance",
+                               "fixed_only", "zero_variance;zero_omega_variance"]
     assert np.isnan(prof.velocity[0]) and prof.n_eff[0] == 0.0
     assert prof.variance[1] == 0.0 and np.isnan(prof.variance_err[1])
     assert np.isnan(prof.velocity[2]) and prof.volume_fraction[2] > 0
