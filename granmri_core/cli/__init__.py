@@ -16,14 +16,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import os
 import signal
 import sys
 import threading
-from collections.abc import Iterator, Sequence
-from pathlib import Path
+from collections.abc import Iterator
 
-from ..errors import GranmriError, InputError, _oneline
+from ..errors import GranmriError, _oneline
+from ._args import check_output
 
 __all__ = ["main", "build_parser", "check_output"]
 
@@ -81,27 +80,6 @@ def _sigterm_raises() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, old)
-
-
-def check_output(output: str | os.PathLike, inputs: Sequence[str | os.PathLike], *,
-                 sidecar: bool = False, flag: str = "--output") -> Path:
-    """Refuse an output path that cannot be written or would overwrite an input.
-
-    ``sidecar``: the command also writes ``output + ".json"``, which must not be an input
-    either. Returns the output as a Path.
-    """
-    out = Path(output)
-    if not out.parent.resolve().is_dir():
-        raise InputError(flag, str(out), "a path in an existing directory")
-    if out.is_dir():
-        raise InputError(flag, str(out), "a file path, not a directory")
-    targets = [out, Path(str(out) + ".json")] if sidecar else [out]
-    for target in targets:
-        for src in inputs:
-            if target.exists() and Path(src).exists() and os.path.samefile(target, src):
-                raise InputError(flag, str(out), f"a path other than the input {src} "
-                                 "(inputs are never modified)")
-    return out
 
 
 def main(argv: list[str] | None = None) -> int:

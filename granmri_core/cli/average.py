@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..units import MM
+from ._args import check_output
 from .simulate import add_scale_arguments, scale_options
 
 __all__ = ["register"]
@@ -34,13 +36,12 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from ..scale import average_file
-    from . import check_output
 
     check_output(args.output, [args.trajectories], sidecar=True)
-    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
+    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * MM,
                            include_fixed=args.include_fixed,
-                           z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
-                           height=None if args.height_mm is None else args.height_mm * 1e-3,
+                           z_center=None if args.z_center_mm is None else args.z_center_mm * MM,
+                           height=None if args.height_mm is None else args.height_mm * MM,
                            **scale_options(args))
     path = profile.to_csv(args.output, finite_only=args.finite_only)
     n_ok = int(sum(f == "ok" for f in profile.flag))

@@ -6,6 +6,8 @@ import argparse
 
 from ..errors import InputError
 from ..formats.hdf5 import Geometry
+from ..units import MM, MS
+from ._args import check_output
 
 __all__ = ["register"]
 
@@ -59,24 +61,23 @@ def _geometry(args) -> Geometry:
             raise InputError("--inner-radius-mm/--outer-radius-mm",
                              (args.inner_radius_mm, args.outer_radius_mm),
                              "both radii for --geometry couette")
-        return Geometry("couette", inner_radius=args.inner_radius_mm * 1e-3,
-                        outer_radius=args.outer_radius_mm * 1e-3)
+        return Geometry("couette", inner_radius=args.inner_radius_mm * MM,
+                        outer_radius=args.outer_radius_mm * MM)
     if args.box_min_mm is None or args.box_max_mm is None:
         raise InputError("--box-min-mm/--box-max-mm", (args.box_min_mm, args.box_max_mm),
                          "both corners for --geometry box")
-    return Geometry("box", box_min=tuple(v * 1e-3 for v in args.box_min_mm),
-                    box_max=tuple(v * 1e-3 for v in args.box_max_mm))
+    return Geometry("box", box_min=tuple(v * MM for v in args.box_min_mm),
+                    box_max=tuple(v * MM for v in args.box_max_mm))
 
 
 def run(args) -> int:
     from ..dem.dump import import_dump
     from ..formats.hdf5 import trajectory_info
-    from . import check_output
 
     check_output(args.output, args.dumps)
     geometry = _geometry(args)
-    tol = None if args.fixed_tol_mm is None else args.fixed_tol_mm * 1e-3
-    path = import_dump(args.dumps, args.output, window_s=args.window_ms * 1e-3,
+    tol = None if args.fixed_tol_mm is None else args.fixed_tol_mm * MM
+    path = import_dump(args.dumps, args.output, window_s=args.window_ms * MS,
                        every_s=args.every_s, geometry=geometry, timestep_s=args.timestep_s,
                        fixed_types=args.fixed_types, detect_fixed=not args.no_fixed_detection,
                        fixed_tolerance=tol,

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
-from ..errors import InputError
+from .._validate import number
 from ..formats.hdf5 import SOURCES, write_signal
 from ..formats.lab_exports import FORMATS, P_UNITS, POSITION_UNITS, read_signal_export
+from ..units import MM, MS
+from ._args import check_output
 
 __all__ = ["register", "run"]
 
@@ -54,24 +55,21 @@ def register(subparsers) -> None:
 
 
 def _positive(flag: str, value: float | None) -> float | None:
-    if value is not None and not (math.isfinite(value) and value > 0):
-        raise InputError(flag, value, "a finite positive number")
-    return value
+    return number(flag, value, positive=True, allow_none=True, expected="a finite positive number")
 
 
 def run(args: argparse.Namespace) -> int:
     """Read ``args.input``, write ``args.output``; return 0."""
-    from . import check_output
 
     src = Path(args.input)
     out = check_output(args.output, [src])
     attrs: dict[str, object] = {"source": args.source, "producer": "granmri import-signal"}
-    for flag, key, value in (("--delta-ms", "delta_s", args.delta_ms),
-                             ("--Delta-ms", "Delta_s", args.Delta_ms),
-                             ("--particle-radius-mm", "particle_radius_m",
-                              args.particle_radius_mm)):
+    for flag, key, value, unit in (("--delta-ms", "delta_s", args.delta_ms, MS),
+                                   ("--Delta-ms", "Delta_s", args.Delta_ms, MS),
+                                   ("--particle-radius-mm", "particle_radius_m",
+                                    args.particle_radius_mm, MM)):
         if _positive(flag, value) is not None:
-            attrs[key] = value * 1e-3
+            attrs[key] = value * unit
     if args.description is not None:
         attrs["description"] = args.description
     signal = read_signal_export(src, fmt=args.format, p_units=args.p_units,

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from ..errors import InputError
+from ..units import MM
+from ._args import check_output
 from ._args import number as _number
 
 __all__ = ["register", "run"]
@@ -46,7 +48,6 @@ def run(args) -> int:
     """Process the signal file and write the profile; returns the exit status."""
     from ..formats.hdf5 import read_signal
     from ..processing.process import process
-    from . import check_output
 
     inputs = [args.signal] + ([args.translational] if args.translational else [])
     out = check_output(args.output, inputs, sidecar=True)
@@ -58,7 +59,7 @@ def run(args) -> int:
     sig = read_signal(args.signal)
     profile = process(
         sig, p_max=p_max, model=args.model,
-        radius=None if radius_mm is None else radius_mm * 1e-3,
+        radius=None if radius_mm is None else radius_mm * MM,
         translational=args.translational, fit_on=args.fit_on, noise_sigma=noise,
         joint=True if args.joint else None)
     profile.settings["source"] = str(args.signal)

@@ -9,7 +9,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .._validate import number
 from ..errors import InputError
+from ..units import MIB
 
 __all__ = ["register", "run"]
 
@@ -39,10 +41,10 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     """Validate the arguments, print the URL and serve until interrupted."""
-    if not 0 <= args.port <= 65535:
-        raise InputError("--port", args.port, "an integer 0..65535")
-    if not args.max_upload_mb > 0:
-        raise InputError("--max-upload-mb", args.max_upload_mb, "a positive size in MB")
+    number("--port", args.port, integer=True, minimum=0, maximum=65535,
+           expected="an integer 0..65535")
+    number("--max-upload-mb", args.max_upload_mb, positive=True,
+           expected="a positive size in MB")
     for raw in args.paths:
         if not Path(raw).exists():
             raise InputError("PATH", raw, "an existing file or folder to serve")
@@ -56,5 +58,5 @@ def run(args) -> int:
         print(f"granmri dashboard: http://{args.address}:{args.port}/  (Ctrl+C to stop)",
               flush=True)
     serve(args.paths, port=args.port, address=args.address, show=args.show,
-          max_upload_bytes=int(args.max_upload_mb * 2**20))
+          max_upload_bytes=int(args.max_upload_mb * MIB))
     return 0

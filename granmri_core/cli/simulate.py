@@ -5,7 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
-from ._args import number
+from ..units import MM, MS
+from ._args import check_output, number
+from ._args import seed as parse_seed
 
 __all__ = ["register", "run", "case_paths", "add_scale_arguments", "scale_options"]
 
@@ -103,34 +105,24 @@ def run(args) -> int:
     from ..scale import simulate_file
     from ..simulation.sequence import Sequence
 
-    out = Path(args.output)
-    if not out.parent.resolve().is_dir():
-        raise InputError("--output", str(out), "a path in an existing directory")
+    out = check_output(args.output, [args.trajectories])
     targets = case_paths(out) if args.case == "all" else {args.case: out}
-    src = Path(args.trajectories).resolve()
-    if any(p.resolve() == src for p in targets.values()):
-        raise InputError("--output", str(out), "a different file than the trajectories")
+    for path in targets.values():
+        check_output(path, [args.trajectories])
     n_sat = _number("--satellites", args.satellites, integer=True)
     voxel_mm = _number("--voxel-mm", args.voxel_mm)
     snr = _number("--snr", args.snr)
-    seed = None
-    if args.seed is not None:
-        try:
-            seed = int(args.seed)
-        except ValueError:
-            raise InputError("--seed", args.seed, "an integer >= 0") from None
-        if seed < 0:
-            raise InputError("--seed", args.seed, "an integer >= 0")
+    seed = parse_seed("--seed", args.seed)
     quad = _number("--quad-nodes", args.quad_nodes, integer=True)
     if quad is not None and quad % 2:
         raise InputError("--quad-nodes", args.quad_nodes, "an even positive integer")
-    seq = Sequence.bipolar(delta=_number("--delta-ms", args.delta_ms) * 1e-3,
-                           Delta=_number("--Delta-ms", args.Delta_ms) * 1e-3,
+    seq = Sequence.bipolar(delta=_number("--delta-ms", args.delta_ms) * MS,
+                           Delta=_number("--Delta-ms", args.Delta_ms) * MS,
                            g_max=_number("--g-max", args.g_max),
                            n_steps=_number("--steps", args.steps, integer=True))
     # chunk by chunk from the file (serially or on Dask): it never has to fit in memory
     result = simulate_file(args.trajectories, seq, case=args.case, method=args.method,
-                           n_satellites=n_sat, voxel_size=voxel_mm * 1e-3, roi=args.roi,
+                           n_satellites=n_sat, voxel_size=voxel_mm * MM, roi=args.roi,
                            snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
                            time_model=args.time_model, faces=args.faces, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}

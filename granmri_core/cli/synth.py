@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from ..errors import InputError
+from ..units import MM, MM2_PER_S2
+from ._args import check_output
 from ._args import number as _number
+from ._args import seed as parse_seed
 
 __all__ = ["register", "run"]
 
@@ -49,25 +49,16 @@ def run(args) -> int:
     from ..formats.hdf5 import write_trajectories
     from ..simulation.synth import idealised_scene
 
-    out = Path(args.output)
-    if not out.parent.resolve().is_dir():
-        raise InputError("--output", str(out), "a path in an existing directory")
-    seed = None
-    if args.seed is not None:
-        try:
-            seed = int(args.seed)
-        except ValueError:
-            raise InputError("--seed", args.seed, "an integer >= 0") from None
-        if seed < 0:
-            raise InputError("--seed", args.seed, "an integer >= 0")
+    out = check_output(args.output, [])
+    seed = parse_seed("--seed", args.seed)
     var_z = _number("--omega-var-z", args.omega_var_z)
     traj = idealised_scene(
         n_particles=_number("--particles", args.particles, positive=True, integer=True),
-        variance=_number("--variance-mm2", args.variance_mm2) * 1e-6,
+        variance=_number("--variance-mm2", args.variance_mm2) * MM2_PER_S2,
         omega_var=_number("--omega-var", args.omega_var), omega_var_z=var_z,
         omega_var_x=_number("--omega-var-x", args.omega_var_x), correlated=args.correlated,
-        radius=_number("--radius-mm", args.radius_mm, positive=True) * 1e-3,
-        box_size=_number("--box-mm", args.box_mm, positive=True) * 1e-3,
+        radius=_number("--radius-mm", args.radius_mm, positive=True) * MM,
+        box_size=_number("--box-mm", args.box_mm, positive=True) * MM,
         n_samples=_number("--samples", args.samples, positive=True, integer=True), rng=seed)
     write_trajectories(out, traj)
     print(f"wrote {out} (idealised: {traj.n_sample} x {traj.n_particle} spheres, "
