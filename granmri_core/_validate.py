@@ -121,7 +121,8 @@ def seed(name: str, value: Any) -> int | None:
 
 
 def rng(value: Any, name: str = "rng") -> np.random.Generator:
-    """``np.random.default_rng`` of a Generator, a seed (integer >= 0) or ``None``.
+    """``np.random.default_rng`` of a Generator (returned as is), a BitGenerator or SeedSequence,
+    a seed (integer >= 0) or ``None``.
 
     Raises
     ------
@@ -130,7 +131,7 @@ def rng(value: Any, name: str = "rng") -> np.random.Generator:
     """
     if isinstance(value, np.random.Generator):
         return value
-    if isinstance(value, np.random.SeedSequence):
+    if isinstance(value, (np.random.SeedSequence, np.random.BitGenerator)):
         return np.random.default_rng(value)
     number(name, value, integer=True, minimum=0, allow_none=True,
            expected="a numpy.random.Generator, an integer seed >= 0 or None")

@@ -64,6 +64,8 @@ import numpy as np
 from scipy import sparse
 from tqdm.auto import tqdm
 
+from .._validate import choice, is_number, number
+from .._validate import rng as check_rng
 from ..errors import InputError
 from ..formats.hdf5 import Geometry, PFGSignal, Trajectories
 from ..geometry.roi import (
@@ -198,7 +200,7 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     binning of every point by its position at the frame nearest the end.
     """
     traj = _check_trajectories(trajectories)
-    gen = np.random.default_rng(rng)
+    gen = check_rng(rng)
 
     def z_range() -> tuple[float, float]:
         z = traj.position[..., 2]
@@ -308,26 +310,24 @@ omega_model, time_model, faces
     radius = np.asarray(radius, dtype=np.float64)
     if radius.ndim != 1 or radius.size == 0 or not np.all(np.isfinite(radius) & (radius > 0)):
         raise InputError("radius", f"shape {radius.shape}", "positive finite radii (m), 1-D")
-    if not _is_count(n_sample):
-        raise InputError("n_sample", n_sample, "a positive integer")
+    number("n_sample", n_sample, positive=True, integer=True)
     seq = Sequence.bipolar() if sequence is None else sequence
     if not isinstance(seq, Sequence):
         raise InputError("sequence", type(seq).__name__, "a granmri_core.Sequence")
     cases = _check_case(case)
-    if method not in METHODS:
-        raise InputError("method", method, f"one of {METHODS}")
-    if omega_model not in OMEGA_MODELS:
-        raise InputError("omega_model", omega_model, f"one of {OMEGA_MODELS}")
-    if time_model not in TIME_MODELS:
-        raise InputError("time_model", time_model, f"one of {TIME_MODELS}")
-    if faces not in FACE_MODELS:
-        raise InputError("faces", faces, f"one of {FACE_MODELS}")
-    if method == "satellites" and not _is_count(n_satellites):
-        raise InputError("n_satellites", n_satellites, "a positive integer")
-    if quad_nodes is not None and not (_is_count(quad_nodes) and quad_nodes % 2 == 0):
-        raise InputError("quad_nodes", quad_nodes, "an even positive integer (None: automatic)")
-    if snr is not None and not (_is_number(snr) and snr > 0):
-        raise InputError("snr", snr, "a finite positive signal-to-noise ratio")
+    choice("method", method, METHODS)
+    choice("omega_model", omega_model, OMEGA_MODELS)
+    choice("time_model", time_model, TIME_MODELS)
+    choice("faces", faces, FACE_MODELS)
+    if method == "satellites":
+        number("n_satellites", n_satellites, positive=True, integer=True)
+    even = "an even positive integer (None: automatic)"
+    nodes = number("quad_nodes", quad_nodes, positive=True, integer=True, allow_none=True,
+                   expected=even)
+    if nodes is not None and nodes % 2:
+        raise InputError("quad_nodes", quad_nodes, even)
+    number("snr", snr, positive=True, allow_none=True,
+           expected="a finite positive signal-to-noise ratio")
     nodes_for(0.0, quad_tol)  # validates quad_tol
     roi_ = _resolve_roi(geometry, roi, voxel_size, z_range)
     mags, inverse, negative = _amplitude_map(seq.amplitudes)
@@ -482,15 +482,6 @@ def _satellite_points(radius: np.ndarray, n_points: int, key: np.ndarray, sample
 
 
 # --------------------------------------------------------------------------- validation
-def _is_number(value) -> bool:
-    return (isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
-            and math.isfinite(value))
-
-
-def _is_count(value) -> bool:
-    return _is_number(value) and int(value) == value and value >= 1
-
-
 def _check_trajectories(traj) -> Trajectories:
     if not isinstance(traj, Trajectories):
         raise InputError("trajectories", type(traj).__name__, "a granmri_core.Trajectories")
@@ -499,11 +490,7 @@ def _check_trajectories(traj) -> Trajectories:
 
 
 def _check_case(case: str) -> tuple[str, ...]:
-    if case == "all":
-        return CASES
-    if case not in CASES:
-        raise InputError("case", case, f"one of {CASES + ('all',)}")
-    return (case,)
+    return CASES if choice("case", case, CASES + ("all",)) == "all" else (case,)
 
 
 def _resolve_roi(geometry: Geometry, roi, voxel_size: float, z_range) -> ROI:
@@ -513,10 +500,9 @@ def _resolve_roi(geometry: Geometry, roi, voxel_size: float, z_range) -> ROI:
         return roi
     if roi is not None and not isinstance(roi, str):
         raise InputError("roi", roi, "an ROI, 'paper', 'annulus', 'box' or None")
-    if not _is_number(voxel_size):
-        raise InputError("voxel_size", voxel_size, "a positive voxel size in m")
+    number("voxel_size", voxel_size, expected="a positive voxel size in m")
     z_range = z_range() if callable(z_range) else z_range
-    if z_range is None or len(z_range) != 2 or not all(map(_is_number, z_range)):
+    if z_range is None or len(z_range) != 2 or not all(map(is_number, z_range)):
         raise InputError("z_range", z_range, "the particles' (min, max) z in m (or an ROI)")
     return make_roi(geometry, roi, float(voxel_size),
                     z_range=(float(z_range[0]), float(z_range[1])))
