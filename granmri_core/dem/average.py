@@ -48,6 +48,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
+from .._validate import number
 from ..errors import InputError
 from ..formats import tables
 from ..formats.hdf5 import Geometry, Trajectories, read_trajectories, trajectory_info
@@ -417,8 +418,7 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
     if chunk_samples is None:
         chunk_samples = _chunk_size(info["n_frame"], info["n_particle"],
                                     3 if info["has_velocity"] else 2)
-    if not (isinstance(chunk_samples, (int, np.integer)) and chunk_samples >= 1):
-        raise InputError("chunk_samples", chunk_samples, "a positive integer")
+    chunk_samples = number("chunk_samples", chunk_samples, positive=True, integer=True)
     _check_tol(tol)
     n_s = info["n_sample"]
     first = load(slice(0, min(chunk_samples, n_s)))
@@ -473,8 +473,9 @@ class AveragePlan:
 
 
 def _check_tol(tol) -> None:
-    if not (isinstance(tol, float) and 0 < tol < 1e-2):
-        raise InputError("tol", tol, "a quadrature tolerance in (0, 0.01)")
+    expected = "a quadrature tolerance in (0, 0.01)"
+    if number("tol", tol, positive=True, expected=expected) >= 1e-2:
+        raise InputError("tol", tol, expected)
 
 
 def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, float], *,

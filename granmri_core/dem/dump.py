@@ -47,6 +47,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .._atomic import atomic_path
+from .._validate import choice, number
 from ..errors import FileFormatError, InputError
 from ..formats.hdf5 import SCHEMA_VERSION, TRAJECTORY_KIND, Geometry, Trajectories, trajectory_info
 from .dump_reader import DumpFrame, first_timestep, read_dump_frames
@@ -203,12 +204,11 @@ class _Windower:
 
 
 def _check_window_args(window_s, every_s, timestep_s):
-    if not (isinstance(window_s, (int, float)) and np.isfinite(window_s) and window_s > 0):
-        raise InputError("window_s", window_s, "a positive encoding window in s (e.g. 4.5e-3)")
-    if every_s is not None and not (np.isfinite(every_s) and every_s >= window_s):
-        raise InputError("every_s", every_s, f"a window spacing in s >= window_s ({window_s:g})")
-    if not (np.isfinite(timestep_s) and timestep_s > 0):
-        raise InputError("timestep_s", timestep_s, "a positive DEM time step in s")
+    number("window_s", window_s, positive=True,
+           expected="a positive encoding window in s (e.g. 4.5e-3)")
+    number("every_s", every_s, minimum=window_s, allow_none=True,
+           expected=f"a window spacing in s >= window_s ({window_s:g})")
+    number("timestep_s", timestep_s, positive=True, expected="a positive DEM time step in s")
 
 
 def _ordered_paths(paths) -> list[str]:
@@ -571,8 +571,8 @@ def _process(paths, geometry, window_s, every_s, timestep_s, fixed_types, detect
     """
     if not isinstance(geometry, Geometry):
         raise InputError("geometry", type(geometry).__name__, "a granmri_core.Geometry")
-    if fixed_tolerance is not None and not (np.isfinite(fixed_tolerance) and fixed_tolerance >= 0):
-        raise InputError("fixed_tolerance", fixed_tolerance, "a non-negative length in m")
+    number("fixed_tolerance", fixed_tolerance, minimum=0, allow_none=True,
+           expected="a non-negative length in m")
     types_set = None
     if fixed_types is not None:
         types_set = sorted({int(t) for t in fixed_types})
@@ -657,8 +657,7 @@ def import_dump(paths, output: str | os.PathLike, *, window_s: float, geometry: 
     FileFormatError, InputError
         See :func:`iter_windows` and :func:`read_dump_frames`.
     """
-    if compression not in ("gzip", "lzf", None):
-        raise InputError("compression", compression, "'gzip', 'lzf' or None")
+    choice("compression", compression, ("gzip", "lzf", None), expected="'gzip', 'lzf' or None")
     output = Path(output)
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     for src in paths:

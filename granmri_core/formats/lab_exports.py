@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from .._validate import choice
 from ..errors import FileFormatError, InputError
 from ..signal.models import GAMMA_PROTON
 from .hdf5 import PFGSignal
@@ -134,8 +135,8 @@ def _format_of(path: Path, fmt: str | None) -> str:
 
 
 def _check_choice(name: str, value, choices) -> None:
-    if value is not None and value not in choices:
-        raise InputError(name, value, "one of " + ", ".join(repr(c) for c in choices))
+    choice(name, value, choices, allow_none=True,
+           expected="one of " + ", ".join(repr(c) for c in choices))
 
 
 # --------------------------------------------------------------------------- npz / mat

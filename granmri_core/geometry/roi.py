@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._validate import choice, number
 from ..errors import InputError
 from ..formats.hdf5 import Geometry
 from .volume import (
@@ -141,13 +142,12 @@ def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DE
         Extent of the particles along z (used for the default ``z_center``).
     """
     kind = kind or ("paper" if geometry.kind == "couette" else "box")
-    if kind not in ROI_KINDS:
-        raise InputError("roi", kind, f"one of {ROI_KINDS}")
+    choice("roi", kind, ROI_KINDS)
     if (geometry.kind == "box") != (kind == "box"):
         raise InputError("roi", kind,
                          "'box' for a box geometry, 'paper' or 'annulus' for a Couette cell")
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise InputError("voxel_size", voxel_size, "a positive voxel size in m")
+    voxel_size = number("voxel_size", voxel_size, positive=True,
+                        expected="a positive voxel size in m")
     if geometry.kind == "couette":
         extent = geometry.outer_radius - geometry.inner_radius
     else:
@@ -157,8 +157,7 @@ def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DE
         raise InputError("voxel_size", voxel_size, f"at most 100000 voxels across {extent:g} m")
     edges = np.minimum(np.arange(n_voxel + 1) * voxel_size, extent)
     for name, value in (("bar_width", bar_width), ("bar_height", bar_height)):
-        if not (np.isfinite(value) and value > 0):
-            raise InputError(name, value, "a positive length in m")
+        number(name, value, positive=True, expected="a positive length in m")
     if z_center is None:
         z_center = 0.5 * (z_range[0] + z_range[1]) if z_range is not None else 0.0
     return ROI(kind, geometry, edges, float(bar_width), float(bar_height), float(z_center))

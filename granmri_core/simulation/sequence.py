@@ -21,11 +21,11 @@ reference method.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .._validate import number
 from ..errors import InputError
 from ..signal.models import GAMMA_PROTON
 
@@ -125,13 +125,10 @@ class Sequence:
         318 s/m for the defaults).
         """
         for name, value in (("delta", delta), ("Delta", Delta), ("g_max", g_max)):
-            if not (isinstance(value, (int, float, np.floating, np.integer))
-                    and math.isfinite(value) and value > 0):
-                raise InputError(name, value, "a finite positive number")
+            number(name, value, positive=True)
         if Delta < delta:
             raise InputError("Delta", Delta, f">= delta = {delta:g} s (non-overlapping lobes)")
-        if int(n_steps) != n_steps or n_steps < 3:
-            raise InputError("n_steps", n_steps, "an integer >= 3")
+        n_steps = number("n_steps", n_steps, integer=True, minimum=3)
         if Delta == delta:
             times, shape = [0.0, delta, 2 * delta], [1.0, -1.0]
         else:

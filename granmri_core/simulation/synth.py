@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from .._validate import is_number, number
+from .._validate import rng as check_rng
 from ..errors import InputError
 from ..formats.hdf5 import Geometry, Trajectories
 
@@ -32,26 +34,6 @@ IDEALISED_DEFAULTS = {
     "frame_interval": 1e-4,
     "n_samples": 1,
 }
-
-
-def _non_negative(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(value) or value < 0:
-        raise InputError(name, value, "a finite number >= 0")
-    return float(value)
-
-
-def _positive(name: str, value) -> float:
-    if _non_negative(name, value) == 0:
-        raise InputError(name, value, "a finite number > 0")
-    return float(value)
-
-
-def _count(name: str, value, minimum: int = 1) -> int:
-    if (isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
-            or not math.isfinite(value) or int(value) != value or value < minimum):
-        raise InputError(name, value, f"an integer >= {minimum}")
-    return int(value)
 
 
 def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: float = 0.0,
@@ -93,21 +75,21 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
     Trajectories
         Geometry ``box``; positions x0 + v t, constant omega, ``velocity`` set.
     """
-    n = _count("n_particles", n_particles)
-    var_u = _non_negative("variance", variance)
-    var_y = _non_negative("omega_var", omega_var)
-    var_z = var_y if omega_var_z is None else _non_negative("omega_var_z", omega_var_z)
-    var_x = _non_negative("omega_var_x", omega_var_x)
-    r = _positive("radius", radius)
-    size = _positive("box_size", box_size)
+    n = number("n_particles", n_particles, integer=True, minimum=1)
+    var_u = number("variance", variance, minimum=0)
+    var_y = number("omega_var", omega_var, minimum=0)
+    var_z = var_y if omega_var_z is None else number("omega_var_z", omega_var_z, minimum=0)
+    var_x = number("omega_var_x", omega_var_x, minimum=0)
+    r = number("radius", radius, positive=True)
+    size = number("box_size", box_size, positive=True)
     if size <= 2 * r:
         raise InputError("box_size", size, f"> 2 radius = {2 * r:g} m")
-    n_f = _count("n_frames", n_frames, 2)
-    dt = _positive("frame_interval", frame_interval)
-    n_s = _count("n_samples", n_samples)
+    n_f = number("n_frames", n_frames, integer=True, minimum=2)
+    dt = number("frame_interval", frame_interval, positive=True)
+    n_s = number("n_samples", n_samples, integer=True, minimum=1)
     if correlated and var_y == 0 and var_z > 0:
         raise InputError("omega_var", var_y, "> 0 for a correlated scene (omega_z follows omega_y)")
-    gen = np.random.default_rng(rng)
+    gen = check_rng(rng)
 
     t = np.arange(n_f) * dt
     x0 = gen.uniform(r, size - r, (n_s, n, 3))
@@ -131,7 +113,7 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
         "omega_var_y_rad2_per_s2": var_y, "omega_var_z_rad2_per_s2": var_z,
         "correlated": bool(correlated), "frame_interval_s": dt,
     }
-    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+    if is_number(rng):  # a seed (check_rng refused anything else that is not a Generator)
         attrs["seed"] = int(rng)
     return Trajectories(time=np.broadcast_to(t, (n_s, n_f)).copy(), position=position,
                         omega=omega, radius=np.full(n, r),
