@@ -102,7 +102,7 @@ def choice(name: str, value: Any, options: Iterable[Any], *, allow_none: bool = 
         return None
     try:
         ok = value in options and not isinstance(value, (bool, np.bool_))
-    except TypeError:  # unhashable or incomparable
+    except (TypeError, ValueError):  # unhashable, incomparable, an array
         ok = False
     if not ok:
         raise InputError(name, value, expected or f"one of {options}", source)

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 
 from .._atomic import atomic_path
+from .._validate import choice, number
 from ..errors import FileFormatError, GranmriError, InputError
 
 __all__ = [
@@ -133,17 +134,14 @@ def _real_vector(name: str, values, length: int, source: str | None) -> np.ndarr
 
 
 def _check_signal_attrs(attrs: dict, source: str | None) -> None:
-    if "source" in attrs and attrs["source"] not in SOURCES:
-        raise InputError("attrs.source", attrs["source"], f"one of {SOURCES}", source)
-    if "case" in attrs and attrs["case"] not in CASES:
-        raise InputError("attrs.case", attrs["case"], f"one of {CASES}", source)
+    if "source" in attrs:
+        choice("attrs.source", attrs["source"], SOURCES, source=source)
+    if "case" in attrs:
+        choice("attrs.case", attrs["case"], CASES, source=source)
     for key in _FLOAT_ATTRS:
         if key in attrs:
-            value = attrs[key]
-            ok = (isinstance(value, (int, float, np.floating, np.integer))
-                  and not isinstance(value, bool) and np.isfinite(value))
-            if not ok or value < 0 or (key != "noise_sigma" and value == 0):
-                raise InputError(f"attrs.{key}", value, "a finite positive number", source)
+            number(f"attrs.{key}", attrs[key], positive=key != "noise_sigma", minimum=0,
+                   expected="a finite positive number", source=source)
 
 
 def write_signal(path: str | os.PathLike, signal: PFGSignal) -> Path:
