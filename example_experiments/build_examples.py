@@ -251,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     for scene in args.scene:
         t0 = time.perf_counter()
         prov = build_scene(args.runs, scene, args.out, args.seed)
-        print(f"{scene}: {time.perf_counter() - t0:.1f} s; rotation share {prov['rotation_fraction']}")
+        print(f"{scene}: {time.perf_counter() - t0:.1f} s; "
+              f"rotation share {prov['rotation_fraction']}")
     return 0
 
 

@@ -42,10 +42,10 @@ INPUT = HERE / "dem" / "couette_scene.in"
 _FRICTION = {0.5: {"phin": 0.58, "phidef": 0.50}, 0.1: {"phin": 0.61, "phidef": 0.52}}
 
 # Diameter-dependent slice and window settings (compute budget: 2 shared cores).
-#  d = 0.60 mm: 6 rings of glued spheres at the paper spacing d/sqrt(2) -> slice 4.24 d (~12 k atoms),
-#               windows every 30 ms.
-#  d = 0.44 mm: 4 rings 0.8 d apart -> slice 3.2 d (~17 k atoms), windows every 20 ms, 0.15 s spin-up,
-#               30 ms damped settling.
+#  d = 0.60 mm: 6 rings of glued spheres at the paper spacing d/sqrt(2) -> slice 4.24 d
+#               (~12 k atoms), windows every 30 ms.
+#  d = 0.44 mm: 4 rings 0.8 d apart -> slice 3.2 d (~17 k atoms), windows every 20 ms,
+#               0.15 s spin-up, 30 ms damped settling.
 _DIAMETER = {
     0.60e-3: {"ncell": 3, "hring": 0.70710678, "wevery": 0.03, "tspin": 0.2},
     0.44e-3: {"ncell": 2, "hring": 0.8, "wevery": 0.02, "tspin": 0.15, "tsettle": 0.03},
@@ -190,7 +190,8 @@ def summarise(outdir: Path, params: dict) -> dict:
             if sel:
                 hist.append({"t_shear_s": round(t, 4), "sigma_zz_Pa": _mean([r[5] for r in sel]),
                              "pressure_Pa": _mean([r[6] for r in sel]),
-                             "phi_free": _mean([r[7] for r in sel]), "lz_m": _mean([r[2] for r in sel])})
+                             "phi_free": _mean([r[7] for r in sel]),
+                             "lz_m": _mean([r[2] for r in sel])})
             t += b
     info["shear_history_10ms"] = hist
     m = re.search(r"Total wall time: (\S+)", log)
@@ -244,9 +245,10 @@ def run_scene(args, name: str) -> int:
         "parameters": params,
         "parameter_doc": PARAM_DOC,
         "units": "SI (m, s, m/s, rad/s, Pa)",
-        "types": {"1": "free", "2": "inner glued wall layer (rotating)", "3": "outer glued wall layer (fixed)"},
-        "rotation": "inner wall rotates counter-clockwise seen from +z about the z axis through the origin; "
-                    "omega_z = +vwall/Ri",
+        "types": {"1": "free", "2": "inner glued wall layer (rotating)",
+                  "3": "outer glued wall layer (fixed)"},
+        "rotation": "inner wall rotates counter-clockwise seen from +z about the z axis through "
+                    "the origin; omega_z = +vwall/Ri",
         "stress_definition": "virial stress of all pair contacts divided by the annulus volume "
                              "pi*(Ro^2-Ri^2)*lz; pressure = -trace/3 (positive in compression)",
         "phi_free_definition": "total free-sphere volume / pi*((Ro-d)^2-(Ri+d)^2)*lz",
@@ -260,16 +262,24 @@ def run_scene(args, name: str) -> int:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", action="append", default=None,
-                    help=f"scene name (repeatable), 'required' or 'all'; known: {', '.join(SCENES)}")
+                    help=f"scene name (repeatable), 'required' or 'all'; "
+                         f"known: {', '.join(SCENES)}")
     ap.add_argument("--out", default="/work/dem_runs", help="output root (outside the repository)")
     ap.add_argument("--np", type=int, default=2, help="MPI ranks")
-    ap.add_argument("--venv", default=str(_venv_default()), help="venv holding the lammps wheel (bin/lmp, bin/mpiexec, lib/)")
-    ap.add_argument("--every", type=float, default=None, help="window repeat interval (s); default per scene (0.03 s for d=0.6 mm, 0.02 s for 0.44 mm)")
-    ap.add_argument("--nwin", type=int, default=None, help="number of windows; default %d" % COMMON["nwin"])
-    ap.add_argument("--tspin", type=float, default=None, help="shear time before the first window (s)")
-    ap.add_argument("--dt", type=float, default=None, help="time step (s); default %g" % COMMON["dt"])
+    ap.add_argument("--venv", default=str(_venv_default()),
+                    help="venv holding the lammps wheel (bin/lmp, bin/mpiexec, lib/)")
+    ap.add_argument("--every", type=float, default=None,
+                    help="window repeat interval (s); default per scene (0.03 s for d=0.6 mm, "
+                         "0.02 s for 0.44 mm)")
+    ap.add_argument("--nwin", type=int, default=None,
+                    help=f"number of windows; default {COMMON['nwin']:d}")
+    ap.add_argument("--tspin", type=float, default=None,
+                    help="shear time before the first window (s)")
+    ap.add_argument("--dt", type=float, default=None,
+                    help=f"time step (s); default {COMMON['dt']:g}")
     ap.add_argument("--dry-run", action="store_true", help="print the commands only")
     ap.add_argument("--summarise-only", action="store_true",
                     help="re-read an existing run directory and refresh provenance.json")

@@ -36,7 +36,8 @@ def read_dump(path: str):
     # header values (timestep, atom count, box bounds) parse as short rows -> NaN in 'radius'
     hdr = df["radius"].isna().to_numpy()
     data = df.loc[~hdr].to_numpy(dtype=float)
-    hvals = df.loc[hdr, ["id", "type"]].to_numpy(dtype=float)  # per frame: step, n, xlo xhi, ylo yhi, zlo zhi
+    # per frame: step, n, xlo xhi, ylo yhi, zlo zhi
+    hvals = df.loc[hdr, ["id", "type"]].to_numpy(dtype=float)
     nframe = len(hvals) // 5
     natom = int(hvals[1, 0])
     frames = data.reshape(nframe, natom, len(COLS))
@@ -48,7 +49,10 @@ def _slab_volume(R, a, b):
     """Volume of spheres of radius R (centred at 0) between planes a < b (arrays broadcast)."""
     lo = np.clip(a, -R, R)
     hi = np.clip(b, -R, R)
-    f = lambda e: np.pi * (R * R * e - e ** 3 / 3.0)
+
+    def f(e):
+        return np.pi * (R * R * e - e ** 3 / 3.0)
+
     return f(hi) - f(lo)
 
 
@@ -64,16 +68,22 @@ def analyse_window(path):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("scene_dir")
-    ap.add_argument("--ri", type=float, default=None, help="inner radius (m); default from provenance or 0.016")
-    ap.add_argument("--ro", type=float, default=None, help="outer radius (m); default from provenance or 0.02365")
-    ap.add_argument("--d", type=float, default=None, help="mean diameter (m); default from provenance/dump")
-    ap.add_argument("--dout", type=float, default=None, help="frame interval (s); default from provenance or 1e-4")
+    ap.add_argument("--ri", type=float, default=None,
+                    help="inner radius (m); default from provenance or 0.016")
+    ap.add_argument("--ro", type=float, default=None,
+                    help="outer radius (m); default from provenance or 0.02365")
+    ap.add_argument("--d", type=float, default=None,
+                    help="mean diameter (m); default from provenance/dump")
+    ap.add_argument("--dout", type=float, default=None,
+                    help="frame interval (s); default from provenance or 1e-4")
     ap.add_argument("--nbins", type=int, default=10, help="number of 0.5 d bins to print")
     ap.add_argument("--start", type=float, default=1.0,
                     help="first bin edge, distance of sphere centres from the inner cylinder in d "
-                         "(1.0 = surface of the glued layer, the closest a free centre can get is ~1.5 d)")
+                         "(1.0 = surface of the glued layer, the closest a free centre can get "
+                         "is ~1.5 d)")
     ap.add_argument("--max-windows", type=int, default=None)
     args = ap.parse_args(argv)
 
@@ -105,12 +115,13 @@ def main(argv=None):
         ut = rm * dtheta / T
         edges = ri + d * (args.start + 0.5 * np.arange(args.nbins + 1))
         idx = np.digitize(rm, edges) - 1
-        prof = np.array([ut[idx == k].mean() if np.any(idx == k) else np.nan for k in range(args.nbins)])
+        prof = np.array([ut[idx == k].mean() if np.any(idx == k) else np.nan
+                         for k in range(args.nbins)])
         cnt = np.array([np.sum(idx == k) for k in range(args.nbins)])
         # bulk solid fraction between Ri+3d and Ro-3d, averaged over frames, all spheres counted
         a, b = ri + 3 * d, ro - 3 * d
         ph = []
-        for fr, (zlo, zhi) in zip(frames, zb):
+        for fr, (zlo, zhi) in zip(frames, zb, strict=True):
             r = np.hypot(fr[:, 2], fr[:, 3])
             R = fr[:, 11]
             vol = _slab_volume(R, a - r, b - r).sum()
@@ -120,7 +131,8 @@ def main(argv=None):
         phis.append(phi_b)
         szz = p = np.nan
         if stress is not None:
-            # stress rows are at multiples of dout in shear time; match by the window's box-time span
+            # stress rows are at multiples of dout in shear time; match by the window's
+            # box-time span
             with gzip.open(path, "rt") as fh:
                 fh.readline()
                 s0 = int(fh.readline())
@@ -131,13 +143,19 @@ def main(argv=None):
         rows.append((os.path.basename(path), prof, cnt, phi_b, szz, p))
 
     U = float(prov.get("vwall", np.nan))
-    print(f"scene {args.scene_dir}: Ri={ri} Ro={ro} d={d:.3g} m, wall speed U={U} m/s, {len(files)} windows")
-    print("u_theta (mm/s, Eq.15 over the window) of free spheres in 0.5 d bins of centre distance r - Ri (in d);")
-    print("phi_bulk = solid fraction for Ri+3d < r < Ro-3d; szz, P = window-mean vertical stress / pressure (Pa)")
-    hdr = "window            " + " ".join(f"{args.start+0.5*k:.1f}-{args.start+0.5*(k+1):.1f}d"[:9].rjust(9) for k in range(args.nbins))
+    print(f"scene {args.scene_dir}: Ri={ri} Ro={ro} d={d:.3g} m, wall speed U={U} m/s, "
+          f"{len(files)} windows")
+    print("u_theta (mm/s, Eq.15 over the window) of free spheres in 0.5 d bins of centre "
+          "distance r - Ri (in d);")
+    print("phi_bulk = solid fraction for Ri+3d < r < Ro-3d; szz, P = window-mean vertical "
+          "stress / pressure (Pa)")
+    bins = (f"{args.start + 0.5 * k:.1f}-{args.start + 0.5 * (k + 1):.1f}d"[:9].rjust(9)
+            for k in range(args.nbins))
+    hdr = "window            " + " ".join(bins)
     print(hdr + "  phi_bulk   szz     P")
-    for name, prof, cnt, phi_b, szz, p in rows:
-        print(f"{name:18s}" + " ".join(f"{1e3*v:9.2f}" for v in prof) + f"  {phi_b:.4f} {szz:6.0f} {p:6.0f}")
+    for name, prof, _cnt, phi_b, szz, p in rows:
+        print(f"{name:18s}" + " ".join(f"{1e3*v:9.2f}" for v in prof)
+              + f"  {phi_b:.4f} {szz:6.0f} {p:6.0f}")
     print("spheres/bin       " + " ".join(f"{c:9d}" for c in rows[0][2]))
     P = np.array(profiles)
     n = len(P)
@@ -145,8 +163,10 @@ def main(argv=None):
         h = n // 2
         m1, m2 = P[:h].mean(0), P[h:].mean(0)
         s = P.std(0, ddof=1) / np.sqrt(h)
-        print(f"mean first {h}      " + " ".join(f"{1e3*v:9.2f}" for v in m1) + f"  {np.mean(phis[:h]):.4f}")
-        print(f"mean last {n-h}       " + " ".join(f"{1e3*v:9.2f}" for v in m2) + f"  {np.mean(phis[h:]):.4f}")
+        print(f"mean first {h}      " + " ".join(f"{1e3*v:9.2f}" for v in m1)
+              + f"  {np.mean(phis[:h]):.4f}")
+        print(f"mean last {n-h}       " + " ".join(f"{1e3*v:9.2f}" for v in m2)
+              + f"  {np.mean(phis[h:]):.4f}")
         print("(last-first)/se   " + " ".join(f"{v:9.2f}" for v in (m2 - m1) / (s * np.sqrt(2))))
         print("window-to-window sd" + " ".join(f"{1e3*v:9.2f}" for v in P.std(0, ddof=1)))
 
