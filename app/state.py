@@ -34,6 +34,10 @@ import param
 
 from granmri_core.errors import GranmriError, InputError
 from granmri_core.formats import hdf5 as gio
+from granmri_core.formats.hdf5 import CASES
+from granmri_core.signal import fitting
+from granmri_core.signal.models import apparent_rotational_variance
+from granmri_core.units import MM, MM2_PER_S2
 
 from .data import (
     CASE_ROLES,
@@ -60,12 +64,15 @@ __all__ = [
     "profile_csv_bytes",
 ]
 
+# SI -> display units (exact inverses: the same numbers as the CSVs)
+_TO_MM, _TO_MM2 = 1 / MM, 1 / MM2_PER_S2
+
 #: The bundled example experiments (``granmri serve`` without arguments).
 EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "example_experiments"
-MODELS = ("gaussian", "parabola", "rotation")
+MODELS = ("gaussian", *(m for m in fitting.MODELS if m != "gaussian"))  # default first
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"
-SIM_CASES = ("translation", "rotation", "both")
+SIM_CASES = CASES
 _CACHE_SIZE = 64
 _FINE_POINTS = 241
 
@@ -325,7 +332,7 @@ class AppState(param.Parameterized):
             if event.old is None or self.voxel >= sig.n_voxel:
                 self.voxel = _most_attenuated(sig)
             if ds.radius_m:
-                self.radius_mm = ds.radius_m * 1e3
+                self.radius_mm = ds.radius_m * _TO_MM
         finally:
             self._syncing = False
         if not self._hold_refit:
@@ -353,7 +360,7 @@ class AppState(param.Parameterized):
         needs_radius = self.model == "rotation" or self.translational != NO_REFERENCE
         return {"p_max": None if self.auto_window else float(self.p_max),
                 "model": self.model, "fit_on": self.fit_on,
-                "radius": self.radius_mm * 1e-3 if needs_radius else None}
+                "radius": self.radius_mm * MM if needs_radius else None}
 
     def reference_for(self, name: str):
         """The translational reference given to the core for data set ``name`` (or None).
@@ -374,9 +381,9 @@ class AppState(param.Parameterized):
         frame = ref.frame.dropna(subset=["position_mm", "variance_mm2_per_s2"])
         err = frame.get("variance_err_mm2_per_s2")
         return TranslationalProfile(
-            position=frame["position_mm"].to_numpy() * 1e-3,
-            variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
-            variance_err=None if err is None else err.fillna(0.0).to_numpy() * 1e-6,
+            position=frame["position_mm"].to_numpy() * MM,
+            variance=frame["variance_mm2_per_s2"].to_numpy() * MM2_PER_S2,
+            variance_err=None if err is None else err.fillna(0.0).to_numpy() * MM2_PER_S2,
             source=ref.name)
 
     def profile(self, name: str):
@@ -488,7 +495,7 @@ class AppState(param.Parameterized):
         if ds is None:
             return None
         p, norm = _normalised(ds, prof)
-        return {"p": p, "position_mm": ds.signal.position * 1e3, "magnitude": np.abs(norm)}
+        return {"p": p, "position_mm": ds.signal.position * _TO_MM, "magnitude": np.abs(norm)}
 
     def voxel_data(self) -> dict[str, Any] | None:
         """The selected voxel against p: data, fitted model, window, phase and velocity line."""
@@ -497,7 +504,7 @@ class AppState(param.Parameterized):
             return None
         i = min(self.voxel, ds.signal.n_voxel - 1)
         p, norm = _normalised(ds, prof)
-        out = {"voxel": i, "position_mm": float(ds.signal.position[i] * 1e3), "p": p,
+        out = {"voxel": i, "position_mm": float(ds.signal.position[i] * _TO_MM), "p": p,
                "magnitude": np.abs(norm[i]), "real": np.full_like(p, np.nan),
                "phase": np.unwrap(np.angle(norm[i])), "phase_line": np.full_like(p, np.nan),
                "fit_p": p, "fit_y": np.full_like(p, np.nan), "p_max": math.nan,
@@ -512,8 +519,8 @@ class AppState(param.Parameterized):
         out["phase_line"] = v * p
         fine = np.linspace(p.min(), p.max(), _FINE_POINTS)
         out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine),
-                   p_max=float(prof.p_max[i]), velocity_mm_per_s=v * 1e3,
-                   variance_mm2_per_s2=float(prof.variance[i]) * 1e6, flag=str(prof.flag[i]))
+                   p_max=float(prof.p_max[i]), velocity_mm_per_s=v * _TO_MM,
+                   variance_mm2_per_s2=float(prof.variance[i]) * _TO_MM2, flag=str(prof.flag[i]))
         return out
 
     def scan_data(self) -> dict[str, Any] | None:
@@ -523,8 +530,8 @@ class AppState(param.Parameterized):
             return None
         i = min(self.voxel, ds.signal.n_voxel - 1)
         return {"p_max_grid": np.asarray(prof.scan_p_max, dtype=np.float64),
-                "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * 1e6,
-                "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * 1e6,
+                "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * _TO_MM2,
+                "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * _TO_MM2,
                 "p_max": float(prof.p_max[i]),
                 "reference_mm2_per_s2": self._dem_variance_at(ds.signal.position[i])}
 
@@ -534,7 +541,7 @@ class AppState(param.Parameterized):
             if ds.role == "DEM average" and "variance_mm2_per_s2" in ds.frame.columns:
                 f = ds.frame.dropna(subset=["variance_mm2_per_s2"]).sort_values("position_mm")
                 if len(f):
-                    return float(np.interp(position_m * 1e3, f["position_mm"],
+                    return float(np.interp(position_m * _TO_MM, f["position_mm"],
                                            f["variance_mm2_per_s2"], left=np.nan, right=np.nan))
         return math.nan
 
@@ -558,10 +565,11 @@ class AppState(param.Parameterized):
                                      else np.full(len(frame), np.nan)) for c in PROFILE_COLUMNS})
             omega = part["omega_variance_rad2_per_s2"]
             if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
-                scale = 0.4 * (self.radius_mm * 1e-3) ** 2
-                part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
+                scale = apparent_rotational_variance(self.radius_mm * MM, 1.0)
+                part["omega_variance_rad2_per_s2"] = (part["variance_mm2_per_s2"] * MM2_PER_S2
+                                                      / scale)
                 part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
-                                                          * 1e-6 / scale)
+                                                          * MM2_PER_S2 / scale)
             part.insert(0, "role", ds.role)
             part.insert(0, "dataset", name)
             parts.append(part)

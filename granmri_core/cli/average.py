@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from ..geometry.roi import ROI_KINDS
 from ..units import MM
 from ._args import check_output
 from .simulate import add_scale_arguments, scale_options
@@ -18,7 +19,7 @@ def register(subparsers) -> None:
         "fraction of each sphere in each voxel. Writes a CSV and its settings in CSV.json.")
     p.add_argument("trajectories", metavar="TRAJ.h5")
     p.add_argument("-o", "--output", required=True, metavar="DEM_PROFILE.csv")
-    p.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+    p.add_argument("--roi", choices=ROI_KINDS, default=None,
                    help="region of interest (default: paper for a Couette cell, box for a box)")
     p.add_argument("--voxel-mm", type=float, default=0.127, help="voxel size (default 0.127)")
     p.add_argument("--include-fixed", action="store_true",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import InputError
-from ..formats.hdf5 import Geometry
+from ..formats.hdf5 import GEOMETRY_KINDS, Geometry
 from ..units import MM, MS
 from ._args import check_output
 
@@ -38,7 +38,7 @@ def register(subparsers) -> None:
     p.add_argument("--every-s", type=float, default=None,
                    help="window spacing in s (default: automatic, windows tile each burst "
                    "of frames)")
-    p.add_argument("--geometry", choices=("couette", "box"), required=True)
+    p.add_argument("--geometry", choices=GEOMETRY_KINDS, required=True)
     p.add_argument("--inner-radius-mm", type=float, help="Couette inner cylinder radius")
     p.add_argument("--outer-radius-mm", type=float, help="Couette outer cylinder radius")
     p.add_argument("--box-min-mm", type=float, nargs=3, metavar=("X", "Y", "Z"))

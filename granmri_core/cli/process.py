@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..errors import InputError
+from ..signal.fitting import MODELS
 from ..units import MM
 from ._args import check_output
 from ._args import number as _number
@@ -23,7 +24,7 @@ def register(subparsers) -> None:
                         help="output CSV (one header row; settings in PROFILE.csv.json)")
     parser.add_argument("--p-max", metavar="S_PER_M", default=None,
                         help="fixed fit window |p| <= p_max in s/m (default: automatic plateau)")
-    parser.add_argument("--model", choices=("gaussian", "parabola", "rotation"),
+    parser.add_argument("--model", choices=MODELS,
                         default="gaussian", help="attenuation model (default: gaussian)")
     parser.add_argument("--radius-mm", metavar="R", default=None,
                         help="particle radius in mm (default: the file's particle_radius_m)")

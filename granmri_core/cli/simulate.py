@@ -5,6 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
+from ..formats.hdf5 import CASES
+from ..geometry.roi import ROI_KINDS
+from ..simulation.rotation import OMEGA_MODELS
+from ..simulation.simulate import FACE_MODELS, METHODS, TIME_MODELS
 from ..units import MM, MS
 from ._args import check_output, number
 from ._args import seed as parse_seed
@@ -24,15 +28,15 @@ def register(subparsers) -> None:
     parser.add_argument("-o", "--output", metavar="SIGNAL.h5", required=True,
                         help="output signal file (for --case all: the name the three case "
                         "files are derived from)")
-    parser.add_argument("--case", choices=("both", "translation", "rotation", "all"),
+    parser.add_argument("--case", choices=(*CASES, "all"),
                         default="both", help="motion simulated (default: both)")
-    parser.add_argument("--method", choices=("exact", "satellites"), default="exact",
+    parser.add_argument("--method", choices=METHODS, default="exact",
                         help="exact sphere integrals (default) or satellite points")
     parser.add_argument("--satellites", metavar="N", default="3500",
                         help="satellite points per sphere (--method satellites; default 3500)")
     parser.add_argument("--voxel-mm", metavar="V", default="0.127",
                         help="voxel size along the profile axis, mm (default 0.127)")
-    parser.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+    parser.add_argument("--roi", choices=ROI_KINDS, default=None,
                         help="region of interest (default: paper for a Couette cell, box for "
                         "a box)")
     parser.add_argument("--snr", metavar="X", default=None,
@@ -48,13 +52,13 @@ def register(subparsers) -> None:
     parser.add_argument("--steps", metavar="N", default="64",
                         help="number of gradient amplitudes, linspace(-g_max, g_max, N) "
                         "(default 64)")
-    parser.add_argument("--omega-model", choices=("mean", "left"), default="mean",
+    parser.add_argument("--omega-model", choices=OMEGA_MODELS, default="mean",
                         help="exact method: omega between frames, mean of the two frames "
                         "(default) or the earlier one")
-    parser.add_argument("--time-model", choices=("continuous", "paper"), default="continuous",
+    parser.add_argument("--time-model", choices=TIME_MODELS, default="continuous",
                         help="exact method: continuous-time integrals (default) or the exact "
                         "limit of the paper's discretisation (the satellites' N -> infinity)")
-    parser.add_argument("--faces", choices=("exact", "volume"), default="exact",
+    parser.add_argument("--faces", choices=FACE_MODELS, default="exact",
                         help="exact method, paper ROI: spheres cut by the bar's x/z faces "
                         "integrated exactly (default) or weighted by their volume inside "
                         "(faster, approximate)")

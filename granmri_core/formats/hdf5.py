@@ -39,6 +39,7 @@ SIGNAL_KIND = "pfg_signal"
 TRAJECTORY_KIND = "dem_trajectories"
 SOURCES = ("experiment", "simulation")
 CASES = ("translation", "rotation", "both")
+GEOMETRY_KINDS = ("couette", "box")
 #: Refuse to load datasets declaring more elements than this (a corrupt or
 #: hostile header must not exhaust memory): 2**31 complex values is 32 GiB.
 MAX_ELEMENTS = 2**31

@@ -120,14 +120,15 @@ class RotationModel(Model):
     def guess(self, data, p=None, radius=2.2e-4, translational=None, **kwargs):
         """Start values; ``translational`` (m^2/s^2) given means <u^2> is fixed to it."""
         a, vtot = _guess_decay(data, p)
+        per_omega_var = float(models.apparent_rotational_variance(radius, 1.0))  # Eq. 14
         if translational is None:
             params = self.make_params(amplitude=a, variance=0.5 * vtot,
-                                      omega_variance=0.5 * vtot / (0.4 * radius**2),
+                                      omega_variance=0.5 * vtot / per_omega_var,
                                       radius=radius)
         else:
             params = self.make_params(amplitude=a, variance=translational,
                                       omega_variance=max(vtot - translational, 0.0)
-                                      / (0.4 * radius**2), radius=radius)
+                                      / per_omega_var, radius=radius)
             params["variance"].set(vary=False)
         return params
 

@@ -67,7 +67,7 @@ from tqdm.auto import tqdm
 from .._validate import choice, is_number, number
 from .._validate import rng as check_rng
 from ..errors import InputError
-from ..formats.hdf5 import Geometry, PFGSignal, Trajectories
+from ..formats.hdf5 import CASES, Geometry, PFGSignal, Trajectories
 from ..geometry.roi import (
     DEFAULT_VOXEL_SIZE,
     ROI,
@@ -101,7 +101,6 @@ __all__ = [
     "finalise",
 ]
 
-CASES = ("translation", "rotation", "both")
 METHODS = ("exact", "satellites")
 TIME_MODELS = ("continuous", "paper")
 FACE_MODELS = ("exact", "volume")
