@@ -20,6 +20,8 @@ import numpy as np
 import panel as pn
 import param
 
+from granmri_core.units import MM
+
 from .elements import (
     PROFILE_PANELS,
     heatmap_element,
@@ -148,7 +150,7 @@ class Plots(pn.viewable.Viewer):
         ds, _ = self.state.current()
         if ds is None or y is None:
             return
-        pos = ds.signal.position * 1e3
+        pos = ds.signal.position * (1 / MM)
         self.state.voxel = int(np.argmin(np.abs(pos - y)))
 
     def __panel__(self):

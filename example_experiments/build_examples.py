@@ -43,12 +43,13 @@ from granmri_core.geometry.roi import frame_angles, make_roi, rotate_about_z
 from granmri_core.processing.process import process
 from granmri_core.simulation.sequence import Sequence
 from granmri_core.simulation.simulate import simulate
+from granmri_core.units import MIB, MM, MM2_PER_S2, MM_PER_S, MS
 
 HERE = Path(__file__).resolve().parent
 RI, RO = 0.016, 0.02365
 ROI_KIND = "annulus"
 EXPERIMENT_SNR = 150.0
-TRIM_BUDGET_BYTES = 10 * 2**20
+TRIM_BUDGET_BYTES = 10 * MIB
 
 
 def _sha256(path: Path) -> str:
@@ -95,7 +96,7 @@ def _write_trimmed(traj: Trajectories, path: Path) -> int:
 
 
 def _experiment_sequence() -> Sequence:
-    return Sequence.bipolar(delta=1e-3, Delta=3e-3, g_max=0.34, n_steps=64)
+    return Sequence.bipolar(delta=1 * MS, Delta=3 * MS, g_max=0.34, n_steps=64)
 
 
 def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
@@ -195,25 +196,26 @@ def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
              "translation": ("C0", "s", "simulated case 1 (translation)"),
              "rotation": ("C1", "^", "simulated case 2 (rotation)"),
              "both": ("C2", "D", "simulated case 3 (both)")}
-    x_dem = dem.position * 1e3
+    x_dem = dem.position / MM
     for name, prof in fits.items():
         color, marker, label = style[name]
-        x = prof.position * 1e3
-        axes[0].errorbar(x, prof.velocity * 1e3, prof.velocity_err * 1e3, color=color,
+        x = prof.position / MM
+        axes[0].errorbar(x, prof.velocity / MM_PER_S, prof.velocity_err / MM_PER_S, color=color,
                          marker=marker, ms=3, lw=0.8, ls="none", label=label)
-        axes[1].errorbar(x, prof.variance * 1e6, prof.variance_err * 1e6, color=color,
+        axes[1].errorbar(x, prof.variance / MM2_PER_S2, prof.variance_err / MM2_PER_S2, color=color,
                          marker=marker, ms=3, lw=0.8, ls="none", label=label)
-    axes[0].plot(x_dem, dem.velocity * 1e3, "r-", label="DEM direct average")
-    axes[1].plot(x_dem, dem.variance * 1e6, "r-", label="DEM ⟨u²⟩ (translation)")
-    axes[1].plot(x_dem, dem.rotational_variance * 1e6, "m--", label="DEM (2/5)R²⟨ω²⟩ (rotation)")
-    axes[1].plot(x_dem, (dem.variance + dem.rotational_variance) * 1e6, "k:",
+    axes[0].plot(x_dem, dem.velocity / MM_PER_S, "r-", label="DEM direct average")
+    axes[1].plot(x_dem, dem.variance / MM2_PER_S2, "r-", label="DEM ⟨u²⟩ (translation)")
+    axes[1].plot(x_dem, dem.rotational_variance / MM2_PER_S2, "m--",
+                 label="DEM (2/5)R²⟨ω²⟩ (rotation)")
+    axes[1].plot(x_dem, (dem.variance + dem.rotational_variance) / MM2_PER_S2, "k:",
                  label="DEM sum")
     frac_dem = dem.rotational_variance / (dem.variance + dem.rotational_variance)
     frac_sim = fits["rotation"].variance / fits["both"].variance
     axes[2].plot(x_dem, 100 * frac_dem, "r-", label="DEM direct averages")
     # Only where the DEM has free particles: next to the walls the glued layers make
     # both variances ~0 and their ratio meaningless.
-    x_sim = fits["both"].position * 1e3
+    x_sim = fits["both"].position / MM
     finite_dem = x_dem[np.isfinite(frac_dem)]
     inside = (x_sim >= finite_dem.min()) & (x_sim <= finite_dem.max())
     axes[2].plot(x_sim[inside], 100 * frac_sim[inside], "C2D", ms=3,
@@ -233,7 +235,7 @@ def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
     bands = {}
     for lo, hi in ((0.5, 1.5), (1.5, 3.0), (3.0, 5.0), (5.0, 7.0)):
         sel = good & (x_dem >= lo) & (x_dem < hi)
-        sel_sim = (fits["both"].position * 1e3 >= lo) & (fits["both"].position * 1e3 < hi)
+        sel_sim = (fits["both"].position / MM >= lo) & (fits["both"].position / MM < hi)
         bands[f"{lo}-{hi} mm"] = {
             "dem_percent": float(100 * np.nanmean(frac_dem[sel])) if sel.any() else None,
             "simulated_percent": float(100 * np.nanmedian(frac_sim[sel_sim])),

@@ -38,7 +38,7 @@ import numpy as np
 
 from .._validate import choice
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON, MM
 from .hdf5 import PFGSignal
 
 __all__ = ["FORMATS", "P_UNITS", "POSITION_UNITS", "read_signal_export"]
@@ -46,9 +46,9 @@ __all__ = ["FORMATS", "P_UNITS", "POSITION_UNITS", "read_signal_export"]
 #: Supported export formats (also the file extensions recognised).
 FORMATS = ("npz", "mat", "csv")
 #: Accepted units of p and their factor to s/m.
-P_UNITS = {"s/m": 1.0, "s/mm": 1e3}
+P_UNITS = {"s/m": 1.0, "s/mm": 1 / MM}
 #: Accepted units of position and their factor to m.
-POSITION_UNITS = {"m": 1.0, "mm": 1e-3}
+POSITION_UNITS = {"m": 1.0, "mm": MM}
 
 _CSV_P = {"p_s_per_m": "s/m", "p_s_per_mm": "s/mm"}
 _CSV_POSITION = {"position_m": "m", "position_mm": "mm"}

@@ -47,6 +47,7 @@ import numpy as np
 from .._validate import choice, number
 from ..errors import InputError
 from ..formats.hdf5 import Geometry
+from ..units import MM
 from .volume import (
     QUADRATURE_TOL,
     cylinder_volume,
@@ -98,8 +99,8 @@ class ROI:
     kind: str
     geometry: Geometry
     edges: np.ndarray
-    bar_width: float = 1e-3
-    bar_height: float = 1e-3
+    bar_width: float = MM
+    bar_height: float = MM
     z_center: float = 0.0
 
     @property
@@ -125,7 +126,7 @@ class ROI:
 
 
 def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DEFAULT_VOXEL_SIZE,
-             *, bar_width: float = 1e-3, bar_height: float = 1e-3,
+             *, bar_width: float = MM, bar_height: float = MM,
              z_center: float | None = None, z_range: tuple[float, float] | None = None) -> ROI:
     """Build the ROI and its voxel edges.
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from .._validate import number
 from ..errors import InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON, MS
 
 __all__ = [
     "PAPER_DELTA",
@@ -38,8 +38,8 @@ __all__ = [
 ]
 
 #: The paper's simulated sequence (Section 3.3): delta, Delta (s), g_max (T/m), steps.
-PAPER_DELTA = 1e-3
-PAPER_BIG_DELTA = 3.5e-3
+PAPER_DELTA = 1.0 * MS
+PAPER_BIG_DELTA = 3.5 * MS
 PAPER_G_MAX = 0.34
 PAPER_STEPS = 64
 
