@@ -3,6 +3,8 @@
 - :mod:`.hdf5` - :class:`PFGSignal` (S(y, p)), :class:`Trajectories` with their
   :class:`Geometry`; validated readers and atomic writers.
 - :mod:`.lab_exports` - ``.npz`` / ``.mat`` / long CSV exports of measured signals.
+- :mod:`.tables` - the result CSVs (profiles, DEM averages): column specs, one writer (CSV +
+  JSON sidecar, atomic), one validating reader.
 """
 
 from .hdf5 import (
