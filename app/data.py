@@ -27,6 +27,7 @@ from granmri_core._atomic import atomic_path
 from granmri_core.errors import FileFormatError, InputError
 from granmri_core.formats import hdf5 as gio
 from granmri_core.formats import tables
+from granmri_core.units import MIB
 
 __all__ = [
     "DATA_SUFFIXES",
@@ -46,7 +47,7 @@ __all__ = [
 #: Suffixes of the files the dashboard can load.
 DATA_SUFFIXES = (".h5", ".hdf5", ".csv")
 #: Default upload cap, bytes (200 MiB).
-DEFAULT_MAX_UPLOAD_BYTES = 200 * 1024 * 1024
+DEFAULT_MAX_UPLOAD_BYTES = 200 * MIB
 #: Simulated case -> legend role (the paper's cases 1-3).
 CASE_ROLES = {"translation": "case 1 (translation)", "rotation": "case 2 (rotation)",
               "both": "case 3 (both)"}
@@ -338,7 +339,7 @@ def save_upload(filename: str, data: bytes | str, directory: str | os.PathLike, 
     data = bytes(data)
     if len(data) > max_bytes:
         raise InputError("upload size", f"{len(data)} bytes",
-                         f"at most {max_bytes} bytes ({max_bytes / 2**20:g} MB)", source=filename)
+                         f"at most {max_bytes} bytes ({max_bytes / MIB:g} MB)", source=filename)
     if len(data) == 0:
         raise InputError("upload size", "0 bytes", "a non-empty file", source=filename)
     base = Path(str(filename).replace("\\", "/")).name

@@ -17,6 +17,8 @@ import holoviews as hv
 import panel as pn
 import param
 
+from granmri_core.units import MIB
+
 from .data import DEFAULT_MAX_UPLOAD_BYTES
 from .state import AppState
 from .views import DataControls, ExportControls, FitControls, Plots, StatusBar
@@ -25,7 +27,7 @@ __all__ = ["Dashboard", "create_app", "serve", "DEFAULT_PORT"]
 
 DEFAULT_PORT = 5006
 #: Headroom of the websocket message size over one upload chunk (bytes).
-_WS_HEADROOM = 4 * 2**20
+_WS_HEADROOM = 4 * MIB
 
 _CSS = """
 .granmri-error .alert { white-space: pre-wrap; word-break: break-word; }
@@ -128,7 +130,7 @@ def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_
             sock.bind((address, 0))
             port = sock.getsockname()[1]
     chunk = pn.widgets.FileDropper.chunk_size
-    ws_max = max(chunk, 2**20) + _WS_HEADROOM
+    ws_max = max(chunk, MIB) + _WS_HEADROOM
     origins = [f"{address}:{port}"]
     if address in ("127.0.0.1", "localhost"):
         origins = [f"127.0.0.1:{port}", f"localhost:{port}"]

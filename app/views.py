@@ -20,7 +20,7 @@ import numpy as np
 import panel as pn
 import param
 
-from granmri_core.units import MM
+from granmri_core.units import MIB, MM
 
 from .elements import (
     PROFILE_PANELS,
@@ -179,7 +179,7 @@ class DataControls(pn.viewable.Viewer):
         self.load_button.on_click(lambda e: s.load_file())
         self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
         self.rescan_button.on_click(lambda e: s.refresh_files())
-        cap = s.max_upload_bytes / 2**20
+        cap = s.max_upload_bytes / MIB
         # No accepted_filetypes: browsers report HDF5 under varying MIME types (or
         # none), so the dropper would refuse good files; the server checks names
         # and content (app.data.save_upload). The size cap is checked on both sides.

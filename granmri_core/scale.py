@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from ._validate import number
 from .dem.average import average_partial, plan_average
 from .dem.average import finalise as finalise_average
 from .dem.average import merge as merge_average
@@ -49,12 +50,13 @@ from .simulation.simulate import DEFAULT_SATELLITES, plan_simulation, simulate_p
 from .simulation.simulate import finalise as finalise_simulation
 from .simulation.simulate import merge as merge_simulation
 from .simulation.sphere import DEFAULT_QUAD_TOL
+from .units import MIB
 
 __all__ = ["DEFAULT_CHUNK_BYTES", "LOCAL_SCHEDULERS", "chunk_grid", "simulate_file",
            "average_file"]
 
 #: Default budget of one chunk's trajectory arrays (position, omega and velocity if stored).
-DEFAULT_CHUNK_BYTES = 64 * 2**20
+DEFAULT_CHUNK_BYTES = 64 * MIB
 #: Dask's local schedulers accepted by ``scheduler=``.
 LOCAL_SCHEDULERS = ("threads", "processes", "synchronous")
 # Partials merged per reduction task: a shallow tree, few tasks.
@@ -84,11 +86,11 @@ def chunk_grid(info: dict[str, Any], chunk_samples: int | None = None,
     list of (slice, slice)
         Sample and particle slices, sample-major; they partition the file.
     """
-    for name, value in (("chunk_samples", chunk_samples), ("chunk_particles", chunk_particles),
-                        ("chunk_bytes", chunk_bytes)):
-        if value is not None and not (isinstance(value, (int, np.integer))
-                                      and not isinstance(value, bool) and value >= 1):
-            raise InputError(name, value, "a positive integer")
+    chunk_samples, chunk_particles, chunk_bytes = (
+        number(name, value, positive=True, integer=True, allow_none=True,
+               expected="a positive integer")
+        for name, value in (("chunk_samples", chunk_samples),
+                            ("chunk_particles", chunk_particles), ("chunk_bytes", chunk_bytes)))
     n_s, n_f, n_p = info["n_sample"], info["n_frame"], info["n_particle"]
     per_particle_sample = n_f * 3 * 8 * (3 if info["has_velocity"] else 2)
     if chunk_particles is None:
@@ -163,9 +165,8 @@ def _merge_all(parts: list, merge: Callable):
 
 # --------------------------------------------------------------------------- execution
 def _check_scheduler(scheduler, client, n_workers) -> None:
-    if n_workers is not None and not (isinstance(n_workers, (int, np.integer))
-                                      and not isinstance(n_workers, bool) and n_workers >= 1):
-        raise InputError("n_workers", n_workers, "a positive integer or None")
+    number("n_workers", n_workers, positive=True, integer=True, allow_none=True,
+           expected="a positive integer or None")
     if scheduler is not None and client is not None:
         raise InputError("scheduler", scheduler, "None when a client is given")
     if scheduler is not None and not (isinstance(scheduler, str) and scheduler.strip()):

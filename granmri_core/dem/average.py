@@ -48,7 +48,7 @@ import numpy as np
 import pandas as pd
 from tqdm.auto import tqdm
 
-from .._validate import number
+from .._validate import is_number, number
 from ..errors import InputError
 from ..formats import tables
 from ..formats.hdf5 import Geometry, Trajectories, read_trajectories, trajectory_info
@@ -223,7 +223,7 @@ def read_dem_profile(path: str | os.PathLike) -> DEMProfile:
     values = tables.to_si(table, CSV_COLUMNS)
     position = values["position"]
     size = settings.get("voxel_size_m")
-    if not (isinstance(size, (int, float)) and size > 0):
+    if not (is_number(size) and size > 0):
         size = float(position[1] - position[0]) if position.size > 1 else 0.0
     edges = np.empty(position.size + 1)
     edges[0] = position[0] - 0.5 * size if position.size else 0.0

@@ -373,7 +373,7 @@ def voxel_volumes(roi: ROI, height: float | None = None) -> np.ndarray:
         return 2.0 * roi.bar_width * roi.bar_height * dq
     if roi.kind == "box":
         return (g.box_max[0] - g.box_min[0]) * (g.box_max[2] - g.box_min[2]) * dq
-    if height is None or not (np.isfinite(height) and height > 0):
-        raise InputError("height", height, "the bed height along z in m (annulus voxel volume)")
+    number("height", height, positive=True,
+           expected="the bed height along z in m (annulus voxel volume)")
     r = g.inner_radius + roi.edges
     return math.pi * (r[1:] ** 2 - r[:-1] ** 2) * height
