@@ -5,7 +5,7 @@
 - :mod:`.average` - volume-fraction-weighted direct averages (:class:`DEMProfile`).
 """
 
-from .average import DEMProfile, average
+from .average import DEMProfile, average, read_dem_profile
 from .dump import import_dump, read_dump
 
-__all__ = ["DEMProfile", "average", "import_dump", "read_dump"]
+__all__ = ["DEMProfile", "average", "import_dump", "read_dem_profile", "read_dump"]
