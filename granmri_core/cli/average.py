@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from ..geometry.roi import ROI_KINDS
+from ..units import MM
+from ._args import check_output
 from .simulate import add_scale_arguments, scale_options
 
 __all__ = ["register"]
@@ -16,7 +19,7 @@ def register(subparsers) -> None:
         "fraction of each sphere in each voxel. Writes a CSV and its settings in CSV.json.")
     p.add_argument("trajectories", metavar="TRAJ.h5")
     p.add_argument("-o", "--output", required=True, metavar="DEM_PROFILE.csv")
-    p.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+    p.add_argument("--roi", choices=ROI_KINDS, default=None,
                    help="region of interest (default: paper for a Couette cell, box for a box)")
     p.add_argument("--voxel-mm", type=float, default=0.127, help="voxel size (default 0.127)")
     p.add_argument("--include-fixed", action="store_true",
@@ -34,13 +37,12 @@ def register(subparsers) -> None:
 
 def run(args) -> int:
     from ..scale import average_file
-    from . import check_output
 
     check_output(args.output, [args.trajectories], sidecar=True)
-    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
+    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * MM,
                            include_fixed=args.include_fixed,
-                           z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
-                           height=None if args.height_mm is None else args.height_mm * 1e-3,
+                           z_center=None if args.z_center_mm is None else args.z_center_mm * MM,
+                           height=None if args.height_mm is None else args.height_mm * MM,
                            **scale_options(args))
     path = profile.to_csv(args.output, finite_only=args.finite_only)
     n_ok = int(sum(f == "ok" for f in profile.flag))

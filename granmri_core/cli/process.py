@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from ..errors import InputError
+from ..processing.process import MODELS
+from ..units import MM
+from ._args import check_output
 from ._args import number as _number
 
 __all__ = ["register", "run"]
@@ -21,7 +24,7 @@ def register(subparsers) -> None:
                         help="output CSV (one header row; settings in PROFILE.csv.json)")
     parser.add_argument("--p-max", metavar="S_PER_M", default=None,
                         help="fixed fit window |p| <= p_max in s/m (default: automatic plateau)")
-    parser.add_argument("--model", choices=("cumulant", "gaussian", "parabola", "rotation"),
+    parser.add_argument("--model", choices=MODELS,
                         default="cumulant",
                         help="attenuation model (default: cumulant - the second cumulant with "
                         "the fourth as a nuisance where the data need it, truncation error "
@@ -53,7 +56,6 @@ def run(args) -> int:
     """Process the signal file and write the profile; returns the exit status."""
     from ..formats.hdf5 import read_signal
     from ..processing.process import process
-    from . import check_output
 
     inputs = [args.signal] + ([args.translational] if args.translational else [])
     out = check_output(args.output, inputs, sidecar=True)
@@ -65,7 +67,7 @@ def run(args) -> int:
     sig = read_signal(args.signal)
     profile = process(
         sig, p_max=p_max, model=args.model,
-        radius=None if radius_mm is None else radius_mm * 1e-3,
+        radius=None if radius_mm is None else radius_mm * MM,
         translational=args.translational, fit_on=args.fit_on, noise_sigma=noise,
         joint=True if args.joint else None,
         homogeneous_translation=args.homogeneous_translation)

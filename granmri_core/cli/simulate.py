@@ -5,7 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import InputError
-from ._args import number
+from ..formats.hdf5 import CASES
+from ..geometry.roi import ROI_KINDS
+from ..simulation.rotation import OMEGA_MODELS
+from ..simulation.simulate import FACE_MODELS, METHODS, TIME_MODELS
+from ..units import MM, MS
+from ._args import check_output, number
+from ._args import seed as parse_seed
 
 __all__ = ["register", "run", "case_paths", "add_scale_arguments", "scale_options"]
 
@@ -22,15 +28,15 @@ def register(subparsers) -> None:
     parser.add_argument("-o", "--output", metavar="SIGNAL.h5", required=True,
                         help="output signal file (for --case all: the name the three case "
                         "files are derived from)")
-    parser.add_argument("--case", choices=("both", "translation", "rotation", "all"),
+    parser.add_argument("--case", choices=(*CASES, "all"),
                         default="both", help="motion simulated (default: both)")
-    parser.add_argument("--method", choices=("exact", "satellites"), default="exact",
+    parser.add_argument("--method", choices=METHODS, default="exact",
                         help="exact sphere integrals (default) or satellite points")
     parser.add_argument("--satellites", metavar="N", default="3500",
                         help="satellite points per sphere (--method satellites; default 3500)")
     parser.add_argument("--voxel-mm", metavar="V", default="0.127",
                         help="voxel size along the profile axis, mm (default 0.127)")
-    parser.add_argument("--roi", choices=("paper", "annulus", "box"), default=None,
+    parser.add_argument("--roi", choices=ROI_KINDS, default=None,
                         help="region of interest (default: paper for a Couette cell, box for "
                         "a box)")
     parser.add_argument("--snr", metavar="X", default=None,
@@ -46,13 +52,13 @@ def register(subparsers) -> None:
     parser.add_argument("--steps", metavar="N", default="64",
                         help="number of gradient amplitudes, linspace(-g_max, g_max, N) "
                         "(default 64)")
-    parser.add_argument("--omega-model", choices=("mean", "left"), default="mean",
+    parser.add_argument("--omega-model", choices=OMEGA_MODELS, default="mean",
                         help="exact method: omega between frames, mean of the two frames "
                         "(default) or the earlier one")
-    parser.add_argument("--time-model", choices=("continuous", "paper"), default="continuous",
+    parser.add_argument("--time-model", choices=TIME_MODELS, default="continuous",
                         help="exact method: continuous-time integrals (default) or the exact "
                         "limit of the paper's discretisation (the satellites' N -> infinity)")
-    parser.add_argument("--faces", choices=("exact", "volume"), default="exact",
+    parser.add_argument("--faces", choices=FACE_MODELS, default="exact",
                         help="exact method, paper ROI: spheres cut by the bar's x/z faces "
                         "integrated exactly (default) or weighted by their volume inside "
                         "(faster, approximate)")
@@ -103,34 +109,24 @@ def run(args) -> int:
     from ..scale import simulate_file
     from ..simulation.sequence import Sequence
 
-    out = Path(args.output)
-    if not out.parent.resolve().is_dir():
-        raise InputError("--output", str(out), "a path in an existing directory")
+    out = check_output(args.output, [args.trajectories])
     targets = case_paths(out) if args.case == "all" else {args.case: out}
-    src = Path(args.trajectories).resolve()
-    if any(p.resolve() == src for p in targets.values()):
-        raise InputError("--output", str(out), "a different file than the trajectories")
+    for path in targets.values():
+        check_output(path, [args.trajectories])
     n_sat = _number("--satellites", args.satellites, integer=True)
     voxel_mm = _number("--voxel-mm", args.voxel_mm)
     snr = _number("--snr", args.snr)
-    seed = None
-    if args.seed is not None:
-        try:
-            seed = int(args.seed)
-        except ValueError:
-            raise InputError("--seed", args.seed, "an integer >= 0") from None
-        if seed < 0:
-            raise InputError("--seed", args.seed, "an integer >= 0")
+    seed = parse_seed("--seed", args.seed)
     quad = _number("--quad-nodes", args.quad_nodes, integer=True)
     if quad is not None and quad % 2:
         raise InputError("--quad-nodes", args.quad_nodes, "an even positive integer")
-    seq = Sequence.bipolar(delta=_number("--delta-ms", args.delta_ms) * 1e-3,
-                           Delta=_number("--Delta-ms", args.Delta_ms) * 1e-3,
+    seq = Sequence.bipolar(delta=_number("--delta-ms", args.delta_ms) * MS,
+                           Delta=_number("--Delta-ms", args.Delta_ms) * MS,
                            g_max=_number("--g-max", args.g_max),
                            n_steps=_number("--steps", args.steps, integer=True))
     # chunk by chunk from the file (serially or on Dask): it never has to fit in memory
     result = simulate_file(args.trajectories, seq, case=args.case, method=args.method,
-                           n_satellites=n_sat, voxel_size=voxel_mm * 1e-3, roi=args.roi,
+                           n_satellites=n_sat, voxel_size=voxel_mm * MM, roi=args.roi,
                            snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
                            time_model=args.time_model, faces=args.faces, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}

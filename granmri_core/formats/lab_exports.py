@@ -36,8 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from .._validate import choice
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON, MM
 from .hdf5 import PFGSignal
 
 __all__ = ["FORMATS", "P_UNITS", "POSITION_UNITS", "read_signal_export"]
@@ -45,9 +46,9 @@ __all__ = ["FORMATS", "P_UNITS", "POSITION_UNITS", "read_signal_export"]
 #: Supported export formats (also the file extensions recognised).
 FORMATS = ("npz", "mat", "csv")
 #: Accepted units of p and their factor to s/m.
-P_UNITS = {"s/m": 1.0, "s/mm": 1e3}
+P_UNITS = {"s/m": 1.0, "s/mm": 1 / MM}
 #: Accepted units of position and their factor to m.
-POSITION_UNITS = {"m": 1.0, "mm": 1e-3}
+POSITION_UNITS = {"m": 1.0, "mm": MM}
 
 _CSV_P = {"p_s_per_m": "s/m", "p_s_per_mm": "s/mm"}
 _CSV_POSITION = {"position_m": "m", "position_mm": "mm"}
@@ -134,8 +135,8 @@ def _format_of(path: Path, fmt: str | None) -> str:
 
 
 def _check_choice(name: str, value, choices) -> None:
-    if value is not None and value not in choices:
-        raise InputError(name, value, "one of " + ", ".join(repr(c) for c in choices))
+    choice(name, value, choices, allow_none=True,
+           expected="one of " + ", ".join(repr(c) for c in choices))
 
 
 # --------------------------------------------------------------------------- npz / mat

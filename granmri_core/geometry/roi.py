@@ -44,8 +44,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._validate import choice, number
 from ..errors import InputError
 from ..formats.hdf5 import Geometry
+from ..units import MM
 from .volume import (
     QUADRATURE_TOL,
     cylinder_volume,
@@ -97,8 +99,8 @@ class ROI:
     kind: str
     geometry: Geometry
     edges: np.ndarray
-    bar_width: float = 1e-3
-    bar_height: float = 1e-3
+    bar_width: float = MM
+    bar_height: float = MM
     z_center: float = 0.0
 
     @property
@@ -124,7 +126,7 @@ class ROI:
 
 
 def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DEFAULT_VOXEL_SIZE,
-             *, bar_width: float = 1e-3, bar_height: float = 1e-3,
+             *, bar_width: float = MM, bar_height: float = MM,
              z_center: float | None = None, z_range: tuple[float, float] | None = None) -> ROI:
     """Build the ROI and its voxel edges.
 
@@ -141,13 +143,12 @@ def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DE
         Extent of the particles along z (used for the default ``z_center``).
     """
     kind = kind or ("paper" if geometry.kind == "couette" else "box")
-    if kind not in ROI_KINDS:
-        raise InputError("roi", kind, f"one of {ROI_KINDS}")
+    choice("roi", kind, ROI_KINDS)
     if (geometry.kind == "box") != (kind == "box"):
         raise InputError("roi", kind,
                          "'box' for a box geometry, 'paper' or 'annulus' for a Couette cell")
-    if not (np.isfinite(voxel_size) and voxel_size > 0):
-        raise InputError("voxel_size", voxel_size, "a positive voxel size in m")
+    voxel_size = number("voxel_size", voxel_size, positive=True,
+                        expected="a positive voxel size in m")
     if geometry.kind == "couette":
         extent = geometry.outer_radius - geometry.inner_radius
     else:
@@ -157,8 +158,7 @@ def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DE
         raise InputError("voxel_size", voxel_size, f"at most 100000 voxels across {extent:g} m")
     edges = np.minimum(np.arange(n_voxel + 1) * voxel_size, extent)
     for name, value in (("bar_width", bar_width), ("bar_height", bar_height)):
-        if not (np.isfinite(value) and value > 0):
-            raise InputError(name, value, "a positive length in m")
+        number(name, value, positive=True, expected="a positive length in m")
     if z_center is None:
         z_center = 0.5 * (z_range[0] + z_range[1]) if z_range is not None else 0.0
     return ROI(kind, geometry, edges, float(bar_width), float(bar_height), float(z_center))
@@ -373,7 +373,7 @@ def voxel_volumes(roi: ROI, height: float | None = None) -> np.ndarray:
         return 2.0 * roi.bar_width * roi.bar_height * dq
     if roi.kind == "box":
         return (g.box_max[0] - g.box_min[0]) * (g.box_max[2] - g.box_min[2]) * dq
-    if height is None or not (np.isfinite(height) and height > 0):
-        raise InputError("height", height, "the bed height along z in m (annulus voxel volume)")
+    number("height", height, positive=True,
+           expected="the bed height along z in m (annulus voxel volume)")
     r = g.inner_radius + roi.edges
     return math.pi * (r[1:] ** 2 - r[:-1] ** 2) * height

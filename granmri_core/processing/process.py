@@ -51,7 +51,7 @@ from .windows import misfit_pvalue as _misfit_pvalue
 from .windows import scan_grid as _grid
 
 #: Models :func:`process` accepts: the batch-fit models and the cumulant estimator.
-MODELS = (*fitting.MODELS, "cumulant")
+MODELS = ("cumulant", *fitting.MODELS)
 
 __all__ = ["FLAGS", "Profile", "process", "read_profile_csv"]  # Profile & co re-exported
 
