@@ -88,6 +88,7 @@ __all__ = [
     "METHODS",
     "TIME_MODELS",
     "FACE_MODELS",
+    "WEIGHT_MODELS",
     "OMEGA_MODELS",
     "DEFAULT_SATELLITES",
     "simulate",
@@ -103,6 +104,8 @@ CASES = ("translation", "rotation", "both")
 METHODS = ("exact", "satellites")
 TIME_MODELS = ("continuous", "paper")
 FACE_MODELS = ("exact", "volume")
+#: Weight of a sphere's signal: each sphere once (the paper's satellites), or by its volume.
+WEIGHT_MODELS = ("sphere", "volume")
 #: The paper's satellite count per sphere.
 DEFAULT_SATELLITES = 3500
 
@@ -124,7 +127,7 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
              voxel_size: float = DEFAULT_VOXEL_SIZE, roi: ROI | str | None = None,
              snr: float | None = None, rng=None, *, quad_nodes: int | None = None,
              quad_tol: float = DEFAULT_QUAD_TOL, omega_model: str = "mean",
-             time_model: str = "continuous", faces: str = "exact",
+             time_model: str = "continuous", faces: str = "exact", weights: str = "sphere",
              progress: bool | None = None) -> PFGSignal | dict[str, PFGSignal]:
     """Simulate the 1D-resolved PFG signal of a trajectory file.
 
@@ -170,6 +173,11 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
         or (``"volume"``, several times faster on those spheres) their voxel pieces
         are weighted by the fraction of their volume inside the bar (error measured
         in ``benchmarks/simulate.py``).
+    weights : {"sphere", "volume"}
+        ``"sphere"``: every whole sphere contributes 1 (the paper's satellites: the same
+        number of points per sphere whatever its size). ``"volume"`` (exact method): every
+        spin counts, a sphere weighs (R / R_mean)^3, as in a real MRI of a polydisperse bed;
+        ``s0`` is then the spin volume in units of a sphere of the mean radius.
     progress : bool, optional
         tqdm progress bar (default: only on a terminal).
 
@@ -207,7 +215,7 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, sequence, case, method,
                            n_satellites, voxel_size, roi, snr, gen, z_range=z_range,
                            quad_nodes=quad_nodes, quad_tol=quad_tol, omega_model=omega_model,
-                           time_model=time_model, faces=faces)
+                           time_model=time_model, faces=faces, weights=weights)
     return finalise(simulate_partial(traj, plan, progress=progress), plan, gen)
 
 
@@ -272,7 +280,7 @@ def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
                     snr: float | None = None, rng=None, *, z_range=None,
                     quad_nodes: int | None = None, quad_tol: float = DEFAULT_QUAD_TOL,
                     omega_model: str = "mean", time_model: str = "continuous",
-                    faces: str = "exact") -> SimulationPlan:
+                    faces: str = "exact", weights: str = "sphere") -> SimulationPlan:
     """Validate the settings of a simulation and fix what all its chunks share.
 
     Parameters
@@ -291,7 +299,7 @@ def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
         ``method="satellites"``: one 128-bit key for the satellite streams is drawn from it.
         Pass the same Generator to :func:`finalise` for the noise (:func:`simulate` does).
     sequence, case, method, n_satellites, voxel_size, roi, snr, quad_nodes, quad_tol, \
-omega_model, time_model, faces
+omega_model, time_model, faces, weights
         As in :func:`simulate`.
 
     Returns
@@ -322,6 +330,11 @@ omega_model, time_model, faces
         raise InputError("time_model", time_model, f"one of {TIME_MODELS}")
     if faces not in FACE_MODELS:
         raise InputError("faces", faces, f"one of {FACE_MODELS}")
+    if weights not in WEIGHT_MODELS:
+        raise InputError("weights", weights, f"one of {WEIGHT_MODELS}")
+    if weights == "volume" and method != "exact":
+        raise InputError("weights", weights, "'sphere' with method='satellites' ('volume' needs "
+                         "the exact method)")
     if method == "satellites" and not _is_count(n_satellites):
         raise InputError("n_satellites", n_satellites, "a positive integer")
     if quad_nodes is not None and not (_is_count(quad_nodes) and quad_nodes % 2 == 0):
@@ -333,7 +346,8 @@ omega_model, time_model, faces
     mags, inverse, negative = _amplitude_map(seq.amplitudes)
     discrete = method == "satellites" or time_model == "paper"
     ctx = _Context(seq, roi_, mags, cases, quad_nodes, quad_tol, omega_model,
-                   int(n_satellites) if method == "satellites" else 0, discrete, faces)
+                   int(n_satellites) if method == "satellites" else 0, discrete, faces,
+                   weights, float(np.mean(radius)))
     key = None
     if method == "satellites":
         key = np.random.default_rng(rng).integers(0, np.iinfo(np.uint64).max, size=2,
@@ -552,6 +566,8 @@ class _Context:
     n_satellites: int
     discrete: bool  # the paper's time discretisation (satellites, time_model="paper")
     faces: str  # treatment of the paper bar's x/z faces (exact method)
+    weights: str = "sphere"  # WEIGHT_MODELS
+    radius_ref: float = 1.0  # "volume" weights: (R / radius_ref)^3
 
     @property
     def rotates(self) -> bool:
@@ -784,7 +800,8 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
         np.maximum(vol, 0.0, out=vol)  # empty pieces: rounding below zero
     elif cut is not None:
         vol = frac * _bar_fraction(data.end, radius, roi)[:, None]
-    _accumulate_volume(s0, ctx.cases, first, vol, pad)
+    wgt = (radius / ctx.radius_ref) ** 3 if ctx.weights == "volume" else None
+    _accumulate_volume(s0, ctx.cases, first, vol if wgt is None else vol * wgt[:, None], pad)
     values = np.empty((n, k, len(ctx.cases), mags.size), dtype=np.complex128)
     slot = {c: i for i, c in enumerate(ctx.cases)}
     ph_move = phasors(data.a_move, mags)[:, None, :]
@@ -817,6 +834,8 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
                 out[...] = ball
         if "both" in slot:
             np.multiply(ball, ph_move, out=values[:, :, slot["both"]])
+    if wgt is not None:
+        values *= wgt[:, None, None, None]
     _accumulate(acc, first, values, pad)
 
 
@@ -837,7 +856,9 @@ def _attrs(plan: SimulationPlan, n_rows: int) -> dict:
          "gamma_rad_per_s_T": GAMMA_PROTON, "encoding_axis": "x (canonical frame)",
          "binning": ("position at the frame nearest the sequence end" if ctx.discrete
                      else "position at t = sequence end (linear between frames)"),
-         "n_samples": plan.n_sample, "n_particle_samples": int(n_rows)}
+         "n_samples": plan.n_sample, "n_particle_samples": int(n_rows),
+         "weights": ("each whole sphere counts 1" if ctx.weights == "sphere" else
+                     "by spin volume, (R / particle_radius_m)^3 per sphere")}
     a.update(seq.describe())
     a.update(roi.describe())
     if method == "exact":
