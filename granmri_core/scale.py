@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from .dem.average import average_partial, plan_average
+from .dem.average import average_partial, needs_z_span, plan_average
 from .dem.average import finalise as finalise_average
 from .dem.average import merge as merge_average
 from .errors import InputError
@@ -128,7 +128,8 @@ def _simulate_task(path: str, samples: slice, particles: slice, plan):
 def _average_task(path: str, samples: slice, particles: slice, plan):
     chunk = _read(path, samples, particles)
     # a sample split into several particle chunks counts once in the volume fractions
-    return average_partial(chunk, plan, count_samples=particles.start == 0)
+    return average_partial(chunk, plan, count_samples=particles.start == 0,
+                           sample_offset=samples.start)
 
 
 def _scan_task(path: str, samples: slice, particles: slice, all_z: bool) -> dict[str, Any]:
@@ -378,7 +379,8 @@ omega_model, time_model, faces, weights
 def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
                  voxel_size: float = DEFAULT_VOXEL_SIZE, include_fixed: bool = False, *,
                  z_center: float | None = None, height: float | None = None,
-                 tol: float = QUADRATURE_TOL, chunk_samples: int | None = None,
+                 tol: float = QUADRATURE_TOL, sequence=None, omega_model: str = "mean",
+                 spin_weights: str = "volume", chunk_samples: int | None = None,
                  chunk_particles: int | None = None, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  scheduler: str | None = None, client=None, n_workers: int | None = None,
                  progress: bool | None = None):
@@ -388,7 +390,7 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
     ----------
     path : str or path
         Trajectory file; with Dask, every worker must be able to open it.
-    roi, voxel_size, include_fixed, z_center, height, tol
+    roi, voxel_size, include_fixed, z_center, height, tol, sequence, omega_model, spin_weights
         As in :func:`~granmri_core.dem.average.average` (same results to rounding).
     chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress
         As in :func:`simulate_file`.
@@ -410,14 +412,16 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
     info = trajectory_info(src)
     grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
     settings = dict(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
-                    z_center=z_center, height=height, tol=tol, attrs=info["attrs"], source=src)
+                    z_center=z_center, height=height, tol=tol, attrs=info["attrs"], source=src,
+                    sequence=sequence, omega_model=omega_model, spin_weights=spin_weights)
     plan_average(info["geometry"], np.ones(1), (0.0, 0.0), **settings)  # validate first
     with _session(scheduler, client) as (on, cl):
         run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
                                 n_workers=n_workers, progress=progress)
-        scan = _scan(grid, False, run)
+        # the default paper-bar centre: all samples and frames, as simulate_file
+        scan = _scan(grid, needs_z_span(info["geometry"], roi, z_center), run)
         plan = plan_average(info["geometry"], scan["radius"], scan["z_end0"],
-                            fixed=scan["fixed"], **settings)
+                            fixed=scan["fixed"], z_span=scan["z"], **settings)
         sums = run(_average_task, grid, plan, merge_average, "average")
     profile = finalise_average(sums, plan)
     profile.settings["computation"] = _describe(grid, scheduler, client)

@@ -25,6 +25,16 @@ def register(subparsers) -> None:
                    help="paper bar centre along z (default: middle of the particles' z range)")
     p.add_argument("--height-mm", type=float, default=None,
                    help="bed height for annulus voxel volumes (default: from the dump box)")
+    p.add_argument("--delta-ms", type=float, default=None,
+                   help="encoding lobe duration delta, ms (with --Delta-ms: the acquisition's "
+                   "bipolar sequence; default that of 'granmri simulate', 1 ms)")
+    p.add_argument("--Delta-ms", type=float, default=None,
+                   help="lobe separation Delta, ms (default 3.5); windows are delta + Delta")
+    p.add_argument("--omega-model", choices=("mean", "left"), default="mean",
+                   help="angular velocity between frames in the spin-resolved columns")
+    p.add_argument("--spin-weights", choices=("volume", "sphere"), default="volume",
+                   help="grain-slice weight of the spin-resolved columns: volume (every spin, "
+                   "default) or fraction of its sphere (simulate --weights sphere)")
     p.add_argument("--finite-only", action="store_true",
                    help="leave out voxels without a finite variance and error (empty, glued-only, "
                    "single-particle), e.g. for 'granmri process --translational'")
@@ -37,11 +47,18 @@ def run(args) -> int:
     from . import check_output
 
     check_output(args.output, [args.trajectories], sidecar=True)
+    sequence = None
+    if args.delta_ms is not None or args.Delta_ms is not None:
+        from ..simulation.sequence import Sequence
+
+        sequence = Sequence.bipolar(delta=1e-3 if args.delta_ms is None else args.delta_ms * 1e-3,
+                                    Delta=3.5e-3 if args.Delta_ms is None else args.Delta_ms * 1e-3)
     profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * 1e-3,
                            include_fixed=args.include_fixed,
                            z_center=None if args.z_center_mm is None else args.z_center_mm * 1e-3,
                            height=None if args.height_mm is None else args.height_mm * 1e-3,
-                           **scale_options(args))
+                           sequence=sequence, omega_model=args.omega_model,
+                           spin_weights=args.spin_weights, **scale_options(args))
     path = profile.to_csv(args.output, finite_only=args.finite_only)
     n_ok = int(sum(f == "ok" for f in profile.flag))
     print(f"wrote {path} (+ .json): {profile.n_voxel} voxels ({n_ok} ok), "

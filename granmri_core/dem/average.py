@@ -23,6 +23,21 @@ Per voxel, with sums over all (p, i):
   and sqrt(<u^2> / n_eff) for v_bar
 - volume fraction: sum(phi V_particle) / (V_voxel n_sample), every particle counted.
 
+Spin-resolved (MRI-consistent) columns (SPEC section 8, :mod:`granmri_core.dem.spin`): per voxel
+the first and second cumulants kappa2 an MRI measurement of the same run with the same
+``sequence`` would give, from every spin of every grain slice in the voxel (glued grains
+included; ball ∩ slab volumes and first and second moments of r0 in closed form; the same
+sequence weights, rotation moments, frames and binning as
+:func:`granmri_core.simulation.simulate.simulate`), with kappa2 split into translational,
+rotational and cross parts, the raw second moment of the sequence-weighted spin, and
+jackknife-over-samples standard errors. They are computed when every sample's frames cover
+``sequence.end`` (else NaN, with the reason in the settings).
+
+Windows: when the frames cover the sequence (default :meth:`Sequence.bipolar`, delta + Delta =
+4.5 ms), every window runs from the sample's first frame to t = ``sequence.end`` (positions
+linear between frames, as simulate's binning position); otherwise (shorter samples, default
+sequence only) from the first to the last frame, as before.
+
 Wall-glued particles (``Trajectories.fixed``) are by default excluded from the velocity and
 angular-velocity statistics (means, variances, n_eff), since they carry no fluctuations; they
 always count in the volume fraction (reported separately as ``volume_fraction_fixed``).
@@ -58,13 +73,25 @@ from ..geometry.roi import (
     ROI,
     frame_angles,
     make_roi,
+    particle_z_range,
     roi_overlaps,
     rotate_about_z,
     voxel_volumes,
 )
+from ..simulation.rotation import OMEGA_MODELS
+from ..simulation.sequence import Sequence
+from .spin import (
+    SPIN_STATISTICS,
+    SPIN_WEIGHTS,
+    covers,
+    merge_spin,
+    spin_partial,
+    spin_statistics,
+    window_ends,
+)
 
 __all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AveragePlan", "plan_average",
-           "average_partial", "merge", "finalise"]
+           "average_partial", "merge", "finalise", "needs_z_span"]
 
 #: Voxel flags (joined with "|" when several apply).
 FLAGS = {
@@ -95,8 +122,21 @@ CSV_COLUMNS = (
     ("radius_rms_mm", "radius_rms", 1e3),
     ("rotational_variance_mm2_per_s2", "rotational_variance", 1e6),
     ("rotational_variance_err_mm2_per_s2", "rotational_variance_err", 1e6),
+    ("velocity_spin_mm_per_s", "velocity_spin", 1e3),
+    ("velocity_spin_err_mm_per_s", "velocity_spin_err", 1e3),
+    ("kappa2_mm2_per_s2", "kappa2", 1e6),
+    ("kappa2_err_mm2_per_s2", "kappa2_err", 1e6),
+    ("kappa2_translational_mm2_per_s2", "kappa2_translational", 1e6),
+    ("kappa2_translational_err_mm2_per_s2", "kappa2_translational_err", 1e6),
+    ("kappa2_rotational_mm2_per_s2", "kappa2_rotational", 1e6),
+    ("kappa2_rotational_err_mm2_per_s2", "kappa2_rotational_err", 1e6),
+    ("kappa2_cross_mm2_per_s2", "kappa2_cross", 1e6),
+    ("kappa2_cross_err_mm2_per_s2", "kappa2_cross_err", 1e6),
+    ("omega2_raw_rad2_per_s2", "omega2_raw", 1.0),
+    ("omega2_raw_err_rad2_per_s2", "omega2_raw_err", 1.0),
 )
 _QUANTITIES = ("v", "wy", "wz")
+_SPIN_FIELDS = tuple(n for s in SPIN_STATISTICS for n in (s, s + "_err"))
 # A variance below (this x |mean|)^2 is rounding noise of equal values.
 _ZERO_RTOL = 1e-12
 _CHUNK_BYTES = 256 * 2**20
@@ -133,6 +173,17 @@ class DEMProfile:
         Keys of :data:`FLAGS`, "|"-joined.
     settings : dict
         How the profile was made (recorded in the CSV's JSON sidecar).
+    velocity_spin, velocity_spin_err : ndarray
+        Spin-resolved first cumulant (what the MRI phase slope gives), m/s
+        (:mod:`~granmri_core.dem.spin`; NaN when not computed).
+    kappa2, kappa2_err : ndarray
+        Spin-resolved second cumulant of case ``both``, m^2/s^2 (SPEC section 8).
+    kappa2_translational, kappa2_rotational, kappa2_cross (and ``_err``) : ndarray
+        Its parts, equal to the second cumulants of simulate's cases ``translation`` and
+        ``rotation`` and the remainder (2 Cov(u, w.r0) for a balanced waveform), m^2/s^2.
+    omega2_raw, omega2_raw_err : ndarray
+        Volume-weighted raw second moment (<w_y^2> + <w_z^2>)/2 of the sequence-weighted spin
+        (mean spin included), all grains, rad^2/s^2.
     """
 
     position: np.ndarray
@@ -156,6 +207,23 @@ class DEMProfile:
     rotational_variance_err: np.ndarray
     flag: np.ndarray
     settings: dict[str, Any] = field(default_factory=dict)
+    velocity_spin: np.ndarray | None = None
+    velocity_spin_err: np.ndarray | None = None
+    kappa2: np.ndarray | None = None
+    kappa2_err: np.ndarray | None = None
+    kappa2_translational: np.ndarray | None = None
+    kappa2_translational_err: np.ndarray | None = None
+    kappa2_rotational: np.ndarray | None = None
+    kappa2_rotational_err: np.ndarray | None = None
+    kappa2_cross: np.ndarray | None = None
+    kappa2_cross_err: np.ndarray | None = None
+    omega2_raw: np.ndarray | None = None
+    omega2_raw_err: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for name in _SPIN_FIELDS:  # not computed: NaN columns
+            if getattr(self, name) is None:
+                setattr(self, name, np.full(self.position.shape, np.nan))
 
     @property
     def n_voxel(self) -> int:
@@ -226,14 +294,50 @@ def _column_doc(name: str) -> str:
         "radius_rms_mm": "sqrt(phi-weighted mean R^2)",
         "rotational_variance_mm2_per_s2": "Eq. 14 (2/5) R^2 <omega^2>",
         "rotational_variance_err_mm2_per_s2": "(2/5) R^2 x omega_variance_err",
+        "velocity_spin_mm_per_s": "spin-resolved first cumulant E_V[u + w.r0] over every spin of "
+                                  "every grain slice in the voxel, glued grains included (what "
+                                  "the MRI phase slope measures)",
+        "velocity_spin_err_mm_per_s": "jackknife over samples",
+        "kappa2_mm2_per_s2": "spin-resolved second cumulant E_V[(u + w.r0)^2] - mean^2 "
+                             "(SPEC section 8; equals the low-p kappa2 of simulate case both)",
+        "kappa2_err_mm2_per_s2": "jackknife over samples",
+        "kappa2_translational_mm2_per_s2": "Var_V(u): kappa2 of simulate case translation",
+        "kappa2_translational_err_mm2_per_s2": "jackknife over samples",
+        "kappa2_rotational_mm2_per_s2": "E_V[(w.r0)^2] - E_V[w.r0]^2: kappa2 of simulate case "
+                                        "rotation",
+        "kappa2_rotational_err_mm2_per_s2": "jackknife over samples",
+        "kappa2_cross_mm2_per_s2": "kappa2 - translational - rotational = 2 Cov_V(u, w.r0)",
+        "kappa2_cross_err_mm2_per_s2": "jackknife over samples",
+        "omega2_raw_rad2_per_s2": "volume-weighted raw second moment (<w_y^2> + <w_z^2>)/2 of "
+                                  "the sequence-weighted spin w = e_x x omega (mean spin "
+                                  "included), all grains",
+        "omega2_raw_err_rad2_per_s2": "jackknife over samples",
     }
     return docs[name]
 
 
 # --------------------------------------------------------------------------- partial sums
 def _partial_sums(chunk: Trajectories, roi: ROI, include_fixed: bool,
-                  tol: float = QUADRATURE_TOL) -> dict[str, Any]:
+                  tol: float = QUADRATURE_TOL, *, sequence: Sequence | None = None,
+                  strict: bool = False, omega_model: str = "mean", sample_offset: int = 0,
+                  spin_weights: str = "volume") -> dict[str, Any]:
     """Mergeable per-voxel sums of one chunk of samples.
+
+    Parameters
+    ----------
+    chunk : Trajectories
+    roi : ROI
+    include_fixed : bool
+    tol : float
+    sequence : Sequence, optional
+        Encoding waveform (default :meth:`Sequence.bipolar`): windows end at ``sequence.end``.
+    strict : bool
+        Raise (InputError) when frames do not cover ``sequence.end``; else (default sequence)
+        fall back to whole-sample windows and leave out the spin-resolved sums.
+    omega_model, spin_weights
+        Of the spin-resolved sums (:func:`~granmri_core.dem.spin.spin_partial`).
+    sample_offset : int
+        Global index of the chunk's first sample.
 
     Returns
     -------
@@ -241,16 +345,26 @@ def _partial_sums(chunk: Trajectories, roi: ROI, include_fixed: bool,
         ``n_sample`` (int); arrays of shape (n_voxel,): ``w`` = sum phi, ``w2`` = sum phi^2,
         ``count``, ``wr2`` = sum phi R^2, ``vol`` / ``vol_fixed`` = sum phi V_particle (all /
         glued particles), and per quantity q in v, wy, wz: ``mean_q`` (phi-weighted mean within
-        the chunk) and ``m2_q`` = sum phi (q - mean_q)^2.
+        the chunk) and ``m2_q`` = sum phi (q - mean_q)^2; ``spin``: per-sample spin-resolved
+        sums (:func:`~granmri_core.dem.spin.spin_partial`) or None when not computed.
     """
     n_voxel = roi.n_voxel
-    pos0, pos1 = chunk.position[:, 0], chunk.position[:, -1]
+    seq = Sequence.bipolar() if sequence is None else sequence
+    spin = None
+    if strict or covers(chunk.time, seq):
+        seq.check_frames(chunk.time)
+        pos0, pos1, omega_mean = window_ends(chunk, seq)
+        span = np.full(chunk.n_sample, seq.end)
+        spin = spin_partial(chunk, roi, seq, omega_model, sample_offset, spin_weights)
+    else:  # frames shorter than the default sequence: whole-sample windows, as before
+        pos0, pos1 = chunk.position[:, 0], chunk.position[:, -1]
+        span = chunk.time[:, -1] - chunk.time[:, 0]
+        omega_mean = chunk.omega.mean(axis=1)
     beta = frame_angles(pos1, roi)
     loc1 = rotate_about_z(pos1, beta)
     loc0 = rotate_about_z(pos0, beta)
-    span = chunk.time[:, -1] - chunk.time[:, 0]
     values = {"v": (loc1[..., 0] - loc0[..., 0]) / span[:, None]}
-    omega = rotate_about_z(chunk.omega.mean(axis=1), beta)
+    omega = rotate_about_z(omega_mean, beta)
     values["wy"], values["wz"] = omega[..., 1], omega[..., 2]
     n_s, n_p = beta.shape
     radius = np.broadcast_to(chunk.radius, (n_s, n_p)).ravel()
@@ -261,7 +375,7 @@ def _partial_sums(chunk: Trajectories, roi: ROI, include_fixed: bool,
     phi, vox = frac[rows, cols], index[rows, cols]
     vp = (4.0 / 3.0) * math.pi * radius[rows] ** 3
     out: dict[str, Any] = {
-        "n_sample": n_s,
+        "n_sample": n_s, "spin": spin,
         "vol": np.bincount(vox, phi * vp, minlength=n_voxel),
         "vol_fixed": np.bincount(vox[fixed[rows]], (phi * vp)[fixed[rows]], minlength=n_voxel),
     }
@@ -284,6 +398,7 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     """Combine two partial sums exactly (weighted means and squared deviations: Chan et al.)."""
     out = {key: a[key] + b[key] for key in ("n_sample", "vol", "vol_fixed", "w", "w2", "count",
                                              "wr2")}
+    out["spin"] = merge_spin(a.get("spin"), b.get("spin"))
     w = out["w"]
     safe = np.where(w > 0.0, w, 1.0)
     for name in _QUANTITIES:
@@ -332,6 +447,11 @@ def _finalise(sums: dict[str, Any], roi: ROI, settings: dict[str, Any],
                 parts.append("zero_omega_variance")
         flags.append("|".join(parts) or "ok")
     omega_err = omega_var * rel_err
+    spin_cols: dict[str, np.ndarray] = {}
+    if sums.get("spin") is not None:
+        values, errors = spin_statistics(sums["spin"])
+        for name in SPIN_STATISTICS:
+            spin_cols[name], spin_cols[name + "_err"] = values[name], errors[name]
     return DEMProfile(
         position=roi.centres, edges=roi.edges.copy(), n_eff=n_eff,
         n_contributions=sums["count"].astype(np.int64),
@@ -343,7 +463,8 @@ def _finalise(sums: dict[str, Any], roi: ROI, settings: dict[str, Any],
         omega_y_mean=mean_y, omega_z_mean=mean_z, omega_y_variance=var_y, omega_z_variance=var_z,
         omega_variance=omega_var, omega_variance_err=omega_err,
         radius_rms=np.sqrt(r2), rotational_variance=0.4 * r2 * omega_var,
-        rotational_variance_err=0.4 * r2 * omega_err, flag=np.array(flags), settings=settings)
+        rotational_variance_err=0.4 * r2 * omega_err, flag=np.array(flags), settings=settings,
+        **spin_cols)
 
 
 # --------------------------------------------------------------------------- driver
@@ -356,7 +477,8 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
             voxel_size: float = DEFAULT_VOXEL_SIZE, include_fixed: bool = False, *,
             z_center: float | None = None, height: float | None = None,
             chunk_samples: int | None = None, tol: float = QUADRATURE_TOL,
-            progress: bool | None = None) -> DEMProfile:
+            sequence: Sequence | None = None, omega_model: str = "mean",
+            spin_weights: str = "volume", progress: bool | None = None) -> DEMProfile:
     """Direct averages (Eqs. 15-17, 20-22) per voxel of a region of interest.
 
     Parameters
@@ -371,8 +493,9 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
     include_fixed : bool
         Include wall-glued particles in the velocity and angular-velocity statistics.
     z_center : float, optional
-        Paper bar centre along z, m; default the middle of the particle centres' z range in the
-        first sample (end frame).
+        Paper bar centre along z, m; default the middle of the particle centres' z range over
+        all samples and frames (:func:`~granmri_core.geometry.roi.particle_z_range`, as
+        :func:`~granmri_core.simulation.simulate.simulate`).
     height : float, optional
         Bed height along z for annulus voxel volumes, m; default the trajectory attribute
         ``box_height_m`` (from the dump's box), else the first sample's z range + one diameter.
@@ -380,6 +503,17 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
         Samples per chunk; default so that a chunk's arrays take ~256 MB.
     tol : float
         Volume-fraction quadrature tolerance (fraction of a sphere volume).
+    sequence : Sequence, optional
+        The acquisition's gradient waveform (as simulate's; amplitudes unused): windows run to
+        ``sequence.end`` and the spin-resolved columns use its weights. Default
+        :meth:`Sequence.bipolar` (delta 1 ms, Delta 3.5 ms); with the default, samples shorter
+        than 4.5 ms fall back to whole-sample windows without spin-resolved columns.
+    omega_model : {"mean", "left"}
+        Angular velocity between frames in the rotation moments (as simulate's).
+    spin_weights : {"volume", "sphere"}
+        Weight of a grain slice in the spin-resolved columns: its volume (every spin counts,
+        as in a real MRI; default), or its fraction of its sphere (simulate's default
+        ``weights="sphere"``, the paper's satellites). Equal for monodisperse beds.
 
     Returns
     -------
@@ -388,7 +522,8 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
     Raises
     ------
     InputError
-        Bad arguments (ROI kind, voxel size, chunk size), geometry/ROI mismatch.
+        Bad arguments (ROI kind, voxel size, chunk size, sequence), geometry/ROI mismatch,
+        frames that do not cover a given ``sequence``.
     FileFormatError
         Unreadable trajectory file.
     """
@@ -421,10 +556,21 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
     n_s = info["n_sample"]
     first = load(slice(0, min(chunk_samples, n_s)))
     z_end = first.position[0, -1, :, 2]
+    z_span = None
+    if needs_z_span(info["geometry"], roi, z_center):
+        if isinstance(trajectories, Trajectories):
+            z_span = particle_z_range(trajectories.position)
+        else:  # one more pass over the file, positions only matter
+            spans = [particle_z_range(first.position)]
+            for start in range(first.n_sample, n_s, chunk_samples):
+                spans.append(particle_z_range(
+                    load(slice(start, min(start + chunk_samples, n_s))).position))
+            z_span = (min(a for a, _ in spans), max(b for _, b in spans))
     plan = plan_average(info["geometry"], first.radius, (float(z_end.min()), float(z_end.max())),
                         roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
                         z_center=z_center, height=height, tol=tol, fixed=first.fixed,
-                        attrs=info["attrs"], source=source)
+                        attrs=info["attrs"], source=source, z_span=z_span, sequence=sequence,
+                        omega_model=omega_model, spin_weights=spin_weights)
     sums = None
     bar = tqdm(total=n_s, desc="average", unit="sample",
                disable=None if progress is None else not progress)
@@ -432,7 +578,7 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
         start = 0
         chunk = first
         while start < n_s:
-            part = average_partial(chunk, plan)
+            part = average_partial(chunk, plan, sample_offset=start)
             sums = part if sums is None else merge(sums, part)
             start += chunk.n_sample
             bar.update(chunk.n_sample)
@@ -461,6 +607,12 @@ class AveragePlan:
         Bed height for annulus voxel volumes, m.
     settings : dict
         What the profile records (``n_sample`` is filled in by :func:`finalise`).
+    sequence : Sequence
+        Encoding waveform (windows, spin-resolved sums).
+    strict : bool
+        The sequence was given: frames must cover it.
+    omega_model, spin_weights : str
+        Of the spin-resolved sums.
     """
 
     roi: ROI
@@ -468,6 +620,18 @@ class AveragePlan:
     tol: float
     height: float | None
     settings: dict[str, Any]
+    sequence: Sequence = field(default_factory=Sequence.bipolar)
+    strict: bool = False
+    omega_model: str = "mean"
+    spin_weights: str = "volume"
+
+
+def needs_z_span(geometry: Geometry, roi, z_center) -> bool:
+    """Whether the default paper-bar centre is needed (then pass ``z_span`` to the plan)."""
+    if isinstance(roi, ROI) or z_center is not None:
+        return False
+    kind = roi or ("paper" if geometry.kind == "couette" else "box")
+    return kind == "paper"
 
 
 def _check_tol(tol) -> None:
@@ -480,7 +644,9 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
                  include_fixed: bool = False, z_center: float | None = None,
                  height: float | None = None, tol: float = QUADRATURE_TOL,
                  fixed: np.ndarray | None = None, attrs: dict[str, Any] | None = None,
-                 source: str = "in-memory Trajectories") -> AveragePlan:
+                 source: str = "in-memory Trajectories", z_span: tuple[float, float] | None = None,
+                 sequence: Sequence | None = None, omega_model: str = "mean",
+                 spin_weights: str = "volume") -> AveragePlan:
     """Validate the settings of an average and fix its ROI and bed height.
 
     Parameters
@@ -497,7 +663,11 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
         The trajectories' attributes (``box_height_m``, ``fixed_rule``, provenance).
     source : str
         Recorded in the settings (the file name).
-    roi, voxel_size, include_fixed, z_center, height, tol
+    z_span : (float, float), optional
+        Extent along z of the particle centres over all samples and frames
+        (:func:`~granmri_core.geometry.roi.particle_z_range`): its middle is the default
+        paper-bar centre, the same as simulate's. Without it, ``z_range`` is used.
+    roi, voxel_size, include_fixed, z_center, height, tol, sequence, omega_model, spin_weights
         As in :func:`average`.
 
     Returns
@@ -510,6 +680,13 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
         Bad arguments (ROI kind, voxel size, tolerance), geometry/ROI mismatch.
     """
     _check_tol(tol)
+    if sequence is not None and not isinstance(sequence, Sequence):
+        raise InputError("sequence", type(sequence).__name__, "a granmri_core Sequence or None")
+    if omega_model not in OMEGA_MODELS:
+        raise InputError("omega_model", omega_model, f"one of {OMEGA_MODELS}")
+    if spin_weights not in SPIN_WEIGHTS:
+        raise InputError("spin_weights", spin_weights, f"one of {SPIN_WEIGHTS}")
+    seq = Sequence.bipolar() if sequence is None else sequence
     attrs = {} if attrs is None else attrs
     radius = np.asarray(radius, dtype=np.float64)
     z_source = "argument"
@@ -521,8 +698,11 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
         z_source = "ROI"
     else:
         if z_center is None:
-            z_source = "middle of the first sample's particle z range"
-        region = make_roi(geometry, roi, voxel_size, z_center=z_center, z_range=z_range)
+            z_source = ("middle of the particle centres' z range over all samples and frames "
+                        "(roi.particle_z_range, as simulate)" if z_span is not None else
+                        "middle of the first sample's particle z range")
+        region = make_roi(geometry, roi, voxel_size, z_center=z_center,
+                          z_range=z_range if z_span is None else z_span)
     height_source = "not used"
     if region.kind == "annulus":
         if height is not None:
@@ -550,13 +730,39 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
                     "window (roi.roi_overlaps)"),
         "quadrature_tol": tol, "equations": "Eqs. 14-17, 20-22 of Clarke et al. (2019)",
         "trajectory_attrs": {k: v for k, v in attrs.items() if isinstance(v, (str, int, float))},
+        "sequence": {"source": "argument" if sequence is not None else
+                     "default Sequence.bipolar() (as simulate)", **seq.describe(),
+                     "window_end_s": seq.end, "moment0_s": seq.moment0, "moment1_s2": seq.moment1},
+        "windows": (f"first frame to t = sequence end = {seq.end:g} s (positions linear between "
+                    "frames); samples shorter than that (default sequence only): first to last "
+                    "frame"),
+        "spin_resolved": {
+            "definition": ("per voxel, phase per unit p of body point r0 phi = u + w.r0 "
+                           "(u = a/(gamma m1), w = b/(gamma m1), a and b the unit-amplitude "
+                           "moments of simulate); velocity_spin = E_V[phi], kappa2 = Var_V(phi) "
+                           "over every spin of every grain slice in the voxel (SPEC section 8)"),
+            "grains": "all, wall-glued included (they are spins)",
+            "weights": ("grain-slice volume (every spin counts)" if spin_weights == "volume"
+                        else "fraction of each sphere's volume (simulate weights='sphere')"),
+            "slices": ("ball ∩ slab between the voxel's profile limits, planar normal to the "
+                       "profile direction at the centre, closed-form volume and moments of r0"
+                       + ("; paper bar x/z faces: weighted by the sphere's volume fraction "
+                          "inside the bar (simulate faces='volume')" if region.kind == "paper"
+                          else "")),
+            "frames_binning": "as simulate: canonical frame and binning at t = sequence end",
+            "omega_model": omega_model,
+            "parts": ("translational = Var_V(u) (case translation), rotational = "
+                      "Var_V(w.r0) (case rotation), cross = kappa2 - both"),
+            "errors": "jackknife over samples (leave one sample out)",
+        },
     }
     return AveragePlan(roi=region, include_fixed=bool(include_fixed), tol=tol, height=height,
-                       settings=settings)
+                       settings=settings, sequence=seq, strict=sequence is not None,
+                       omega_model=omega_model, spin_weights=spin_weights)
 
 
-def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bool = True
-                    ) -> dict[str, Any]:
+def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bool = True,
+                    sample_offset: int = 0) -> dict[str, Any]:
     """Mergeable per-voxel sums of one chunk of samples and particles.
 
     Parameters
@@ -567,6 +773,8 @@ def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bo
     count_samples : bool
         Whether the chunk's samples count in ``n_sample`` (the volume-fraction denominator):
         when one sample range is split into several particle chunks, only one of them counts.
+    sample_offset : int
+        Global index of the chunk's first sample (the unit of the jackknife errors).
 
     Returns
     -------
@@ -575,7 +783,11 @@ def average_partial(chunk: Trajectories, plan: AveragePlan, *, count_samples: bo
     """
     if chunk.geometry != plan.roi.geometry:
         raise InputError("chunk", chunk.geometry, f"the plan's geometry {plan.roi.geometry}")
-    sums = _partial_sums(chunk, plan.roi, plan.include_fixed, plan.tol)
+    if not (isinstance(sample_offset, (int, np.integer)) and sample_offset >= 0):
+        raise InputError("sample_offset", sample_offset, "a non-negative integer")
+    sums = _partial_sums(chunk, plan.roi, plan.include_fixed, plan.tol, sequence=plan.sequence,
+                         strict=plan.strict, omega_model=plan.omega_model,
+                         sample_offset=int(sample_offset), spin_weights=plan.spin_weights)
     if not count_samples:
         sums["n_sample"] = 0
     return sums
@@ -589,4 +801,7 @@ def merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 def finalise(sums: dict[str, Any], plan: AveragePlan) -> DEMProfile:
     """The :class:`DEMProfile` of merged partial sums (statistics, errors, flags)."""
     settings = dict(plan.settings, n_sample=int(sums["n_sample"]))
+    if sums.get("spin") is None:
+        settings["spin_resolved"] = dict(settings["spin_resolved"], computed=(
+            f"no: some samples' frames end before sequence end {plan.sequence.end:g} s"))
     return _finalise(sums, plan.roi, settings, plan.height)

@@ -60,6 +60,7 @@ __all__ = [
     "DEFAULT_VOXEL_SIZE",
     "ROI",
     "make_roi",
+    "particle_z_range",
     "frame_angles",
     "rotate_about_z",
     "profile_coordinate",
@@ -162,6 +163,21 @@ def make_roi(geometry: Geometry, kind: str | None = None, voxel_size: float = DE
     if z_center is None:
         z_center = 0.5 * (z_range[0] + z_range[1]) if z_range is not None else 0.0
     return ROI(kind, geometry, edges, float(bar_width), float(bar_height), float(z_center))
+
+
+def particle_z_range(position: np.ndarray) -> tuple[float, float]:
+    """Extent of the particle centres along z over all samples and frames, m.
+
+    The one definition of the default paper-bar centre (its middle), shared by simulate
+    and average (in memory and chunked: the extent of the chunks' extents).
+
+    Parameters
+    ----------
+    position : ndarray, shape (..., 3)
+        Lab positions, m.
+    """
+    z = np.asarray(position)[..., 2]
+    return float(z.min()), float(z.max())
 
 
 def frame_angles(end_position: np.ndarray, roi: ROI) -> np.ndarray:

@@ -71,6 +71,7 @@ from ..geometry.roi import (
     ROI,
     frame_angles,
     make_roi,
+    particle_z_range,
     profile_coordinate,
     rotate_about_z,
     slab_volume_fraction,
@@ -209,8 +210,7 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     gen = np.random.default_rng(rng)
 
     def z_range() -> tuple[float, float]:
-        z = traj.position[..., 2]
-        return float(z.min()), float(z.max())
+        return particle_z_range(traj.position)
 
     plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, sequence, case, method,
                            n_satellites, voxel_size, roi, snr, gen, z_range=z_range,
