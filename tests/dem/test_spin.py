@@ -221,3 +221,30 @@ def test_short_frames_and_bad_arguments():
         average(traj, omega_model="right", progress=False)
     with pytest.raises(InputError, match="spin_weights"):
         spin_partial(traj, make_roi(BOX, "box"), SEQ, weights="mass")
+
+
+def test_paper_bar_centre_is_the_same_in_average_and_simulate(tmp_path):
+    """Both default to the middle of the centres' z range over all samples and frames."""
+    from granmri_core.formats.hdf5 import write_trajectories
+    from granmri_core.scale import average_file
+
+    rng = np.random.default_rng(8)
+    g = Geometry("couette", inner_radius=0.016, outer_radius=0.02365)
+    n, n_s, t = 40, 3, np.linspace(0.0, 4.5e-3, 3)
+    r = rng.uniform(0.017, 0.022, n)
+    th = rng.uniform(0, 2 * np.pi, n)
+    z = rng.uniform(0.0, 2e-3, (n_s, n)) + np.array([0.0, 1e-3, -0.5e-3])[:, None]
+    pos = np.empty((n_s, t.size, n, 3))
+    pos[..., 0], pos[..., 1] = r * np.cos(th), r * np.sin(th)
+    pos[..., 2] = z[:, None, :] + 1e-3 * t[None, :, None]
+    traj = Trajectories(time=np.tile(t, (n_s, 1)), position=pos, omega=np.zeros_like(pos),
+                        radius=np.full(n, 2e-4), geometry=g)
+    want = 0.5 * (pos[..., 2].min() + pos[..., 2].max())
+    prof = average(traj, "paper", progress=False)
+    sig = simulate(traj, SEQ, roi="paper", progress=False)
+    write_trajectories(tmp_path / "t.h5", traj)
+    chunked = average_file(tmp_path / "t.h5", "paper", chunk_samples=1)
+    assert prof.settings["bar_z_center_m"] == pytest.approx(want, rel=1e-14)
+    assert sig.attrs["bar_z_center_m"] == pytest.approx(want, rel=1e-14)
+    assert chunked.settings["bar_z_center_m"] == pytest.approx(want, rel=1e-14)
+    assert "all samples and frames" in prof.settings["z_center_source"]
