@@ -312,7 +312,8 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
                   snr: float | None = None, rng=None, *, quad_nodes: int | None = None,
                   quad_tol: float = DEFAULT_QUAD_TOL, omega_model: str = "mean",
                   time_model: str = "continuous", faces: str = "exact", weights: str = "sphere",
-                  chunk_samples: int | None = None, chunk_particles: int | None = None,
+                  store_samples: bool = False, chunk_samples: int | None = None,
+                  chunk_particles: int | None = None,
                   chunk_bytes: int = DEFAULT_CHUNK_BYTES, scheduler: str | None = None,
                   client=None, n_workers: int | None = None, progress: bool | None = None):
     """:func:`granmri_core.simulation.simulate.simulate` of a trajectory file, chunk by chunk.
@@ -322,7 +323,7 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
     path : str or path
         Trajectory file; with Dask, every worker must be able to open it.
     sequence, case, method, n_satellites, voxel_size, roi, snr, rng, quad_nodes, quad_tol, \
-omega_model, time_model, faces, weights
+omega_model, time_model, faces, weights, store_samples
         As in :func:`~granmri_core.simulation.simulate.simulate` (same results to rounding).
         With ``roi`` given as an ROI the scan for the particles' z extent is skipped.
     chunk_samples, chunk_particles, chunk_bytes
@@ -357,7 +358,7 @@ omega_model, time_model, faces, weights
     settings = dict(sequence=sequence, case=case, method=method, n_satellites=n_satellites,
                     voxel_size=voxel_size, roi=roi, snr=snr, quad_nodes=quad_nodes,
                     quad_tol=quad_tol, omega_model=omega_model, time_model=time_model,
-                    faces=faces, weights=weights)
+                    faces=faces, weights=weights, store_samples=store_samples)
     # validate every setting before reading any chunk (stand-in radii and z extent)
     plan_simulation(info["geometry"], np.ones(1), info["n_sample"], rng=0, z_range=(0.0, 0.0),
                     **settings)

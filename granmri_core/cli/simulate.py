@@ -52,6 +52,13 @@ def register(subparsers) -> None:
     parser.add_argument("--time-model", choices=("continuous", "paper"), default="continuous",
                         help="exact method: continuous-time integrals (default) or the exact "
                         "limit of the paper's discretisation (the satellites' N -> infinity)")
+    parser.add_argument("--weights", choices=("sphere", "volume"), default="sphere",
+                        help="exact method: each sphere counts once (default, the paper's "
+                        "satellites) or by its volume (every spin, a real MRI)")
+    parser.add_argument("--no-samples", action="store_true",
+                        help="do not store the per-sample signals (datasets samples and "
+                        "s0_samples, for ensemble errors by a jackknife over samples; stored by "
+                        "default when the file has 2 or more samples)")
     parser.add_argument("--faces", choices=("exact", "volume"), default="exact",
                         help="exact method, paper ROI: spheres cut by the bar's x/z faces "
                         "integrated exactly (default) or weighted by their volume inside "
@@ -99,7 +106,7 @@ def case_paths(output: str | Path) -> dict[str, Path]:
 
 def run(args) -> int:
     """Simulate and write the signal file(s); returns the exit status."""
-    from ..formats.hdf5 import write_signal
+    from ..formats.hdf5 import trajectory_info, write_signal
     from ..scale import simulate_file
     from ..simulation.sequence import Sequence
 
@@ -128,11 +135,13 @@ def run(args) -> int:
                            Delta=_number("--Delta-ms", args.Delta_ms) * 1e-3,
                            g_max=_number("--g-max", args.g_max),
                            n_steps=_number("--steps", args.steps, integer=True))
+    store = not args.no_samples and trajectory_info(args.trajectories)["n_sample"] >= 2
     # chunk by chunk from the file (serially or on Dask): it never has to fit in memory
     result = simulate_file(args.trajectories, seq, case=args.case, method=args.method,
                            n_satellites=n_sat, voxel_size=voxel_mm * 1e-3, roi=args.roi,
                            snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
-                           time_model=args.time_model, faces=args.faces, **scale_options(args))
+                           time_model=args.time_model, faces=args.faces, weights=args.weights,
+                           store_samples=store, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}
     for case, path in targets.items():
         sig = signals[case]

@@ -76,6 +76,12 @@ class PFGSignal:
     attrs : dict
         Metadata: ``source``, ``case``, ``delta_s``, ``Delta_s``, ``particle_radius_m``,
         ``noise_sigma``, ``description`` and any provenance the producer recorded.
+    samples : ndarray, complex128, shape (n_sample, n_voxel, n_p), optional
+        Simulations: the signal of each sample (encoding window), summed over its particles;
+        ``signal`` is their sum over samples (to rounding), so leave-one-sample-out
+        replicates ``signal - samples[i]`` give a jackknife ensemble error.
+    s0_samples : ndarray, float64, shape (n_sample, n_voxel), optional
+        The p = 0 volumes of each sample (required with ``samples``, and ``s0`` their sum).
     """
 
     signal: np.ndarray
@@ -83,6 +89,8 @@ class PFGSignal:
     position: np.ndarray
     s0: np.ndarray | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
+    samples: np.ndarray | None = None
+    s0_samples: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -114,7 +122,46 @@ class PFGSignal:
             self.s0 = _real_vector("s0", self.s0, n_voxel, source)
             if np.any(self.s0 < 0):
                 raise InputError("s0", f"min {self.s0.min():g}", "non-negative values", source)
+        self._validate_samples(source)
         _check_signal_attrs(self.attrs, source)
+
+    def _validate_samples(self, source: str | None) -> None:
+        if self.samples is None and self.s0_samples is None:
+            return
+        if self.samples is None or self.s0_samples is None or self.s0 is None:
+            raise InputError("samples", "incomplete", "samples, s0_samples and s0 together",
+                             source)
+        per = np.asarray(self.samples)
+        n_voxel, n_p = self.signal.shape
+        if not np.iscomplexobj(per):
+            raise InputError("samples", f"dtype {per.dtype}", "complex values (complex128)",
+                             source)
+        if per.ndim != 3 or per.shape[1:] != (n_voxel, n_p) or per.shape[0] < 1:
+            raise InputError("samples", f"shape {per.shape}",
+                             f"(n_sample >= 1, {n_voxel}, {n_p})", source)
+        self.samples = per.astype(np.complex128, copy=False)
+        _check_finite("samples", self.samples, source)
+        s0s = np.asarray(self.s0_samples)
+        if np.iscomplexobj(s0s) or not np.issubdtype(s0s.dtype, np.number):
+            raise InputError("s0_samples", f"dtype {s0s.dtype}", "real numbers (float64)", source)
+        if s0s.shape != (per.shape[0], n_voxel):
+            raise InputError("s0_samples", f"shape {s0s.shape}",
+                             f"({per.shape[0]}, {n_voxel})", source)
+        self.s0_samples = s0s.astype(np.float64, copy=False)
+        _check_finite("s0_samples", self.s0_samples, source)
+        if np.any(self.s0_samples < 0):
+            raise InputError("s0_samples", f"min {self.s0_samples.min():g}",
+                             "non-negative values", source)
+        # the samples must add up to the signal (different summation order: rounding only)
+        for name, total, parts in (("samples", self.signal, self.samples),
+                                   ("s0_samples", self.s0, self.s0_samples)):
+            tol = 1e-9 * max(float(np.max(np.abs(total), initial=0.0)),
+                             float(np.max(np.abs(parts), initial=0.0)), 1e-300)
+            dev = float(np.max(np.abs(parts.sum(axis=0) - total), initial=0.0))
+            if dev > tol:
+                raise InputError(name, f"sum over samples off by {dev:g}",
+                                 f"samples that sum to {'signal' if name == 'samples' else 's0'}",
+                                 source)
 
     def replace(self, **changes) -> PFGSignal:
         """Return a copy with some fields replaced (validated again)."""
@@ -159,6 +206,9 @@ def write_signal(path: str | os.PathLike, signal: PFGSignal) -> Path:
         h5.create_dataset("position", data=signal.position).attrs["units"] = "m"
         if signal.s0 is not None:
             h5.create_dataset("s0", data=signal.s0)
+        if signal.samples is not None:
+            h5.create_dataset("samples", data=signal.samples)
+            h5.create_dataset("s0_samples", data=signal.s0_samples)
         _set_attrs(h5, signal.attrs)
     return path
 
@@ -191,9 +241,21 @@ def read_signal(path: str | os.PathLike) -> PFGSignal:
         position = _read_dataset(h5, "position", src, ndim=1)
         _check_units(h5["position"], "m", "position", src)
         s0 = _read_dataset(h5, "s0", src, ndim=1) if "s0" in h5 else None
+        per = s0s = None
+        if "samples" in h5 or "s0_samples" in h5:
+            per_shape = _shape(h5, "samples", src, ndim=3)
+            if h5["samples"].dtype.kind != "c":
+                _fail(src, "samples", f"dtype {h5['samples'].dtype}",
+                      "complex128 (real and imaginary parts)")
+            if per_shape[1:] != (n_voxel, n_p):
+                _fail(src, "samples", f"shape {per_shape}", f"(n_sample, {n_voxel}, {n_p})")
+            _expect_shape(h5, "s0_samples", src, (per_shape[0], n_voxel))
+            per = _read_dataset(h5, "samples", src, ndim=3)
+            s0s = _read_dataset(h5, "s0_samples", src, ndim=2)
         attrs = {k: v for k, v in file_attrs.items() if k not in _SIGNAL_RESERVED}
     try:
-        return PFGSignal(signal=sig, p=p, position=position, s0=s0, attrs=attrs)
+        return PFGSignal(signal=sig, p=p, position=position, s0=s0, attrs=attrs, samples=per,
+                         s0_samples=s0s)
     except InputError as err:
         raise FileFormatError(err.field, err.value, err.expected, source=src) from None
 

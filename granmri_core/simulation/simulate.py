@@ -129,7 +129,8 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
              snr: float | None = None, rng=None, *, quad_nodes: int | None = None,
              quad_tol: float = DEFAULT_QUAD_TOL, omega_model: str = "mean",
              time_model: str = "continuous", faces: str = "exact", weights: str = "sphere",
-             progress: bool | None = None) -> PFGSignal | dict[str, PFGSignal]:
+             store_samples: bool = False, progress: bool | None = None
+             ) -> PFGSignal | dict[str, PFGSignal]:
     """Simulate the 1D-resolved PFG signal of a trajectory file.
 
     Parameters
@@ -179,6 +180,14 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
         number of points per sphere whatever its size). ``"volume"`` (exact method): every
         spin counts, a sphere weighs (R / R_mean)^3, as in a real MRI of a polydisperse bed;
         ``s0`` is then the spin volume in units of a sphere of the mean radius.
+    store_samples : bool
+        Also return the signal of each sample (encoding window) separately, summed over its
+        particles: ``PFGSignal.samples`` (n_sample, n_voxel, n_p) and ``s0_samples``
+        (n_sample, n_voxel), with ``signal`` and ``s0`` their sums over samples, so the
+        ensemble error of the simulated signal can be had by a jackknife over samples
+        (leave-one-out replicates ``signal - samples[i]``). With ``snr``, the noise is drawn
+        per sample (sigma / sqrt(n_sample) per channel each, so the summed noise of
+        ``signal`` has the stated sigma).
     progress : bool, optional
         tqdm progress bar (default: only on a terminal).
 
@@ -215,7 +224,8 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, sequence, case, method,
                            n_satellites, voxel_size, roi, snr, gen, z_range=z_range,
                            quad_nodes=quad_nodes, quad_tol=quad_tol, omega_model=omega_model,
-                           time_model=time_model, faces=faces, weights=weights)
+                           time_model=time_model, faces=faces, weights=weights,
+                           store_samples=store_samples)
     return finalise(simulate_partial(traj, plan, progress=progress), plan, gen)
 
 
@@ -240,6 +250,7 @@ class SimulationPlan:
     n_particle: int
     mean_radius: float
     satellite_key: np.ndarray | None  # (2,) uint64 Philox key of the satellite streams
+    store_samples: bool = False  # keep the per-sample sums (PFGSignal.samples)
 
     @property
     def roi(self) -> ROI:
@@ -266,11 +277,20 @@ class SimulationPartial:
         Sum of volume fractions.
     n_rows : int
         Particle-samples whose end sphere meets the ROI.
+    sample_ids : ndarray of int, shape (m,), optional
+        Global indices of the samples of ``samples`` (``store_samples`` plans only).
+    samples : ndarray, complex128, shape (m, n_voxel, n_case, n_mag), optional
+        ``signal`` split by sample.
+    s0_samples : ndarray, float64, shape (m, n_case, n_voxel), optional
+        ``s0`` split by sample.
     """
 
     signal: np.ndarray
     s0: np.ndarray
     n_rows: int
+    sample_ids: np.ndarray | None = None
+    samples: np.ndarray | None = None
+    s0_samples: np.ndarray | None = None
 
 
 def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
@@ -280,7 +300,8 @@ def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
                     snr: float | None = None, rng=None, *, z_range=None,
                     quad_nodes: int | None = None, quad_tol: float = DEFAULT_QUAD_TOL,
                     omega_model: str = "mean", time_model: str = "continuous",
-                    faces: str = "exact", weights: str = "sphere") -> SimulationPlan:
+                    faces: str = "exact", weights: str = "sphere",
+                    store_samples: bool = False) -> SimulationPlan:
     """Validate the settings of a simulation and fix what all its chunks share.
 
     Parameters
@@ -299,7 +320,7 @@ def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
         ``method="satellites"``: one 128-bit key for the satellite streams is drawn from it.
         Pass the same Generator to :func:`finalise` for the noise (:func:`simulate` does).
     sequence, case, method, n_satellites, voxel_size, roi, snr, quad_nodes, quad_tol, \
-omega_model, time_model, faces, weights
+omega_model, time_model, faces, weights, store_samples
         As in :func:`simulate`.
 
     Returns
@@ -332,6 +353,8 @@ omega_model, time_model, faces, weights
         raise InputError("faces", faces, f"one of {FACE_MODELS}")
     if weights not in WEIGHT_MODELS:
         raise InputError("weights", weights, f"one of {WEIGHT_MODELS}")
+    if not isinstance(store_samples, (bool, np.bool_)):
+        raise InputError("store_samples", store_samples, "True or False")
     if weights == "volume" and method != "exact":
         raise InputError("weights", weights, "'sphere' with method='satellites' ('volume' needs "
                          "the exact method)")
@@ -356,7 +379,8 @@ omega_model, time_model, faces, weights
                           snr=None if snr is None else float(snr), pad=_pad(radius, roi_),
                           max_radius=float(radius.max()), inverse=inverse, negative=negative,
                           n_sample=int(n_sample), n_particle=int(radius.size),
-                          mean_radius=float(np.mean(radius)), satellite_key=key)
+                          mean_radius=float(np.mean(radius)), satellite_key=key,
+                          store_samples=bool(store_samples))
 
 
 def simulate_partial(trajectories: Trajectories, plan: SimulationPlan, *, sample_offset: int = 0,
@@ -402,9 +426,12 @@ def simulate_partial(trajectories: Trajectories, plan: SimulationPlan, *, sample
     seq.check_frames(traj.time, source=None if sample_offset == 0 else
                      f"chunk starting at sample {sample_offset}")
     groups = _select_rows(traj, seq, roi_, ctx.discrete)
-    # one accumulator for all cases (voxel, case, |A|), so each chunk adds with one product
-    acc = np.zeros((roi_.n_voxel + 2 * pad, len(ctx.cases), mags.size), dtype=np.complex128)
-    s0 = {c: np.zeros(roi_.n_voxel + 2 * pad) for c in ctx.cases}
+    # one accumulator for all cases (voxel, case, |A|), so each chunk adds with one product;
+    # with store_samples one block of voxels per sample (rows offset by sample * stride)
+    stride = roi_.n_voxel + 2 * pad
+    n_block = traj.n_sample if plan.store_samples else 1
+    acc = np.zeros((n_block * stride, len(ctx.cases), mags.size), dtype=np.complex128)
+    s0 = {c: np.zeros(n_block * stride) for c in ctx.cases}
     n_rows = sum(g.rows.shape[0] for g in groups)
     chunk = (_EXACT_CHUNK if plan.method == "exact"
              else max(1, _SATELLITE_CHUNK_VALUES // (ctx.n_satellites * mags.size)))
@@ -415,19 +442,36 @@ def simulate_partial(trajectories: Trajectories, plan: SimulationPlan, *, sample
             for start in range(0, group.rows.shape[0], chunk):
                 sel = slice(start, start + chunk)
                 data = _gather(traj, flat, group, sel, ctx)
+                rows = group.rows[sel]
                 if plan.method == "exact":
-                    _exact_chunk(data, group, ctx, acc, s0, pad)
+                    shift = rows[:, 0] * stride if plan.store_samples else None
+                    _exact_chunk(data, group, ctx, acc, s0, pad, shift)
                 else:
-                    rows = group.rows[sel]
                     r0 = _satellite_points(data.radius, ctx.n_satellites, plan.satellite_key,
                                            rows[:, 0] + sample_offset, rows[:, 1] + particle_offset)
-                    satellite_chunk(data.radius, data.end, data.a_move, data.omega, group.plan,
-                                    group.m0, ctx.cases, roi_, mags, ctx.n_satellites, acc, s0,
-                                    pad, None, r0=r0)
+                    blocks = (np.unique(rows[:, 0]) if plan.store_samples else [None])
+                    for smp in blocks:  # per sample (not per particle): views of its block
+                        if smp is None:
+                            pick, view, s0v = slice(None), acc, s0
+                        else:
+                            pick = rows[:, 0] == smp
+                            block = slice(smp * stride, (smp + 1) * stride)
+                            view, s0v = acc[block], {c: v[block] for c, v in s0.items()}
+                        satellite_chunk(data.radius[pick], data.end[:, pick], data.a_move[pick],
+                                        None if data.omega is None else data.omega[..., pick],
+                                        group.plan, group.m0, ctx.cases, roi_, mags,
+                                        ctx.n_satellites, view, s0v, pad, None, r0=r0[pick])
                 bar.update(min(chunk, group.rows.shape[0] - start))
     keep = slice(pad, pad + roi_.n_voxel)  # the padding holds pieces outside the ROI
-    return SimulationPartial(signal=acc[keep].copy(),
-                             s0=np.stack([s0[c][keep] for c in ctx.cases]), n_rows=int(n_rows))
+    if not plan.store_samples:
+        return SimulationPartial(signal=acc[keep].copy(),
+                                 s0=np.stack([s0[c][keep] for c in ctx.cases]),
+                                 n_rows=int(n_rows))
+    per = acc.reshape(n_block, stride, len(ctx.cases), mags.size)[:, keep]
+    per_s0 = np.stack([s0[c].reshape(n_block, stride)[:, keep] for c in ctx.cases], axis=1)
+    return SimulationPartial(signal=per.sum(axis=0), s0=per_s0.sum(axis=0), n_rows=int(n_rows),
+                             sample_ids=np.arange(n_block, dtype=np.int64) + int(sample_offset),
+                             samples=np.ascontiguousarray(per), s0_samples=per_s0)
 
 
 def merge(a: SimulationPartial, b: SimulationPartial) -> SimulationPartial:
@@ -435,8 +479,21 @@ def merge(a: SimulationPartial, b: SimulationPartial) -> SimulationPartial:
     if a.signal.shape != b.signal.shape or a.s0.shape != b.s0.shape:
         raise InputError("partial", f"shapes {b.signal.shape}, {b.s0.shape}",
                          f"partials of one plan: {a.signal.shape}, {a.s0.shape}")
-    return SimulationPartial(signal=a.signal + b.signal, s0=a.s0 + b.s0,
-                             n_rows=a.n_rows + b.n_rows)
+    if (a.samples is None) != (b.samples is None):
+        raise InputError("partial", "with and without per-sample sums",
+                         "partials of one plan (store_samples)")
+    out = SimulationPartial(signal=a.signal + b.signal, s0=a.s0 + b.s0,
+                            n_rows=a.n_rows + b.n_rows)
+    if a.samples is not None:  # union by sample index; particle chunks of one sample add
+        ids = np.union1d(a.sample_ids, b.sample_ids)
+        samples = np.zeros((ids.size,) + a.samples.shape[1:], dtype=np.complex128)
+        s0s = np.zeros((ids.size,) + a.s0_samples.shape[1:])
+        for part in (a, b):
+            at = np.searchsorted(ids, part.sample_ids)
+            np.add.at(samples, at, part.samples)
+            np.add.at(s0s, at, part.s0_samples)
+        out.sample_ids, out.samples, out.s0_samples = ids, samples, s0s
+    return out
 
 
 def finalise(partial: SimulationPartial, plan: SimulationPlan, rng=None
@@ -459,21 +516,42 @@ def finalise(partial: SimulationPartial, plan: SimulationPlan, rng=None
     gen = np.random.default_rng(rng)
     attrs = _attrs(plan, partial.n_rows)
     out = {}
+    per = partial.samples
+    if plan.store_samples and per is None:
+        raise InputError("partial", "without per-sample sums", "the partials of a "
+                         "store_samples plan")
     for i, c in enumerate(plan.cases):
-        full = partial.signal[:, i][:, plan.inverse]
-        full[:, plan.negative] = np.conj(full[:, plan.negative])
         vol = partial.s0[i]
-        sigma = 0.0
         a = dict(attrs, case=c)
+        sigma = 0.0 if plan.snr is None else float(vol.max()) / plan.snr
+        extra = {}
+        if per is None:
+            full = partial.signal[:, i][:, plan.inverse]
+            full[:, plan.negative] = np.conj(full[:, plan.negative])
+            if plan.snr is not None:
+                full = full + sigma * (gen.standard_normal(full.shape)
+                                       + 1j * gen.standard_normal(full.shape))
+        else:
+            each = per[:, :, i][:, :, plan.inverse]
+            each[:, :, plan.negative] = np.conj(each[:, :, plan.negative])
+            if plan.snr is not None:  # per sample, so that the samples sum to the signal
+                scale = sigma / math.sqrt(each.shape[0])
+                each = each + scale * (gen.standard_normal(each.shape)
+                                       + 1j * gen.standard_normal(each.shape))
+            s0s = partial.s0_samples[:, i]
+            vol = s0s.sum(axis=0)
+            full = each.sum(axis=0)
+            extra = {"samples": each, "s0_samples": s0s.copy()}
+            a["samples"] = ("per-sample signals (sum over each sample's particles) in dataset "
+                            "samples, their p = 0 volumes in s0_samples; signal and s0 are "
+                            "their sums over samples")
         if plan.snr is not None:
-            sigma = float(vol.max()) / plan.snr
-            full = full + sigma * (gen.standard_normal(full.shape)
-                                   + 1j * gen.standard_normal(full.shape))
             a.update(snr=plan.snr,
-                     noise_definition="complex Gaussian, sigma per channel = max(s0) / snr")
+                     noise_definition="complex Gaussian, sigma per channel = max(s0) / snr"
+                     + ("; drawn per sample, sigma / sqrt(n_sample) each" if extra else ""))
         a["noise_sigma"] = sigma
         out[c] = PFGSignal(signal=full, p=plan.sequence.p.copy(),
-                           position=plan.roi.centres.copy(), s0=vol.copy(), attrs=a)
+                           position=plan.roi.centres.copy(), s0=vol.copy(), attrs=a, **extra)
     return out if plan.case == "all" else out[plan.cases[0]]
 
 
@@ -780,7 +858,9 @@ def _accumulate(acc: np.ndarray, first: np.ndarray, values: np.ndarray, pad: int
 
 
 def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0: dict,
-                 pad: int) -> None:
+                 pad: int, shift: np.ndarray | None = None) -> None:
+    """Add the exact signals of a chunk of rows; ``shift`` (n,) offsets their accumulator rows
+    (one block of voxels per sample for ``store_samples``)."""
     roi, mags = ctx.roi, ctx.mags
     radius = data.radius
     q_c = profile_coordinate(data.end.T, roi)
@@ -801,7 +881,8 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
     elif cut is not None:
         vol = frac * _bar_fraction(data.end, radius, roi)[:, None]
     wgt = (radius / ctx.radius_ref) ** 3 if ctx.weights == "volume" else None
-    _accumulate_volume(s0, ctx.cases, first, vol if wgt is None else vol * wgt[:, None], pad)
+    slot0 = first if shift is None else first + shift  # accumulator rows of the pieces
+    _accumulate_volume(s0, ctx.cases, slot0, vol if wgt is None else vol * wgt[:, None], pad)
     values = np.empty((n, k, len(ctx.cases), mags.size), dtype=np.complex128)
     slot = {c: i for i, c in enumerate(ctx.cases)}
     ph_move = phasors(data.a_move, mags)[:, None, :]
@@ -836,7 +917,7 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
             np.multiply(ball, ph_move, out=values[:, :, slot["both"]])
     if wgt is not None:
         values *= wgt[:, None, None, None]
-    _accumulate(acc, first, values, pad)
+    _accumulate(acc, slot0, values, pad)
 
 
 def _accumulate_volume(s0: dict, cases, first: np.ndarray, frac: np.ndarray, pad: int) -> None:
