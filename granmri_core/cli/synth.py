@@ -41,6 +41,10 @@ def register(subparsers) -> None:
     parser.add_argument("--samples", metavar="N", default="1",
                         help="independent samples (default 1)")
     parser.add_argument("--seed", metavar="S", default=None, help="random seed")
+    parser.add_argument("--temperature-log-sd", metavar="S", default="0",
+                        help="heterogeneous agitation: log-sd of a per-grain temperature tau "
+                        "(lognormal, E[tau] = 1) scaling each grain's velocity and angular "
+                        "velocity variances (default 0: homogeneous Gaussian scene)")
     parser.set_defaults(func=run)
 
 
@@ -68,7 +72,8 @@ def run(args) -> int:
         omega_var_x=_number("--omega-var-x", args.omega_var_x), correlated=args.correlated,
         radius=_number("--radius-mm", args.radius_mm, positive=True) * 1e-3,
         box_size=_number("--box-mm", args.box_mm, positive=True) * 1e-3,
-        n_samples=_number("--samples", args.samples, positive=True, integer=True), rng=seed)
+        n_samples=_number("--samples", args.samples, positive=True, integer=True), rng=seed,
+        temperature_log_sd=_number("--temperature-log-sd", args.temperature_log_sd))
     write_trajectories(out, traj)
     print(f"wrote {out} (idealised: {traj.n_sample} x {traj.n_particle} spheres, "
           f"{traj.n_frame} frames)")

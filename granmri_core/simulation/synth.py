@@ -10,6 +10,15 @@ them when omega_y = omega_z (its "correlated" case, Fig. 4b).
 
 Only the encoded component u_x and the angular velocities are drawn (u_y =
 u_z = 0, as in the paper), so the spheres do not move across the voxels along y.
+
+Heterogeneous agitation (SPEC section 8): with ``temperature_log_sd`` sigma_tau > 0 every
+grain of every sample gets a 'temperature' tau, lognormal with E[tau] = 1 and log-sd
+sigma_tau (ln tau ~ N(-sigma_tau^2/2, sigma_tau^2)), and its translational and angular
+velocities are drawn with variances scaled by it: u ~ N(0, tau <u^2>), omega_i ~
+N(0, tau <omega_i^2>). The ensemble variances are unchanged (E[tau] = 1), but agitation is
+correlated between translation and rotation and varies from grain to grain: the ensemble
+signal is the mixture E_tau[exp(-p^2 tau <u^2>/2) Rot(p; R, tau <omega^2>)], and u has
+E[u^4] / E[u^2]^2 = 3 exp(sigma_tau^2) (excess kurtosis 3 (exp(sigma_tau^2) - 1)).
 """
 
 from __future__ import annotations
@@ -58,7 +67,7 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
                     omega_var_z: float | None = None, omega_var_x: float = 0.0,
                     correlated: bool = False, radius: float = 0.3e-3, box_size: float = 10e-3,
                     n_frames: int = 46, frame_interval: float = 1e-4, n_samples: int = 1,
-                    rng=None) -> Trajectories:
+                    rng=None, temperature_log_sd: float = 0.0) -> Trajectories:
     """Non-interacting spheres with Gaussian, constant velocities (paper Section 4.1).
 
     Parameters
@@ -87,6 +96,10 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
     n_samples : int
         Independent draws (samples).
     rng : numpy.random.Generator or int or None
+    temperature_log_sd : float
+        Log-sd sigma_tau of the per-grain temperature tau (lognormal, E[tau] = 1) that scales
+        each grain's translational and angular velocity variances; 0 (default): every grain
+        tau = 1, the homogeneous Gaussian scene (and the same draws for a given seed).
 
     Returns
     -------
@@ -105,6 +118,9 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
     n_f = _count("n_frames", n_frames, 2)
     dt = _positive("frame_interval", frame_interval)
     n_s = _count("n_samples", n_samples)
+    sigma_tau = _non_negative("temperature_log_sd", temperature_log_sd)
+    if sigma_tau > 5.0:
+        raise InputError("temperature_log_sd", sigma_tau, "at most 5 (log-sd of tau)")
     if correlated and var_y == 0 and var_z > 0:
         raise InputError("omega_var", var_y, "> 0 for a correlated scene (omega_z follows omega_y)")
     gen = np.random.default_rng(rng)
@@ -120,6 +136,11 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
         w[..., 2] = w[..., 1] * (math.sqrt(var_z / var_y) if var_y > 0 else 0.0)
     else:
         w[..., 2] = gen.normal(0.0, math.sqrt(var_z), (n_s, n))
+    if sigma_tau > 0:  # drawn last: sigma_tau = 0 keeps the homogeneous scene's draws
+        tau = np.exp(gen.normal(-0.5 * sigma_tau**2, sigma_tau, (n_s, n)))
+        root = np.sqrt(tau)[..., None]
+        v *= root
+        w *= root
     position = x0[:, None] + t[None, :, None, None] * v[:, None]
     omega = np.broadcast_to(w[:, None], position.shape).copy()
     velocity = np.broadcast_to(v[:, None], position.shape).copy()
@@ -130,6 +151,10 @@ def idealised_scene(n_particles: int = 10000, variance: float = 0.0, omega_var: 
         "variance_m2_per_s2": var_u, "omega_var_x_rad2_per_s2": var_x,
         "omega_var_y_rad2_per_s2": var_y, "omega_var_z_rad2_per_s2": var_z,
         "correlated": bool(correlated), "frame_interval_s": dt,
+        "temperature_log_sd": sigma_tau,
+        "temperature": ("per grain and sample tau = 1 (homogeneous)" if sigma_tau == 0 else
+                        "per grain and sample tau lognormal, E[tau] = 1, log-sd "
+                        f"{sigma_tau:g}; u ~ N(0, tau <u^2>), omega_i ~ N(0, tau <omega_i^2>)"),
     }
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
         attrs["seed"] = int(rng)

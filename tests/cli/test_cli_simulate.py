@@ -92,3 +92,13 @@ def test_synth_bad_input(tmp_path, capsys, extra, match):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err
     assert not out.exists()
+
+
+def test_synth_temperature_flag(tmp_path):
+    path = tmp_path / "hot.h5"
+    assert main(["synth", "idealised", "-o", str(path), "--particles", "50",
+                 "--variance-mm2", "5", "--temperature-log-sd", "0.7", "--seed", "1"]) == 0
+    trj = read_trajectories(path)
+    assert trj.attrs["temperature_log_sd"] == pytest.approx(0.7)
+    assert main(["synth", "idealised", "-o", str(tmp_path / "x.h5"),
+                 "--temperature-log-sd", "-1"]) == 2

@@ -82,3 +82,70 @@ def test_scene_layout():
 def test_scene_errors(kwargs, match):
     with pytest.raises(InputError, match=match):
         idealised_scene(**kwargs)
+
+
+# --------------------------------------------------------------------------- heterogeneous
+def _rot_isotropic(p, radius, omega2):
+    """Exact isotropic rotation factor 3/(2x^2) (1 - D(x)/x), x^2 = p^2 R^2 <w^2>/2 (SPEC 2)."""
+    from scipy.special import dawsn
+
+    x = np.sqrt(0.5 * (p * radius) ** 2 * omega2)
+    small = x < 0.05
+    xs = np.where(small, 1.0, x)
+    exact = 1.5 / xs**2 * (1.0 - dawsn(xs) / xs)
+    series = 1.0 - 2.0 * x**2 / 5.0 + 4.0 * x**4 / 35.0
+    return np.where(small, series, exact)
+
+
+def _tau_mixture(p, var_u, omega2, sigma_tau, n_nodes=60):
+    """E_tau[exp(-p^2 tau <u^2>/2) Rot(p; R, tau <w^2>)] by Gauss-Hermite over ln tau."""
+    t, w = np.polynomial.hermite.hermgauss(n_nodes)
+    tau = np.exp(np.sqrt(2.0) * sigma_tau * t - 0.5 * sigma_tau**2)
+    vals = np.exp(-0.5 * p[:, None] ** 2 * tau * var_u) * _rot_isotropic(
+        p[:, None], R, tau * omega2)
+    return vals @ w / np.sqrt(np.pi)
+
+
+def test_heterogeneous_scene_matches_the_temperature_mixture():
+    """Whole grains (sum over voxels) of a sigma_tau = 0.8 scene: the tau mixture, not the
+    homogeneous model. Tolerance: 5 batch-means standard errors (12 independent scenes)."""
+    sigma_tau, var_u, omega2 = 0.8, 10e-6, 800.0
+    mean, se = batch_means(variance=var_u, omega_var=omega2, temperature_log_sd=sigma_tau)
+    want = _tau_mixture(P, var_u, omega2, sigma_tau)
+    assert np.all(np.abs(mean - want) < 5 * se + 1e-12)
+    assert se.max() < 0.02
+    # the Gauss-Hermite mixture itself: converged, and 1 at p = 0
+    np.testing.assert_allclose(_tau_mixture(P, var_u, omega2, sigma_tau, 120), want, atol=1e-12)
+    homogeneous = models.signal(P, 0.0, var_u, R, omega2)
+    assert np.max(np.abs(mean - homogeneous) / (se + 1e-300)) > 10
+
+
+def test_temperature_scales_both_velocities_of_each_grain():
+    """E[tau] = 1 keeps the variances; E[u^4]/E[u^2]^2 = 3 exp(sigma^2); u^2 and omega^2 correlate.
+
+    Monte Carlo over 2e5 grains; tolerances ~5 standard errors of each moment.
+    """
+    sigma = 0.5
+    traj = idealised_scene(200_000, variance=4e-6, omega_var=900.0, n_frames=2, rng=3,
+                           temperature_log_sd=sigma)
+    u = traj.velocity[0, 0, :, 0]
+    wy, wz = traj.omega[0, 0, :, 1], traj.omega[0, 0, :, 2]
+    assert np.mean(u**2) == pytest.approx(4e-6, rel=0.02)
+    assert np.mean(wy**2) == pytest.approx(900.0, rel=0.02)
+    kurt = np.mean(u**4) / np.mean(u**2) ** 2
+    assert kurt == pytest.approx(3 * np.exp(sigma**2), rel=0.05)
+    # corr(u^2, w_y^2) = Var(tau) / (E[u^4]/E[u^2]^2 - 1) with E[tau^2] = exp(sigma^2)
+    var_tau = np.exp(sigma**2) - 1.0
+    want = var_tau / (3 * np.exp(sigma**2) - 1.0)
+    assert np.corrcoef(u**2, wy**2)[0, 1] == pytest.approx(want, abs=0.02)
+    assert np.corrcoef(wy**2, wz**2)[0, 1] == pytest.approx(want, abs=0.02)
+    assert traj.attrs["temperature_log_sd"] == sigma and "lognormal" in traj.attrs["temperature"]
+
+
+def test_temperature_zero_is_the_homogeneous_scene():
+    a = idealised_scene(500, variance=1e-6, omega_var=100.0, rng=4)
+    b = idealised_scene(500, variance=1e-6, omega_var=100.0, rng=4, temperature_log_sd=0.0)
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(a.omega, b.omega)
+    with pytest.raises(InputError, match="temperature_log_sd"):
+        idealised_scene(10, temperature_log_sd=-0.1)
