@@ -6,6 +6,8 @@ touching each wall (r = R_i + R, R_o - R) and a random bulk between, 46 frames p
 
 - :func:`granmri_core.dem.average.average` with the ``paper`` bar (sphere-box fractions) and the
   ``annulus`` (sphere-shell fractions), particle-samples per second;
+- the spin-resolved (MRI-consistent) sums alone (:func:`granmri_core.dem.spin.spin_partial`,
+  part of ``average``: closed-form ball ∩ slab moments, sequence-weighted rotation moments);
 - baseline: centre binning (each sphere counted whole in the voxel holding its centre, one
   ``np.bincount``), the cheap and wrong alternative the paper's correlation replaced;
 - accuracy: the paper-bar volume-fraction profile of centre binning and of the separable
@@ -24,6 +26,7 @@ import time
 import numpy as np
 
 from granmri_core.dem.average import average
+from granmri_core.dem.spin import spin_partial
 from granmri_core.formats.hdf5 import Geometry, Trajectories
 from granmri_core.geometry.roi import (
     frame_angles,
@@ -34,6 +37,7 @@ from granmri_core.geometry.roi import (
     voxel_overlaps,
     voxel_volumes,
 )
+from granmri_core.simulation.sequence import Sequence
 
 from ._common import fmt, markdown_table, pyplot, save_figure
 
@@ -105,8 +109,11 @@ def run(quick: bool = False) -> str:
         t, prof = _timed(lambda k=kind: average(traj, k, z_center=1.5e-3, progress=False))
         region = make_roi(GEOMETRY, kind, z_center=1.5e-3)
         t_base, base = _timed(lambda r=region: _centre_binning(traj, r))
+        t_spin, _ = _timed(lambda r=region: spin_partial(traj, r, Sequence.bipolar()))
         in_roi = int(np.sum(prof.n_contributions > 0))
-        rows.append([f"average(), {kind}", fmt(t), fmt(ps / t), f"{in_roi} voxels"])
+        rows.append([f"average(), {kind} (with spin-resolved columns)", fmt(t), fmt(ps / t),
+                     f"{in_roi} voxels"])
+        rows.append([f"  of which spin-resolved sums, {kind}", fmt(t_spin), fmt(ps / t_spin), ""])
         rows.append([f"centre binning (baseline), {kind}", fmt(t_base), fmt(ps / t_base), ""])
         profiles[kind] = (prof, base, region)
     prof, base, region = profiles["paper"]

@@ -185,9 +185,9 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
         particles: ``PFGSignal.samples`` (n_sample, n_voxel, n_p) and ``s0_samples``
         (n_sample, n_voxel), with ``signal`` and ``s0`` their sums over samples, so the
         ensemble error of the simulated signal can be had by a jackknife over samples
-        (leave-one-out replicates ``signal - samples[i]``). With ``snr``, the noise is drawn
-        per sample (sigma / sqrt(n_sample) per channel each, so the summed noise of
-        ``signal`` has the stated sigma).
+        (leave-one-out replicates ``signal - samples[i]``). With ``snr``, ``signal`` has the
+        same noise as without ``store_samples`` (same ``rng``), split over the samples into
+        independent parts of sigma / sqrt(n_sample) per channel that sum to it.
     progress : bool, optional
         tqdm progress bar (default: only on a terminal).
 
@@ -520,24 +520,36 @@ def finalise(partial: SimulationPartial, plan: SimulationPlan, rng=None
     if plan.store_samples and per is None:
         raise InputError("partial", "without per-sample sums", "the partials of a "
                          "store_samples plan")
-    for i, c in enumerate(plan.cases):
+    made = []
+    for i, c in enumerate(plan.cases):  # the noise of signal: the same draws with or without
         vol = partial.s0[i]
         a = dict(attrs, case=c)
         sigma = 0.0 if plan.snr is None else float(vol.max()) / plan.snr
+        full = partial.signal[:, i][:, plan.inverse]
+        full[:, plan.negative] = np.conj(full[:, plan.negative])
+        noise = None
+        if plan.snr is not None:
+            noise = sigma * (gen.standard_normal(full.shape)
+                             + 1j * gen.standard_normal(full.shape))
+            full = full + noise
+            a.update(snr=plan.snr,
+                     noise_definition="complex Gaussian, sigma per channel = max(s0) / snr")
+        a["noise_sigma"] = sigma
+        made.append((i, c, full, vol, a, noise, sigma))
+    for i, c, full, vol, a, noise, sigma in made:
         extra = {}
-        if per is None:
-            full = partial.signal[:, i][:, plan.inverse]
-            full[:, plan.negative] = np.conj(full[:, plan.negative])
-            if plan.snr is not None:
-                full = full + sigma * (gen.standard_normal(full.shape)
-                                       + 1j * gen.standard_normal(full.shape))
-        else:
+        if per is not None:
             each = per[:, :, i][:, :, plan.inverse]
             each[:, :, plan.negative] = np.conj(each[:, :, plan.negative])
-            if plan.snr is not None:  # per sample, so that the samples sum to the signal
-                scale = sigma / math.sqrt(each.shape[0])
-                each = each + scale * (gen.standard_normal(each.shape)
-                                       + 1j * gen.standard_normal(each.shape))
+            n_s = each.shape[0]
+            if noise is not None:
+                # split the drawn total into n_s independent parts of sigma / sqrt(n_s) each:
+                # noise / n_s + (sigma / sqrt(n_s)) (e_i - mean e) sums to it, and its parts
+                # are iid N(0, sigma^2 / n_s) per channel
+                e = gen.standard_normal(each.shape) + 1j * gen.standard_normal(each.shape)
+                each = each + noise / n_s + (sigma / math.sqrt(n_s)) * (e - e.mean(axis=0))
+                a["noise_definition"] += ("; split over the samples into independent parts "
+                                          "of sigma / sqrt(n_sample) that sum to it")
             s0s = partial.s0_samples[:, i]
             vol = s0s.sum(axis=0)
             full = each.sum(axis=0)
@@ -545,11 +557,6 @@ def finalise(partial: SimulationPartial, plan: SimulationPlan, rng=None
             a["samples"] = ("per-sample signals (sum over each sample's particles) in dataset "
                             "samples, their p = 0 volumes in s0_samples; signal and s0 are "
                             "their sums over samples")
-        if plan.snr is not None:
-            a.update(snr=plan.snr,
-                     noise_definition="complex Gaussian, sigma per channel = max(s0) / snr"
-                     + ("; drawn per sample, sigma / sqrt(n_sample) each" if extra else ""))
-        a["noise_sigma"] = sigma
         out[c] = PFGSignal(signal=full, p=plan.sequence.p.copy(),
                            position=plan.roi.centres.copy(), s0=vol.copy(), attrs=a, **extra)
     return out if plan.case == "all" else out[plan.cases[0]]

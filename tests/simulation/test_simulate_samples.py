@@ -115,20 +115,25 @@ def test_satellites_store_samples_too(traj):
                                atol=1e-12 * np.abs(one.signal).max())
 
 
-def test_noise_drawn_per_sample_has_the_stated_sigma(traj):
-    """signal - noise-free = sum of 4 per-sample draws of sigma/2: variance sigma^2 per channel.
-
-    ~ 2 x 61 x 12 = 1464 channel values: the sample variance is within 4 sqrt(2/n) = 15 %.
-    """
+def test_noise_is_that_of_the_plain_run_split_into_independent_parts(traj):
+    """signal has the same noise as without samples; its parts per sample are independent
+    N(0, sigma^2 / n_sample) per channel (Monte Carlo: ~4 x 61 x 12 x 2 values, variance
+    within 4 sqrt(2/n) = 10 %, correlation between samples within 4/sqrt(n))."""
     clean = simulate(traj, SEQ, roi="annulus", store_samples=True, progress=False)
     noisy = simulate(traj, SEQ, roi="annulus", store_samples=True, snr=50.0, rng=1,
                      progress=False)
-    np.testing.assert_allclose(noisy.samples.sum(axis=0), noisy.signal, rtol=0, atol=1e-12)
-    noise = (noisy.signal - clean.signal).ravel()
+    plain = simulate(traj, SEQ, roi="annulus", snr=50.0, rng=1, progress=False)
+    np.testing.assert_allclose(noisy.signal, plain.signal, rtol=0,
+                               atol=1e-12 * np.abs(plain.signal).max())
+    np.testing.assert_array_equal(noisy.samples.sum(axis=0), noisy.signal)
     sigma = noisy.attrs["noise_sigma"]
     assert sigma == pytest.approx(clean.s0.max() / 50.0)
-    values = np.r_[noise.real, noise.imag]
-    assert np.mean(values**2) == pytest.approx(sigma**2, rel=4 * math.sqrt(2 / values.size))
+    parts = noisy.samples - clean.samples  # (4, n_voxel, n_p)
+    flat = np.concatenate([parts.real.reshape(4, -1), parts.imag.reshape(4, -1)], axis=1)
+    n = flat.size
+    assert np.mean(flat**2) == pytest.approx(sigma**2 / 4, rel=4 * math.sqrt(2 / n))
+    corr = np.corrcoef(flat)[np.triu_indices(4, 1)]
+    assert np.all(np.abs(corr) < 4 / math.sqrt(flat.shape[1]))
 
 
 def test_cli_stores_samples_by_default_and_not_with_the_flag(traj, tmp_path):
