@@ -146,7 +146,9 @@ def window_ends(chunk: Trajectories, sequence: Sequence
     end = (1.0 - frac) * chunk.position[s, e - 1] + frac * chunk.position[s, e]
     use = (rel <= end_t * (1.0 + 1e-9)).astype(np.float64)
     use /= use.sum(axis=1, keepdims=True)
-    omega = np.einsum("sf,sfpc->spc", use, chunk.omega)
+    n_p = chunk.position.shape[2]
+    omega = np.matmul(use[:, None, :], np.ascontiguousarray(chunk.omega).reshape(n_s, n_f, -1))
+    omega = omega.reshape(n_s, n_p, 3)
     return chunk.position[:, 0], end, omega
 
 
@@ -205,7 +207,7 @@ def spin_partial(chunk: Trajectories, roi: ROI, sequence: Sequence, omega_model:
         plan = RotationPlan(used, sequence)
         frame_w = sequence.frame_weights(used)
         frac = float(np.clip((sequence.end - t[e - 1]) / (t[e] - t[e - 1]), 0.0, 1.0))
-        pos = chunk.position[samples]
+        pos = chunk.position if samples.size == n_s else chunk.position[samples]
         end = (1.0 - frac) * pos[:, e - 1] + frac * pos[:, e]
         beta = frame_angles(end, roi)
         local = rotate_about_z(end, beta)
@@ -216,7 +218,11 @@ def spin_partial(chunk: Trajectories, roi: ROI, sequence: Sequence, omega_model:
             inside &= np.abs(local[..., 0]) < 0.5 * roi.bar_width + radius
             inside &= np.abs(local[..., 2] - roi.z_center) < 0.5 * roi.bar_height + radius
         si, pi = np.nonzero(inside)
-        moved = np.einsum("sfpc,f->spc", pos[:, : e + 1, :, :2], frame_w)[si, pi]
+        # gather the rows' centres at the frames the weights use (a plain take of 3-vectors)
+        moving = np.flatnonzero(frame_w)
+        flat3 = np.ascontiguousarray(chunk.position).reshape(-1, 3)
+        flat = (samples[si][:, None] * n_f + moving[None, :]) * n_p + pi[:, None]
+        moved = np.einsum("nfc,f->nc", np.take(flat3, flat, axis=0)[:, :, :2], frame_w[moving])
         cb, sb = np.cos(beta[si, pi]), np.sin(beta[si, pi])
         a_move = GAMMA_PROTON * (cb * moved[:, 0] - sb * moved[:, 1])
         for start in range(0, si.size, _BLOCK):
