@@ -144,11 +144,16 @@ def window_ends(chunk: Trajectories, sequence: Sequence
     t0, t1 = rel[s, e - 1], rel[s, e]
     frac = np.clip((end_t - t0) / (t1 - t0), 0.0, 1.0)[:, None, None]
     end = (1.0 - frac) * chunk.position[s, e - 1] + frac * chunk.position[s, e]
-    use = (rel <= end_t * (1.0 + 1e-9)).astype(np.float64)
-    use /= use.sum(axis=1, keepdims=True)
-    n_p = chunk.position.shape[2]
-    omega = np.matmul(use[:, None, :], np.ascontiguousarray(chunk.omega).reshape(n_s, n_f, -1))
-    omega = omega.reshape(n_s, n_p, 3)
+    mask = rel <= end_t * (1.0 + 1e-9)  # a prefix of the frames (times increase)
+    counts = mask.sum(axis=1)
+    if np.all(counts == counts[0]):  # the usual case: one frame grid
+        omega = chunk.omega[:, : int(counts[0])].mean(axis=1)
+    else:
+        use = mask / counts[:, None]
+        n_p = chunk.position.shape[2]
+        omega = np.matmul(use[:, None, :],
+                          np.ascontiguousarray(chunk.omega).reshape(n_s, n_f, -1))
+        omega = omega.reshape(n_s, n_p, 3)
     return chunk.position[:, 0], end, omega
 
 
