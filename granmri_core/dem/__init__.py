@@ -3,6 +3,7 @@
 - :mod:`.dump_reader` - LAMMPS/LIGGGHTS text dump frames.
 - :mod:`.dump` - dumps to trajectory files (windows of frames).
 - :mod:`.average` - volume-fraction-weighted direct averages (:class:`DEMProfile`).
+- :mod:`.spin` - spin-resolved (MRI-consistent) voxel cumulants: the kappa2 an MRI of the run sees.
 """
 
 from .average import DEMProfile, average
