@@ -361,6 +361,7 @@ def _plot(plot):
     axes[1].axhline(1, color="k", lw=0.8)
     axes[0].set(xlabel="log-sd of agitation τ", ylabel="median relative error (%)",
                 title="bias on heterogeneous scenes (pooled)")
+    axes[0].set_yscale("symlog", linthresh=10.0)  # the joint fit's bias is 10x the others
     axes[1].set(xlabel="log-sd of agitation τ", ylabel="sd of z = (est − truth)/err",
                 yscale="log", title="error-bar calibration")
     axes[0].legend(fontsize=7, ncol=2)
