@@ -45,26 +45,34 @@ def require(module: str, what: str):
                          f"{INSTRUMENTS_EXTRA} to read {what}") from None
 
 
-def kspace_to_profile(kspace: np.ndarray, centre: int | None = None) -> np.ndarray:
+def kspace_to_profile(kspace: np.ndarray, centre: float | None = None) -> np.ndarray:
     """Profiles of readouts along the last axis (module convention).
 
     Parameters
     ----------
     kspace : ndarray, complex, shape (..., N)
-        Readout samples; sample ``centre`` is k = 0 (default N // 2).
-    centre : int, optional
+        Readout samples; sample ``centre`` (fractional allowed, e.g. a digital-filter group
+        delay) is k = 0 (default N // 2).
+    centre : float, optional
         Index of the echo centre.
 
     Returns
     -------
     ndarray, complex128, shape (..., N)
         rho_n at x_n = (n - N // 2) FOV / N.
+
+    Notes
+    -----
+    An echo centre c other than N // 2 multiplies the centred profile by
+    exp(2 pi i (c - N // 2) x / FOV) (shift theorem); it is divided out.
     """
     n = kspace.shape[-1]
-    if centre is not None and centre != n // 2:
-        kspace = np.roll(kspace, n // 2 - centre, axis=-1)
     shifted = np.fft.ifftshift(kspace, axes=-1)
-    return np.fft.fftshift(np.fft.ifft(shifted, axis=-1), axes=-1)
+    profile = np.fft.fftshift(np.fft.ifft(shifted, axis=-1), axes=-1)
+    if centre is not None and centre != n // 2:
+        ramp = np.exp(-2j * np.pi * (centre - n // 2) * (np.arange(n) - n // 2) / n)
+        profile = profile * ramp
+    return profile
 
 
 def read_positions(n: int, fov: float, offset: float = 0.0) -> np.ndarray:

@@ -40,10 +40,15 @@ from ..errors import FileFormatError, InputError
 from ..signal.models import GAMMA_PROTON
 from .hdf5 import PFGSignal
 
-__all__ = ["FORMATS", "P_UNITS", "POSITION_UNITS", "read_signal_export"]
+__all__ = ["ALL_FORMATS", "FORMATS", "INSTRUMENT_FORMATS", "P_UNITS", "POSITION_UNITS",
+           "detect_format", "read_lab_signal", "read_signal_export"]
 
 #: Supported export formats (also the file extensions recognised).
 FORMATS = ("npz", "mat", "csv")
+#: Instrument formats: Bruker ParaVision scan folders, Bruker TopSpin experiment folders,
+#: ISMRMRD / MRD files (:mod:`.paravision`, :mod:`.topspin`, :mod:`.mrd`).
+INSTRUMENT_FORMATS = ("paravision", "topspin", "mrd")
+ALL_FORMATS = FORMATS + INSTRUMENT_FORMATS
 #: Accepted units of p and their factor to s/m.
 P_UNITS = {"s/m": 1.0, "s/mm": 1e3}
 #: Accepted units of position and their factor to m.
@@ -119,6 +124,76 @@ def read_signal_export(path: str | os.PathLike, *, fmt: str | None = None,
         signal.attrs["implied_g_max_T_per_m"] = float(
             np.max(np.abs(signal.p)) / (GAMMA_PROTON * meta["delta_s"] * meta["Delta_s"]))
     return signal
+
+
+def detect_format(path: str | os.PathLike) -> str:
+    """The format of ``path``: an instrument folder or file by its content, else the extension.
+
+    Raises
+    ------
+    InputError
+        For a folder that is neither a ParaVision nor a TopSpin folder, or an unknown
+        extension.
+    """
+    from .mrd import is_mrd_file
+    from .paravision import is_scan_folder
+    from .topspin import is_topspin_folder
+
+    path = Path(path)
+    if is_scan_folder(path):
+        return "paravision"
+    if is_topspin_folder(path):
+        return "topspin"
+    if path.suffix.lower() in (".h5", ".hdf5", ".mrd") and is_mrd_file(path):
+        return "mrd"
+    if path.is_dir():
+        raise InputError("input", str(path), "a ParaVision scan folder (acqp, method, fid or "
+                         "rawdata.job0) or a TopSpin experiment folder (acqus, acqu2s, ser)")
+    return _format_of(path, None)
+
+
+def read_lab_signal(path: str | os.PathLike, *, fmt: str | None = None,
+                    attrs: dict[str, Any] | None = None, **options) -> PFGSignal:
+    """Read any supported lab file (exports and instrument data) into a :class:`PFGSignal`.
+
+    Parameters
+    ----------
+    path : path-like
+        Export file, ParaVision scan folder, TopSpin folder or ISMRMRD file (read only).
+    fmt : str, optional
+        One of :data:`ALL_FORMATS`; default :func:`detect_format`.
+    attrs : dict, optional
+        Metadata for the signal.
+    **options
+        Keyword arguments of the reader: :func:`read_signal_export` (``p_units``,
+        ``position_units``), :func:`~.paravision.read_paravision`,
+        :func:`~.topspin.read_topspin` or :func:`~.mrd.read_mrd`.
+
+    Raises
+    ------
+    InputError, FileFormatError
+        As the reader does; an option the format does not take is an InputError.
+    """
+    if fmt is not None and fmt not in ALL_FORMATS:
+        raise InputError("format", fmt, "one of " + ", ".join(ALL_FORMATS))
+    fmt = fmt or detect_format(path)
+    if fmt in FORMATS:
+        reader = read_signal_export
+        options = {"fmt": fmt, **options}
+    elif fmt == "paravision":
+        from .paravision import read_paravision as reader
+    elif fmt == "topspin":
+        from .topspin import read_topspin as reader
+    else:
+        from .mrd import read_mrd as reader
+    import inspect
+
+    accepted = inspect.signature(reader).parameters
+    for key, value in options.items():
+        if key not in accepted and value not in (None, False):
+            raise InputError(key, value, f"an option of another format (not read by {fmt})")
+    options = {k: v for k, v in options.items() if k in accepted}
+    return reader(path, attrs=attrs, **options)
 
 
 # --------------------------------------------------------------------------- arguments

@@ -520,7 +520,7 @@ def _profile(scan: _Scan, kspace: np.ndarray):
     src = scan.src
     n = kspace.shape[1]
     echo = scan.floats("PVM_EchoPosition")
-    centre = n // 2 if echo is None else int(round(n * float(echo[0]) / 100.0))
+    centre = n // 2 if echo is None else n * float(echo[0]) / 100.0
     if not 0 <= centre < n:
         raise FileFormatError("PVM_EchoPosition", scan.raw("PVM_EchoPosition"),
                               "a percentage in [0, 100)", src)
