@@ -254,7 +254,8 @@ def read_paravision(path: str | os.PathLike, *, grad_param: str | None = None,
     method_name = scan.text("Method") or scan.text("ACQ_method") or "unknown"
     p, gradient, meta = _p_values(scan, method_name, grad_param, grad_units, g_max, delta, Delta,
                                   delta_param, Delta_param)
-    raw_file, kspace, scans_meta = _read_raw(folder, scan, len(p), q_loop, src)
+    raw_file, kspace, scans_meta = _read_raw(folder, scan, len(p), meta["field"], q_loop,
+                                             src)
     if scan.text("AQ_mod") == "qsim":
         kspace = np.conj(kspace)
     profile, position, pos_meta = _profile(scan, kspace)
@@ -340,7 +341,7 @@ def _p_values(scan: _Scan, method_name: str, grad_param, grad_units, g_max, delt
                                     field=grad_param, src=src)
         rule = (f"p = {grad_param} [s/m]" if grad_units == "s/m" else
                 f"p = gamma * {grad_param} [{grad_units}] * delta * Delta")
-        meta.update(delta_s=d, Delta_s=D, g_max=gm, rule=rule)
+        meta.update(delta_s=d, Delta_s=D, g_max=gm, rule=rule, field=grad_param)
         return p, gradient, meta
     if method_name.split(":")[-1].upper() == "FLOWMAP":
         mode = scan.text("FlowMode")
@@ -370,7 +371,7 @@ def _p_values(scan: _Scan, method_name: str, grad_param, grad_units, g_max, delt
         res_v = res[col] if res.size == frac.shape[1] and res.size > 1 else res[0]
         resolution = positive_scalar("FlowResolution", res_v, src, 1e-2)
         p = fractions * math.pi / resolution
-        meta.update(delta_s=delta, Delta_s=Delta,
+        meta.update(delta_s=delta, Delta_s=Delta, field="FlowEncGradMatrix",
                     rule="p = FlowEncGradMatrix[:, dir] * pi / FlowResolution")
         return p, None, meta
     if scan.where("PVM_DwGradAmp") is not None:
@@ -386,7 +387,7 @@ def _p_values(scan: _Scan, method_name: str, grad_param, grad_units, g_max, delt
                                   "(Hz/mm) giving g_max, or --gmax-mT-per-m", src)
         p, gradient = gradient_to_p(amp, "%", g_max=gm, delta=d, Delta=D,
                                     field="PVM_DwGradAmp", src=src)
-        meta.update(delta_s=d, Delta_s=D, g_max=gm,
+        meta.update(delta_s=d, Delta_s=D, g_max=gm, field="PVM_DwGradAmp",
                     rule="p = gamma * PVM_DwGradAmp/100 * g_max * PVM_DwGradDur * "
                     "PVM_DwGradSep, g_max = PVM_GradCalConst / (gamma/2pi)")
         return p, gradient, meta
@@ -429,7 +430,8 @@ def _pick_raw(folder: Path, scan: _Scan) -> Path:
                           scan.src)
 
 
-def _read_raw(folder: Path, scan: _Scan, n_step: int, q_loop: str | None, src: str):
+def _read_raw(folder: Path, scan: _Scan, n_step: int, field: str, q_loop: str | None,
+              src: str):
     raw = _pick_raw(folder, scan)
     dtype, word_meta = _word_type(scan, raw.name)
     acq_size = scan.int_list("ACQ_size")
@@ -455,12 +457,12 @@ def _read_raw(folder: Path, scan: _Scan, n_step: int, q_loop: str | None, src: s
         found = [k for k, n in loops.items() if n == n_step]
         if not found:
             counts = ", ".join(f"{names[k]} = {n}" for k, n in loops.items())
-            raise FileFormatError("gradient list", f"{n_step} values",
+            raise FileFormatError(field, f"{n_step} values",
                                   f"one value per scan of the step loop ({counts}; "
                                   f"{n_scan} scans)", src)
         q_loop = found[0] if len(found) == 1 else max(found, key=lambda k: loops[k])
     if loops[q_loop] != n_step:
-        raise FileFormatError("gradient list", f"{n_step} values",
+        raise FileFormatError(field, f"{n_step} values",
                               f"{loops[q_loop]} = {names[q_loop]}, the number of scans in the "
                               "step loop", src)
     for k, n in loops.items():
