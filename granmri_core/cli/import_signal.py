@@ -139,13 +139,13 @@ def _instrument_options(args: argparse.Namespace) -> dict:
     offset = _signed("--read-offset-mm", args.read_offset_mm)
     opts["offset"] = None if offset is None else offset * 1e-3
     if args.p_list is not None:
-        from ..formats.topspin import _read_list
+        from ..formats._instrument import read_number_list
 
         factor = P_UNITS[args.p_units or "s/m"]
         path = Path(args.p_list)
         if not path.is_file():
             raise InputError("--p-list", args.p_list, "an existing text file of p values")
-        opts["p_list"] = _read_list(path, path.name, str(path)) * factor
+        opts["p_list"] = read_number_list(path, path.name, str(path)) * factor
     return opts
 
 

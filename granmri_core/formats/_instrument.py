@@ -17,6 +17,7 @@ from __future__ import annotations
 import importlib
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,8 @@ from ..errors import FileFormatError, InputError
 from ..signal.models import GAMMA_PROTON
 
 __all__ = ["GRADIENT_UNITS", "INSTRUMENTS_EXTRA", "gradient_to_p", "kspace_to_profile",
-           "positive_scalar", "provenance_json", "read_positions", "require"]
+           "positive_scalar", "provenance_json", "read_number_list", "read_positions",
+           "require"]
 
 #: The pip extra that installs the instrument libraries.
 INSTRUMENTS_EXTRA = 'pip install "granmri[instruments]"'
@@ -141,3 +143,21 @@ def provenance_json(entries: dict[str, Any]) -> str:
             return value
         return str(value)
     return json.dumps({k: plain(v) for k, v in entries.items()}, sort_keys=True)
+
+
+def read_number_list(path: Path, name: str, src: str) -> np.ndarray:
+    """Numbers of a text list (one or more per line; ``#`` starts a comment)."""
+    values = []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        text = line.split("#", 1)[0].strip()
+        if not text:
+            continue
+        try:
+            values.extend(float(v) for v in text.replace(",", " ").split())
+        except ValueError:
+            raise FileFormatError(name, text, f"numbers, one per line (line {lineno})",
+                                  src) from None
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0 or not np.all(np.isfinite(arr)):
+        raise FileFormatError(name, f"{arr.size} values", "finite numbers, one per line", src)
+    return arr

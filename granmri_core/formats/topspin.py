@@ -35,6 +35,7 @@ from ._instrument import (
     gradient_to_p,
     kspace_to_profile,
     provenance_json,
+    read_number_list,
     read_positions,
     require,
 )
@@ -171,7 +172,7 @@ def read_topspin(path: str | os.PathLike, *, fov: float | None = None,
     if not gpath.is_file():
         raise FileFormatError(gname, "missing", "the gradient list (one value per line, "
                               f"{grad_units}); or give --grad-file", src)
-    gvalues = _read_list(gpath, gname, src)
+    gvalues = read_number_list(gpath, gname, src)
     used[gname] = gvalues
     if gvalues.size != n_step:
         raise FileFormatError(gname, f"{gvalues.size} values", f"{n_step} = acqu2s TD, the "
@@ -256,20 +257,3 @@ def _array_item(table: dict, key: str, index: int, name: str, src: str) -> float
         return float(values[index])
     except (TypeError, ValueError, IndexError):
         raise FileFormatError(name, "missing", "a number", src) from None
-
-
-def _read_list(path: Path, name: str, src: str) -> np.ndarray:
-    values = []
-    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-        text = line.split("#", 1)[0].strip()
-        if not text:
-            continue
-        try:
-            values.extend(float(v) for v in text.replace(",", " ").split())
-        except ValueError:
-            raise FileFormatError(name, text, f"numbers, one per line (line {lineno})",
-                                  src) from None
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.size == 0 or not np.all(np.isfinite(arr)):
-        raise FileFormatError(name, f"{arr.size} values", "finite numbers, one per line", src)
-    return arr

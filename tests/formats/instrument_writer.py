@@ -15,8 +15,8 @@ import numpy as np
 
 from granmri_core.signal.models import GAMMA_PROTON
 
-__all__ = ["Enum", "Struct", "analytic_kspace", "dw_grad", "flowmap_grad", "jcamp_text", "write_jcamp",
-           "write_scan"]
+__all__ = ["Enum", "Struct", "analytic_kspace", "dw_grad", "flowmap_grad", "jcamp_text",
+           "write_jcamp", "write_mrd", "write_scan", "write_topspin"]
 
 GAMMA_BAR = GAMMA_PROTON / (2 * math.pi)
 
@@ -206,3 +206,92 @@ def flowmap_grad(n_step: int, resolution: float, direction: int = 0) -> tuple[di
               "FlowEncGradMatrix": matrix, "FlowResolution": res,
               "FlowRange": res * n_step / 2, "FlowEncGradientAmp": 50.0}
     return params, frac * np.pi / resolution
+
+
+def write_topspin(folder: Path, voxel_signal: np.ndarray, x_rel: np.ndarray, *, fov: float,
+                  grad_G_per_cm: np.ndarray, p30_us: float, d20_s: float, n_read: int,
+                  dtypa: int = 0, big: bool = False, grpdly: float = 0.0,
+                  sw_h: float = 100000.0, difflist: bool = True) -> dict:
+    """A TopSpin experiment folder written with nmrglue's writer, FIDs padded to 1024 bytes.
+
+    The digital filter is imitated by delaying the echo by ``grpdly`` points.
+    """
+    import nmrglue as ng
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    n_step = voxel_signal.shape[1]
+    kspace = analytic_kspace(voxel_signal, x_rel, n_read, fov, centre=n_read // 2 + grpdly)
+    item = 8 if dtypa == 2 else 4
+    per_block = 1024 // (2 * item)  # complex points per 1024-byte block
+    n_pad = -(-n_read // per_block) * per_block
+    scale = 1.0 if dtypa == 2 else 2.0**28 / float(np.max(np.abs(kspace)))
+    data = np.zeros((n_step, n_pad), dtype=np.complex128)
+    data[:, :n_read] = kspace * scale
+    if dtypa != 2:
+        data = np.round(data.real) + 1j * np.round(data.imag)
+    p_list = [0.0] * 64
+    p_list[30] = p30_us
+    d_list = [0.0] * 64
+    d_list[20] = d20_s
+    core = ["##TITLE= Parameter file, TOPSPIN\t\tVersion 4.1.4", "##JCAMPDX= 5.0",
+            "##DATATYPE= Parameter Values", "##NPOINTS= 0", "##ORIGIN= Bruker BioSpin GmbH",
+            "##OWNER= nmrsu"]
+    acqus = {"_coreheader": core, "_comments": ["$$ 2026-12-18 08:00:00.000 +0000  nmrsu"],
+             "TD": 2 * n_read, "AQ_mod": 3, "BYTORDA": int(big), "DTYPA": dtypa,
+             "P": p_list, "D": d_list, "SW_h": sw_h, "GRPDLY": grpdly if grpdly else -1,
+             "DECIM": 1, "DSPFVS": 20, "PULPROG": "dstebpgp3s", "GPZ": [0.0] * 32,
+             "NS": 8, "RG": 101.0}
+    acqu2s = {"_coreheader": core, "_comments": [], "TD": n_step, "AQ_mod": 0,
+              "BYTORDA": int(big), "DTYPA": dtypa}
+    dic = {"acqus": acqus, "acqu2s": acqu2s}
+    ng.bruker.write(str(folder), dic, data, overwrite=True, write_prog=False,
+                    big=big, isfloat=dtypa == 2)
+    if difflist:
+        (folder / "difflist").write_text("".join(f"{g:.8g}\n" for g in grad_G_per_cm))
+    return {"scale": scale, "n_pad": n_pad}
+
+
+def write_mrd(path: Path, voxel_signal: np.ndarray, x_rel: np.ndarray, *, fov: float,
+              n_read: int, n_recon: int, p: np.ndarray, offset: float = 0.0,
+              counter: str = "repetition", order=None, noise_scan: bool = True) -> None:
+    """An ISMRMRD file written with the ismrmrd library: one acquisition per step, p in
+    user_float[0], the step index in ``counter``; a noise acquisition first."""
+    import ismrmrd
+    import ismrmrd.xsd as xsd
+
+    n_step = voxel_signal.shape[1]
+    kspace = analytic_kspace(voxel_signal, x_rel, n_read, fov).astype(np.complex64)
+    fov_mm = fov * 1e3
+    enc = xsd.encodingType(
+        encodedSpace=xsd.encodingSpaceType(
+            matrixSize=xsd.matrixSizeType(x=n_read, y=1, z=1),
+            fieldOfView_mm=xsd.fieldOfViewMm(x=fov_mm, y=10.0, z=10.0)),
+        reconSpace=xsd.encodingSpaceType(
+            matrixSize=xsd.matrixSizeType(x=n_recon, y=1, z=1),
+            fieldOfView_mm=xsd.fieldOfViewMm(x=fov_mm * n_recon / n_read, y=10.0, z=10.0)),
+        encodingLimits=xsd.encodingLimitsType(
+            repetition=xsd.limitType(minimum=0, maximum=n_step - 1, center=0)),
+        trajectory=xsd.trajectoryType.CARTESIAN)
+    header = xsd.ismrmrdHeader(
+        experimentalConditions=xsd.experimentalConditionsType(H1resonanceFrequency_Hz=300000000),
+        encoding=[enc])
+    dset = ismrmrd.Dataset(str(path), "dataset", create_if_needed=True)
+    dset.write_xml_header(xsd.ToXML(header))
+    if noise_scan:
+        noise = ismrmrd.Acquisition.from_array(np.zeros((1, n_read), dtype=np.complex64))
+        noise.set_flag(ismrmrd.ACQ_IS_NOISE_MEASUREMENT)
+        dset.append_acquisition(noise)
+    steps = range(n_step) if order is None else order
+    for i in steps:
+        acq = ismrmrd.Acquisition.from_array(kspace[i][None, :])
+        acq.center_sample = n_read // 2
+        acq.read_dir[:] = (0.0, 1.0, 0.0)
+        acq.position[:] = (5.0, offset * 1e3, 0.0)
+        if counter.startswith("user"):
+            acq.idx.user[int(counter[4:])] = i
+        else:
+            setattr(acq.idx, counter, i)
+        acq.user_float[0] = p[i]
+        dset.append_acquisition(acq)
+    dset.close()

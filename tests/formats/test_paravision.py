@@ -142,7 +142,8 @@ def test_qsim_conjugation_is_what_makes_it_right(tmp_path):
     wrong = read_paravision(folder)
     # without the conjugation the profile is mirrored about the FOV centre and conjugated
     mirror = (N_VOX - np.arange(N_VOX)) % N_VOX
-    np.testing.assert_allclose(scaled(wrong, info), np.conj(sig[mirror]), atol=tolerance(info, "int32"))
+    np.testing.assert_allclose(scaled(wrong, info), np.conj(sig[mirror]),
+                               atol=tolerance(info, "int32"))
 
 
 def test_flip_velocity_negates_p(tmp_path):
