@@ -2,7 +2,10 @@
 
 - :mod:`.hdf5` - :class:`PFGSignal` (S(y, p)), :class:`Trajectories` with their
   :class:`Geometry`; validated readers and atomic writers.
-- :mod:`.lab_exports` - ``.npz`` / ``.mat`` / long CSV exports of measured signals.
+- :mod:`.lab_exports` - ``.npz`` / ``.mat`` / long CSV exports of measured signals, and the
+  format detection of every lab input (:func:`read_lab_signal`).
+- :mod:`.paravision`, :mod:`.topspin`, :mod:`.mrd` - instrument data: Bruker ParaVision scan
+  folders, Bruker TopSpin PFG folders, ISMRMRD files (the ``instruments`` extra).
 """
 
 from .hdf5 import (
@@ -16,13 +19,15 @@ from .hdf5 import (
     write_signal,
     write_trajectories,
 )
-from .lab_exports import read_signal_export
+from .lab_exports import detect_format, read_lab_signal, read_signal_export
 
 __all__ = [
     "SCHEMA_VERSION",
     "Geometry",
     "PFGSignal",
     "Trajectories",
+    "detect_format",
+    "read_lab_signal",
     "read_signal",
     "read_signal_export",
     "read_trajectories",
