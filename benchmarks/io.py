@@ -13,6 +13,12 @@ omegax omegay omegaz radius``, LAMMPS's default ``%g`` floats with a trailing sp
 
 Parse and baseline are timed interleaved, best of 3 (best_times), as the machine is shared.
 
+Instrument import (issue 17): a 256-voxel x 64-step dataset as a ParaVision scan folder (PV 6
+``fid``, int32, 1024-byte blocks), a TopSpin folder (``ser``, int32) and an ISMRMRD file, each read
+into a PFGSignal (parameters, binary data, FFT along read), against reading the same signal
+from ``.npz`` (:func:`granmri_core.formats.lab_exports.read_signal_export`), interleaved best of 7.
+The datasets are written by the test suite's writer (``tests/formats/instrument_writer.py``).
+
 Run alone with ``python -m benchmarks.io [--quick]``.
 """
 
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import io as _io
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -83,6 +90,43 @@ def _timed(func, *args, **kw) -> float:
     return time.perf_counter() - start
 
 
+def _instrument_rows(tmp: Path) -> tuple[list[list[str]], float, float]:
+    """Import times of a 256 x 64 dataset per instrument format and of the same .npz."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "formats"))
+    import instrument_writer as writer
+
+    from granmri_core.formats.lab_exports import read_signal_export
+    from granmri_core.formats.mrd import read_mrd
+    from granmri_core.formats.paravision import read_paravision
+    from granmri_core.formats.topspin import read_topspin
+    from granmri_core.signal.models import GAMMA_PROTON
+    from granmri_core.signal.models import signal as model_signal
+
+    n_vox, n_step, voxel = 256, 64, 127e-6
+    p = np.linspace(-300.0, 300.0, n_step)
+    pos = voxel * np.arange(n_vox)
+    sig = 1000.0 * model_signal(p[None, :], np.linspace(0, 0.04, n_vox)[:, None], 2e-5)
+    np.savez(tmp / "same.npz", signal=sig, p=p, position=pos)
+    writer.write_scan(tmp / "pv", sig, pos, grad=writer.dw_grad(p, 1e-3, 3e-3), n_read=n_vox,
+                      voxel=voxel, word="int32", loop="NI")
+    x_rel = (np.arange(n_vox) - n_vox // 2) * voxel
+    writer.write_topspin(tmp / "ts", sig, x_rel, fov=n_vox * voxel, n_read=n_vox,
+                         grad_G_per_cm=p / (GAMMA_PROTON * 1e-3 * 3e-3) * 100, p30_us=500.0,
+                         d20_s=3e-3)
+    writer.write_mrd(tmp / "scan.h5", sig, x_rel, fov=n_vox * voxel, n_read=n_vox,
+                     n_recon=n_vox, p=p)
+    calls = [lambda: read_signal_export(tmp / "same.npz"),
+             lambda: read_paravision(tmp / "pv"),
+             lambda: read_topspin(tmp / "ts", fov=n_vox * voxel),
+             lambda: read_mrd(tmp / "scan.h5", p_user_float=0)]
+    t_npz, t_pv, t_ts, t_mrd = best_times(calls, repeat=7)
+    rows = [["baseline: same signal from .npz", fmt(t_npz), "1.0"],
+            ["ParaVision scan folder (fid, int32)", fmt(t_pv), fmt(t_pv / t_npz)],
+            ["TopSpin folder (ser, int32)", fmt(t_ts), fmt(t_ts / t_npz)],
+            ["ISMRMRD file (64 acquisitions)", fmt(t_mrd), fmt(t_mrd / t_npz)]]
+    return rows, max(t_pv, t_ts, t_mrd), t_npz
+
+
 def run(quick: bool = False) -> str:
     """Measure, print the table, write ``results/io.png``; return Markdown."""
     rng = np.random.default_rng(0)
@@ -104,11 +148,16 @@ def run(quick: bool = False) -> str:
             rows.append([f"import_dump, compression {comp}", fmt(t), fmt(mb / t),
                          f"{out.stat().st_size / 1e6:.0f} MB"])
             out.unlink()
+        inst_rows, t_worst, t_npz = _instrument_rows(Path(tmp))
     speedup = t_base / t_parse
     table = markdown_table(["step", "time (s)", "MB/s", "output"], rows, align="lrrr")
     note = (f"Dump: {mb:.0f} MB text, {n_frame} frames x {n_atom} atoms, 12 columns (%g). "
             f"Parsing is {speedup:.1f}x the numpy.loadtxt baseline.")
-    print(table, note, sep="\n")
+    inst_table = markdown_table(["import of 256 voxels x 64 steps", "time (s)", "x npz"],
+                                inst_rows, align="lrr")
+    inst_note = (f"Slowest instrument import {t_worst:.3f} s (target <= 0.5 s: "
+                 f"{'met' if t_worst <= 0.5 else 'NOT met'}); .npz baseline {t_npz:.4f} s.")
+    print(table, note, inst_table, inst_note, sep="\n")
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3))
     labels = [r[0] for r in rows]
@@ -118,7 +167,9 @@ def run(quick: bool = False) -> str:
     image = save_figure(fig, "io.png")
     return "\n\n".join(["## DEM dump import",
                         "Baseline measured in the same run on the same file.", table, note,
-                        f"![io]({image.name})"])
+                        f"![io]({image.name})", "## Instrument data import",
+                        "Baseline (.npz of the same signal) measured in the same run.",
+                        inst_table, inst_note])
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -127,8 +127,7 @@ def read_mrd(path: str | os.PathLike, *, counter: str = "repetition",
                                   "header with encoding[0] encodedSpace and reconSpace",
                                   src) from None
         try:
-            n_acq = dset.number_of_acquisitions()
-            acqs = [dset.read_acquisition(i) for i in range(n_acq)]
+            acqs = _read_acquisitions(ismrmrd, path, dataset)
         except Exception as err:
             raise FileFormatError("data", f"unreadable ({_reason(err)})", "ISMRMRD "
                                   "acquisitions", src) from None
@@ -207,6 +206,23 @@ def read_mrd(path: str | os.PathLike, *, counter: str = "repetition",
         if err.field.startswith("attrs."):
             raise
         raise FileFormatError(err.field, err.value, err.expected, source=src) from None
+
+
+def _read_acquisitions(ismrmrd, path, dataset: str) -> list:
+    """All acquisitions, read in one HDF5 call (``Dataset.read_acquisition`` reads the compound
+    records one at a time, ~10 ms each); headers decoded by ``ismrmrd.Acquisition`` and data
+    laid out as ``read_acquisition`` does (channels x samples, complex64)."""
+    import h5py
+
+    with h5py.File(path, "r") as h5:
+        records = h5[dataset]["data"][()]
+    acqs = []
+    for rec in records:
+        acq = ismrmrd.Acquisition(rec["head"])
+        acq.data[:] = rec["data"].view(np.complex64).reshape(acq.active_channels,
+                                                             acq.number_of_samples)
+        acqs.append(acq)
+    return acqs
 
 
 def _reason(err: Exception) -> str:
