@@ -314,3 +314,29 @@ def test_cli_custom_method_and_detection(tmp_path, capsys):
                  "GranGradList", "--grad-units", "mT/m", "--delta-ms", "2",
                  "--Delta-ms", "3"]) == 0
     np.testing.assert_allclose(read_signal(out2).p, 2 * p, rtol=1e-9)
+
+
+@pytest.mark.parametrize("target", ["acqp", "method"])
+def test_mutated_parameter_files_fail_cleanly(tmp_path, target):
+    """Damaged parameter text: a clean GranmriError or a valid signal, never another exception."""
+    from granmri_core.errors import GranmriError
+
+    folder, sig, p, info, opts = build(tmp_path, "pv6-int32-le-dw-NI")
+    path = folder / target
+    text = path.read_text()
+    rng = np.random.default_rng(7)
+    junk = ["(", ")", "<", ">", "=", "##$", "\n", " ", "-1", "1e999", "nan", "@3*(", ",", "x"]
+    outcomes = set()
+    for _ in range(25):
+        chars = list(text)
+        for _ in range(rng.integers(1, 4)):
+            at = int(rng.integers(0, len(chars)))
+            chars[at:at + int(rng.integers(0, 6))] = junk[int(rng.integers(len(junk)))]
+        path.write_text("".join(chars))
+        try:
+            read_paravision(folder)
+            outcomes.add("ok")
+        except GranmriError as err:
+            assert "\n" not in str(err)
+            outcomes.add("refused")
+    assert "refused" in outcomes
