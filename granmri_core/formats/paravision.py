@@ -9,8 +9,9 @@ per gradient step nor for custom methods.
 
 Raw data
     Word type ``GO_raw_data_format`` (``GO_32BIT_SGN_INT``, ``GO_16BIT_SGN_INT``,
-    ``GO_32BIT_FLOAT``); PV 360 (no GO_* parameters): ``ACQ_ScanPipeJobSettings``
-    storage type, else ``ACQ_word_size`` (``_32_BIT``, ``_16_BIT``). Byte order ``BYTORDA``.
+    ``GO_32BIT_FLOAT``); for ``rawdata.jobN`` first the ``ACQ_ScanPipeJobSettings`` storage type;
+    PV 360 (no GO_* parameters) else ``ACQ_word_size`` (``_32_BIT``, ``_16_BIT``), the order
+    brukerapi's ``properties_rawdata_core.json`` uses. Byte order ``BYTORDA``.
     Interleaved real/imaginary words, ``ACQ_size[0]`` of them per scan (PV 360: ``ACQ_jobs[0][0]``);
     with ``GO_block_size = Standard_KBlock_Format`` each scan is padded to a multiple of
     1024 bytes. Scans = prod(``ACQ_size[1:]``) x ``NI`` x ``NR`` (PV 360: checked against the
@@ -403,15 +404,15 @@ def _word_type(scan: _Scan, raw_name: str) -> tuple[np.dtype, str]:
     if order_text not in _BYTE_ORDERS:
         raise FileFormatError("BYTORDA", order_text or "missing", "little or big", src)
     order = _BYTE_ORDERS[order_text]
-    if raw_name == "fid" and scan.where("GO_raw_data_format") is not None:
-        key, table = "GO_raw_data_format", _GO_TYPES
-        value = scan.text(key)
-    elif scan.where("ACQ_ScanPipeJobSettings") is not None:
+    if raw_name.startswith("rawdata.job") and scan.where("ACQ_ScanPipeJobSettings") is not None:
         settings = scan.get("ACQ_ScanPipeJobSettings")
         first = settings[0] if isinstance(settings, list) and settings and \
             isinstance(settings[0], list) else settings
         key, table = "ACQ_ScanPipeJobSettings", _STORE_TYPES
         value = str(first[1]) if isinstance(first, list) and len(first) > 1 else str(first)
+    elif scan.where("GO_raw_data_format") is not None:
+        key, table = "GO_raw_data_format", _GO_TYPES
+        value = scan.text(key)
     else:
         key, table = "ACQ_word_size", _WORD_SIZES
         value = scan.text(key)

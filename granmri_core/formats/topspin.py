@@ -137,6 +137,11 @@ def read_topspin(path: str | os.PathLike, *, fov: float | None = None,
 
     td = _int(par(acqus, "acqus", "TD", "points per readout"), "acqus:TD", src)
     n_step = _int(par(acqu2s, "acqu2s", "TD", "the number of gradient steps"), "acqu2s:TD", src)
+    aq_mod = acqus.get("AQ_mod", 3)
+    used["acqus:AQ_mod"] = aq_mod
+    if aq_mod not in (1, 3):
+        raise FileFormatError("acqus:AQ_mod", aq_mod, "1 (qsim) or 3 (DQD): complex "
+                              "readouts (qf and qseq data are real)", src)
     dtypa = acqus.get("DTYPA", 0)
     used["acqus:DTYPA"] = dtypa
     if dtypa not in _DTYPA:

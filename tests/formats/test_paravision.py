@@ -340,3 +340,16 @@ def test_mutated_parameter_files_fail_cleanly(tmp_path, target):
             assert "\n" not in str(err)
             outcomes.add("refused")
     assert "refused" in outcomes
+
+
+def test_pv360_storage_type_of_the_job_settings_wins(tmp_path):
+    # PV 360: ACQ_word_size is the acquisition word; the stored one is the job's storageDataType
+    from instrument_writer import Enum, Struct
+
+    settings = [Struct((Enum("STORE_raw"), Enum("STORE_32bit_signed"), 0, 0))]
+    folder, sig, p, info, _ = build(tmp_path, "pv360-int32-le-dw-NR",
+                                    extra_acqp={"ACQ_word_size": Enum("_16_BIT"),
+                                                "ACQ_ScanPipeJobSettings": settings})
+    out = read_paravision(folder)
+    assert out.attrs["import_word_type"].startswith("ACQ_ScanPipeJobSettings=STORE_32bit")
+    np.testing.assert_allclose(scaled(out, info), sig, atol=tolerance(info, "int32"))
