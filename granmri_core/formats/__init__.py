@@ -20,6 +20,9 @@ from .hdf5 import (
     write_trajectories,
 )
 from .lab_exports import detect_format, read_lab_signal, read_signal_export
+from .mrd import read_mrd
+from .paravision import read_paravision
+from .topspin import read_topspin
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -28,8 +31,11 @@ __all__ = [
     "Trajectories",
     "detect_format",
     "read_lab_signal",
+    "read_mrd",
+    "read_paravision",
     "read_signal",
     "read_signal_export",
+    "read_topspin",
     "read_trajectories",
     "trajectory_info",
     "write_signal",

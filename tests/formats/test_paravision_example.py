@@ -42,3 +42,22 @@ def test_imports_back_to_the_experiment(tmp_path):
     assert got.attrs["Delta_s"] == ref.attrs["Delta_s"]
     assert got.attrs["implied_g_max_T_per_m"] == pytest.approx(0.34, rel=1e-9)
     assert {f.name: digest(f) for f in SCAN.iterdir()} == before
+
+
+def test_process_of_the_scan_is_process_of_the_experiment(tmp_path):
+    from granmri_core.processing.process import process
+
+    out = tmp_path / "signal.h5"
+    assert main(["import-signal", str(SCAN), "-o", str(out), *FLAGS]) == 0
+    # an instrument records no p = 0 signal: compare with the experiment without its s0. p is
+    # equal to 1e-12 (test above) but not bitwise, and the automatic window of process() takes
+    # |p| <= p_max, which splits a +-p pair that differs by an ulp: give both the same p.
+    ref_sig = read_signal(SCENE / "experiment.h5").replace(s0=None)
+    got = process(read_signal(out).replace(p=ref_sig.p))
+    ref = process(ref_sig)
+    assert list(got.flag) == list(ref.flag)
+    ok = np.isfinite(ref.velocity_err) & np.isfinite(ref.variance_err)
+    assert ok.sum() > 50
+    # float32 rounding of the raw words moves the results by far less than their error bars
+    assert np.all(np.abs(got.velocity - ref.velocity)[ok] < 0.01 * ref.velocity_err[ok])
+    assert np.all(np.abs(got.variance - ref.variance)[ok] < 0.01 * ref.variance_err[ok])
