@@ -9,6 +9,7 @@ SIGTERM 143, one stderr line, and an output directory as empty as before.
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -26,7 +27,12 @@ GOOD = DATA_DIR / "good"
 
 #: Runs ``granmri ARGS`` with the first output write followed by a long sleep.
 _SLOW_WRITER = r"""
-import functools, sys, time
+import functools, signal, sys, time
+# A shell that starts a job in the background (cmd &, cron, nohup, CI runners) sets SIGINT
+# to "ignored" and children inherit it, so Python would install no KeyboardInterrupt
+# handler: set Python's default handler explicitly, whatever the parent's disposition.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.signal(signal.SIGTERM, signal.SIG_DFL)
 import h5py, pandas as pd
 
 def slow(orig):
@@ -47,23 +53,28 @@ sys.exit(main(sys.argv[1:]))
 BOX = ["--geometry", "box", "--box-min-mm", "-1", "0", "-1", "--box-max-mm", "1", "2", "1"]
 
 
-def run_and_signal(argv: list[str], out: Path, signum: int) -> subprocess.CompletedProcess:
-    """Start the slowed CLI, wait until it is writing its output, send ``signum``."""
+def run_and_signal(argv: list[str], out: Path, signum: int,
+                   timeout: float = 30.0) -> subprocess.CompletedProcess:
+    """Start the slowed CLI, wait until it is writing its output, send ``signum``.
+
+    The child is killed and its pipes are closed whatever happens (a failing assertion must
+    not leak them: their ResourceWarning would later fail an unrelated test).
+    """
     before = {p.name for p in out.iterdir()}
-    proc = subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, cwd=out)
-    try:
-        line = proc.stdout.readline()  # blocks until the first write has happened
-        assert line.strip() == "WRITING", (line, proc.stderr.read() if proc.poll() else "")
-        temps = [p.name for p in out.iterdir() if p.name not in before]
-        assert temps and all(n.startswith(".") and n.endswith(".tmp") for n in temps), temps
-        assert any((out / n).stat().st_size > 0 for n in temps)  # it really is writing
-        proc.send_signal(signum)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    with subprocess.Popen([sys.executable, "-c", _SLOW_WRITER, *argv], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True, cwd=out) as proc:
+        try:
+            line = proc.stdout.readline()  # blocks until the first write has happened
+            assert line.strip() == "WRITING", (line, proc.stderr.read() if proc.poll() else "")
+            temps = [p.name for p in out.iterdir() if p.name not in before]
+            assert temps and all(n.startswith(".") and n.endswith(".tmp") for n in temps), temps
+            assert any((out / n).stat().st_size > 0 for n in temps)  # it really is writing
+            proc.send_signal(signum)
+            stdout, stderr = proc.communicate(timeout=timeout)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
     return subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr)
 
 
@@ -121,6 +132,34 @@ def test_interrupt_keeps_the_previous_output(tmp_path):
     run = run_and_signal(argv, out, signal.SIGINT)
     assert run.returncode == 130
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+#: Runs one interrupt case and checks it saw SIGINT ignored on entry (as a background job).
+_BACKGROUND_CASE = r"""
+import signal, sys
+from pathlib import Path
+assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN, signal.getsignal(signal.SIGINT)
+sys.path.insert(0, sys.argv[1])
+from test_interrupt import CASES, run_and_signal
+out = Path(sys.argv[2])
+run = run_and_signal(CASES["average"](out, None), out, signal.SIGINT, timeout=20)
+print(run.returncode, sorted(p.name for p in out.iterdir()), run.stderr.strip())
+"""
+
+
+@pytest.mark.skipif(shutil.which("bash") is None, reason="needs bash")
+def test_interrupt_tests_work_in_a_background_job(tmp_path):
+    """``cmd &`` in a script starts cmd with SIGINT ignored; the interrupt tests still work."""
+    out = tmp_path / "out"
+    out.mkdir()
+    script = '"$0" -c "$1" "$2" "$3" & wait $!'
+    run = subprocess.run(["bash", "-c", script, sys.executable, _BACKGROUND_CASE,
+                          str(Path(__file__).parent), str(out)],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 0, run.stderr
+    code, files, err = run.stdout.split(" ", 2)
+    assert (code, files) == ("130", "[]"), run.stdout
+    assert "interrupted" in err
 
 
 # --------------------------------------------------------------------------- atomic_paths
