@@ -7,6 +7,9 @@ the CLI (and ``granmri_core``) never loads them.
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
+import threading
 from pathlib import Path
 
 from ..errors import InputError
@@ -55,6 +58,36 @@ def run(args) -> int:
     if args.port:  # with port 0 Panel prints the URL it picked
         print(f"granmri dashboard: http://{args.address}:{args.port}/  (Ctrl+C to stop)",
               flush=True)
-    serve(args.paths, port=args.port, address=args.address, show=args.show,
-          max_upload_bytes=int(args.max_upload_mb * 2**20))
+    server = serve(args.paths, port=args.port, address=args.address, show=args.show,
+                   max_upload_bytes=int(args.max_upload_mb * 2**20), start=False)
+    if _serve_until_stopped(server) == signal.SIGTERM:
+        print("granmri serve: terminated (SIGTERM); server stopped", file=sys.stderr, flush=True)
+        return 143
     return 0
+
+
+def _serve_until_stopped(server) -> int | None:
+    """Run the server's IOLoop until SIGINT (Panel's handler) or SIGTERM stops it.
+
+    A handler that *raises* (as the CLI's SIGTERM handler does, for atomic outputs) would raise
+    inside whatever Bokeh callback is running, which logs and swallows it, so the server kept
+    running. Here SIGTERM only asks the loop to stop, from the loop itself. Returns the signal
+    that stopped it (None: SIGINT or the loop stopped otherwise).
+    """
+    loop = server.io_loop
+    stopped_by: list[int] = []
+
+    def on_sigterm(signum, frame):
+        stopped_by.append(signum)
+        loop.asyncio_loop.call_soon_threadsafe(loop.stop)
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, on_sigterm) if main_thread else None
+    try:
+        server.start()
+        loop.start()
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, old)
+        server.stop()
+    return stopped_by[0] if stopped_by else None
