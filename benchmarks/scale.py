@@ -169,8 +169,11 @@ def _dask_rows(path: Path, serial_sim, serial_t: float, repeat: int):
     rows.append(["Dask threads, 2 workers", fmt(t), fmt(serial_t / t),
                  fmt(_rel_diff(sim, serial_sim))])
     t_start = time.perf_counter()
+    # free ports only (dashboard_address=None alone still binds 8787 for the HTTP server)
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:
+                      scheduler_port=0, dashboard_address=None,
+                      scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"}
+                      ) as cluster, Client(cluster) as client:
         t_start = time.perf_counter() - t_start
         simulate_file(path, client=client, chunk_samples=1, progress=False)  # warm the workers
         t, sim = _best(lambda: simulate_file(path, case="all", client=client, progress=False),

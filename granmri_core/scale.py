@@ -50,11 +50,13 @@ from .simulation.simulate import finalise as finalise_simulation
 from .simulation.simulate import merge as merge_simulation
 from .simulation.sphere import DEFAULT_QUAD_TOL
 
-__all__ = ["DEFAULT_CHUNK_BYTES", "LOCAL_SCHEDULERS", "chunk_grid", "simulate_file",
-           "average_file"]
+__all__ = ["DEFAULT_CHUNK_BYTES", "DEFAULT_CONNECT_TIMEOUT", "LOCAL_SCHEDULERS", "chunk_grid",
+           "simulate_file", "average_file"]
 
 #: Default budget of one chunk's trajectory arrays (position, omega and velocity if stored).
 DEFAULT_CHUNK_BYTES = 64 * 2**20
+#: Seconds to wait for a scheduler address to answer (distributed's own default is 30 s).
+DEFAULT_CONNECT_TIMEOUT = 10.0
 #: Dask's local schedulers accepted by ``scheduler=``.
 LOCAL_SCHEDULERS = ("threads", "processes", "synchronous")
 # Partials merged per reduction task: a shallow tree, few tasks.
@@ -162,7 +164,11 @@ def _merge_all(parts: list, merge: Callable):
 
 
 # --------------------------------------------------------------------------- execution
-def _check_scheduler(scheduler, client, n_workers) -> None:
+def _check_scheduler(scheduler, client, n_workers, connect_timeout=DEFAULT_CONNECT_TIMEOUT
+                     ) -> None:
+    if not (isinstance(connect_timeout, (int, float, np.integer, np.floating))
+            and not isinstance(connect_timeout, bool) and 0 < connect_timeout < np.inf):
+        raise InputError("connect_timeout", connect_timeout, "a positive number of seconds")
     if n_workers is not None and not (isinstance(n_workers, (int, np.integer))
                                       and not isinstance(n_workers, bool) and n_workers >= 1):
         raise InputError("n_workers", n_workers, "a positive integer or None")
@@ -202,7 +208,7 @@ def _map_reduce(task: Callable, path: str, grid: list[tuple[slice, slice]], extr
 
 
 @contextlib.contextmanager
-def _session(scheduler, client):
+def _session(scheduler, client, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """The (scheduler, client) to run on: one client per call for a scheduler address."""
     if client is not None or scheduler is None or scheduler in LOCAL_SCHEDULERS:
         yield scheduler, client
@@ -210,7 +216,7 @@ def _session(scheduler, client):
     from distributed import Client
 
     try:
-        own = Client(scheduler, set_as_default=False)
+        own = Client(scheduler, set_as_default=False, timeout=float(connect_timeout))
     except (OSError, TimeoutError) as err:  # unreachable, refused, wrong protocol
         raise InputError("scheduler", scheduler, f"a reachable Dask scheduler address ({err})"
                          ) from None
@@ -313,7 +319,8 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
                   time_model: str = "continuous", faces: str = "exact",
                   chunk_samples: int | None = None, chunk_particles: int | None = None,
                   chunk_bytes: int = DEFAULT_CHUNK_BYTES, scheduler: str | None = None,
-                  client=None, n_workers: int | None = None, progress: bool | None = None):
+                  client=None, n_workers: int | None = None, progress: bool | None = None,
+                  connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """:func:`granmri_core.simulation.simulate.simulate` of a trajectory file, chunk by chunk.
 
     Parameters
@@ -335,6 +342,8 @@ omega_model, time_model, faces
         Workers of the local ``threads``/``processes`` schedulers (default: CPU count).
     progress : bool, optional
         tqdm progress over chunks (default: only on a terminal).
+    connect_timeout : float
+        Seconds to wait for a scheduler address to answer before raising InputError.
 
     Returns
     -------
@@ -350,7 +359,7 @@ omega_model, time_model, faces
         The file or one of its chunks is not a valid trajectory file.
     """
     src = _source(path)
-    _check_scheduler(scheduler, client, n_workers)
+    _check_scheduler(scheduler, client, n_workers, connect_timeout)
     info = trajectory_info(src)
     grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
     settings = dict(sequence=sequence, case=case, method=method, n_satellites=n_satellites,
@@ -360,7 +369,7 @@ omega_model, time_model, faces
     # validate every setting before reading any chunk (stand-in radii and z extent)
     plan_simulation(info["geometry"], np.ones(1), info["n_sample"], rng=0, z_range=(0.0, 0.0),
                     **settings)
-    with _session(scheduler, client) as (on, cl):
+    with _session(scheduler, client, connect_timeout) as (on, cl):
         run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
                                 n_workers=n_workers, progress=progress)
         scan = _scan(grid, not isinstance(roi, ROI), run)
@@ -381,7 +390,7 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
                  tol: float = QUADRATURE_TOL, chunk_samples: int | None = None,
                  chunk_particles: int | None = None, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  scheduler: str | None = None, client=None, n_workers: int | None = None,
-                 progress: bool | None = None):
+                 progress: bool | None = None, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """:func:`granmri_core.dem.average.average` of a trajectory file, chunk by chunk.
 
     Parameters
@@ -390,7 +399,8 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
         Trajectory file; with Dask, every worker must be able to open it.
     roi, voxel_size, include_fixed, z_center, height, tol
         As in :func:`~granmri_core.dem.average.average` (same results to rounding).
-    chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress
+    chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress, \
+connect_timeout
         As in :func:`simulate_file`.
 
     Returns
@@ -406,13 +416,13 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
         The file or one of its chunks is not a valid trajectory file.
     """
     src = _source(path)
-    _check_scheduler(scheduler, client, n_workers)
+    _check_scheduler(scheduler, client, n_workers, connect_timeout)
     info = trajectory_info(src)
     grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
     settings = dict(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
                     z_center=z_center, height=height, tol=tol, attrs=info["attrs"], source=src)
     plan_average(info["geometry"], np.ones(1), (0.0, 0.0), **settings)  # validate first
-    with _session(scheduler, client) as (on, cl):
+    with _session(scheduler, client, connect_timeout) as (on, cl):
         run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
                                 n_workers=n_workers, progress=progress)
         scan = _scan(grid, False, run)

@@ -8,10 +8,13 @@ the direct average (sphere-box overlaps) against the simulated s0 (ball-slab-bar
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import socket
 import subprocess
 import sys
+import time
 
 import h5py
 import numpy as np
@@ -39,6 +42,13 @@ R = 3e-4
 FRAMES = np.arange(46) * 1e-4  # 0.1 ms over the 4.5 ms of the default bipolar sequence
 REL = 1e-12
 MEMORY_LIMIT = 300e6  # per worker, bytes
+#: Every cluster of these tests binds free ports only: two test runs on one machine (or a
+#: user's own cluster on 8786/8787) must not collide. (dashboard_address=None alone still
+#: starts the scheduler's HTTP server on 8787, and on a busy 8787 distributed warns, which
+#: fails a strict run: give it port 0, without the dashboard.)
+PORTS = {"host": "127.0.0.1", "scheduler_port": 0, "dashboard_address": None,
+         "worker_dashboard_address": None,
+         "scheduler_kwargs": {"dashboard": False, "dashboard_address": "127.0.0.1:0"}}
 
 
 def _shear(r):
@@ -77,8 +87,7 @@ def client():
     # the helpers below run on the workers: ship them by value (workers need not import tests)
     cloudpickle.register_pickle_by_value(sys.modules[__name__])
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  host="127.0.0.1", dashboard_address=None,
-                                  memory_limit=MEMORY_LIMIT) as cluster, \
+                                  memory_limit=MEMORY_LIMIT, **PORTS) as cluster, \
             distributed.Client(cluster) as cl:
         # load the science code once, so that memory baselines below are after imports
         cl.run(lambda: __import__("granmri_core.scale"))
@@ -337,3 +346,62 @@ def test_cli_scale_flags_bad_input(scene, tmp_path, capsys, extra, match):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and match in err
         assert not out.exists()
+
+
+# ----------------------------------------------------------------------------- ports, timeouts
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@contextlib.contextmanager
+def _held(*ports):
+    """Listen on ``ports`` where free (as another suite's cluster would)."""
+    with contextlib.ExitStack() as stack:
+        for port in ports:
+            sock = stack.enter_context(socket.socket())
+            with contextlib.suppress(OSError):
+                sock.bind(("127.0.0.1", port))
+                sock.listen()
+        yield
+
+
+def _ports(info) -> set[int]:
+    return {int(info["address"].rsplit(":", 1)[1]), *info.get("services", {}).values()}
+
+
+def test_clusters_bind_free_ports_so_two_runs_do_not_collide(client):
+    distributed = pytest.importorskip("distributed")
+    ports = [_ports(client.scheduler_info())]
+    local = {"n_workers": 1, "processes": False, "protocol": "tcp", **PORTS}
+    with _held(8786, 8787), distributed.LocalCluster(**local) as one, \
+            distributed.LocalCluster(**local) as two:
+        ports += [_ports(one.scheduler.identity()), _ports(two.scheduler.identity())]
+    assert all(8786 not in p and 8787 not in p for p in ports), ports
+    assert not (ports[0] & ports[1] or ports[1] & ports[2] or ports[0] & ports[2]), ports
+
+
+@pytest.mark.parametrize("api", ["python", "cli"])
+def test_an_unreachable_scheduler_fails_fast_in_one_line(scene, tmp_path, capsys, api):
+    pytest.importorskip("distributed")
+    address = f"tcp://127.0.0.1:{_free_port()}"  # nobody listens there
+    t0 = time.monotonic()
+    if api == "python":
+        with pytest.raises(InputError, match=r"scheduler = 'tcp://127.0.0.1:\d+': expected a "
+                           r"reachable Dask scheduler address \(Timed out .* after 0.5 s\)"):
+            average_file(scene, scheduler=address, connect_timeout=0.5)
+    else:
+        out = tmp_path / "dem.csv"
+        assert main(["average", str(scene), "-o", str(out), "--scheduler", address,
+                     "--scheduler-timeout", "0.5"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and "reachable Dask scheduler" in err, err
+        assert not out.exists()
+    assert time.monotonic() - t0 < 10.0  # not distributed's 30 s
+
+
+@pytest.mark.parametrize("timeout", [0, -1.0, float("inf"), "5", True])
+def test_bad_connect_timeout(scene, timeout):
+    with pytest.raises(InputError, match="connect_timeout"):
+        average_file(scene, scheduler="tcp://127.0.0.1:1", connect_timeout=timeout)

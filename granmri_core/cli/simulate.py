@@ -69,6 +69,9 @@ def add_scale_arguments(parser) -> None:
                         help="run the chunks on Dask: threads, processes, or a distributed "
                         "scheduler address host:port (needs granmri[dask]; default: serially, "
                         "one chunk in memory at a time)")
+    parser.add_argument("--scheduler-timeout", metavar="S", default=None,
+                        help="seconds to wait for a scheduler address to answer (default "
+                        "10)")
     parser.add_argument("--chunk-samples", metavar="N", default=None,
                         help="samples per chunk (default: as many as fit in 64 MB)")
     parser.add_argument("--chunk-particles", metavar="N", default=None,
@@ -78,7 +81,11 @@ def add_scale_arguments(parser) -> None:
 
 def scale_options(args) -> dict:
     """Keyword arguments of granmri_core.scale from the flags of add_scale_arguments."""
+    from ..scale import DEFAULT_CONNECT_TIMEOUT
+
+    timeout = _number("--scheduler-timeout", args.scheduler_timeout)
     return {"scheduler": args.scheduler,
+            "connect_timeout": DEFAULT_CONNECT_TIMEOUT if timeout is None else timeout,
             "chunk_samples": _number("--chunk-samples", args.chunk_samples, integer=True),
             "chunk_particles": _number("--chunk-particles", args.chunk_particles,
                                        integer=True)}
