@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .._atomic import atomic_paths
 from ..errors import InputError
 from ._args import number
 
@@ -17,7 +18,7 @@ def register(subparsers) -> None:
         description="Simulate the 1D-resolved PFG signal an MRI experiment would record from "
         "TRAJ.h5 (granmri trajectory format): exact sphere integrals (default) or the paper's "
         "satellite points. With --case all, writes OUT_translation.h5, OUT_rotation.h5 and "
-        "OUT_both.h5 next to -o OUT.h5.")
+        "OUT_both.h5 next to -o OUT.h5, as one set (all three or none).")
     parser.add_argument("trajectories", metavar="TRAJ.h5", help="trajectory file")
     parser.add_argument("-o", "--output", metavar="SIGNAL.h5", required=True,
                         help="output signal file (for --case all: the name the three case "
@@ -141,12 +142,16 @@ def run(args) -> int:
                            snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
                            time_model=args.time_model, faces=args.faces, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}
-    for case, path in targets.items():
-        sig = signals[case]
+    for sig in signals.values():
         sig.attrs["trajectory_file"] = str(args.trajectories)
         if seed is not None:
             sig.attrs["seed"] = seed
-        write_signal(path, sig)
+    # --case all: the three files are one set, all replaced or none (like CSV + sidecar)
+    with atomic_paths(*targets.values()) as temps:
+        for case, tmp in zip(targets, temps, strict=True):
+            write_signal(tmp, signals[case])
+    for case, path in targets.items():
+        sig = signals[case]
         print(f"wrote {path} ({case}, {args.method}: {sig.n_voxel} voxels x {sig.n_p} p, "
               f"{sig.attrs['n_particle_samples']} particle-samples in the ROI)")
     return 0

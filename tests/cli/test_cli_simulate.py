@@ -45,6 +45,40 @@ def test_simulate_all_cases_and_compare_with_model(scene_file, tmp_path, capsys)
     np.testing.assert_allclose(trans.s0, both.s0)
 
 
+@pytest.mark.parametrize("error, code", [(OSError(28, "No space left on device"), 1),
+                                         (KeyboardInterrupt(), 130)], ids=["disk-full", "ctrl-c"])
+def test_simulate_all_writes_its_three_files_as_one_set(scene_file, tmp_path, monkeypatch,
+                                                         error, code):
+    """A failure while writing the third file leaves the previous set untouched, no temp."""
+    from granmri_core.formats import hdf5
+
+    out = tmp_path / "sig.h5"
+    argv = ["simulate", str(scene_file), "-o", str(out), "--case", "all", "--voxel-mm", "2",
+            "--steps", "8"]
+    assert main(argv) == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert sorted(before) == sorted(p.name for p in case_paths(out).values())
+    real, calls = hdf5.write_signal, []
+
+    def third_fails(path, sig):
+        calls.append(path)
+        if len(calls) == 3:
+            raise error
+        return real(path, sig)
+
+    monkeypatch.setattr(hdf5, "write_signal", third_fails)
+    assert main([*argv, "--seed", "1", "--snr", "20"]) == code  # different contents
+    assert len(calls) == 3
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    monkeypatch.undo()
+    for p in case_paths(out).values():
+        p.unlink()
+    monkeypatch.setattr(hdf5, "write_signal", third_fails)
+    calls.clear()
+    assert main(argv) == code
+    assert list(tmp_path.iterdir()) == []  # none of the three, no temporary file
+
+
 def test_simulate_satellites_sequence_and_noise(scene_file, tmp_path):
     out = tmp_path / "sat.h5"
     assert main(["simulate", str(scene_file), "-o", str(out), "--method", "satellites",
