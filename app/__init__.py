@@ -1,13 +1,17 @@
 """The granmri dashboard (Panel): ``granmri serve``.
 
-- :mod:`app.data` - served files, uploads, data sets (no Panel)
-- :mod:`app.state` - session state and fitting through the core (no Panel)
-- :mod:`app.export` - matplotlib PNG of the profiles (no Panel)
-- :mod:`app.elements` - HoloViews elements of every panel
-- :mod:`app.views` - Panel viewers (widgets from the state's parameters, DynamicMaps)
-- :mod:`app.main` - :func:`app.main.create_app` and :func:`app.main.serve`
+This folder (``app/`` in the repository) installs as the package ``granmri_app``
+(pyproject.toml ``package-dir``), so it never collides with another project's ``app``.
 
-Importing this package imports nothing heavy; Panel loads with ``app.views``/``app.main``.
+- :mod:`granmri_app.data` - served files, uploads, data sets (no Panel)
+- :mod:`granmri_app.state` - session state and fitting through the core (no Panel)
+- :mod:`granmri_app.export` - matplotlib PNG of the profiles (no Panel)
+- :mod:`granmri_app.elements` - HoloViews elements of every panel
+- :mod:`granmri_app.views` - Panel viewers (widgets from the state's parameters, DynamicMaps)
+- :mod:`granmri_app.main` - :func:`~granmri_app.main.create_app` and
+  :func:`~granmri_app.main.serve`
+
+Importing this package imports nothing heavy; Panel loads with ``views``/``main``.
 """
 
 __all__: list[str] = []

@@ -33,6 +33,7 @@ import pandas as pd
 import param
 
 from granmri_core.errors import GranmriError, InputError
+from granmri_core.examples import bundled_examples
 from granmri_core.formats import hdf5 as gio
 
 from .data import (
@@ -61,7 +62,7 @@ __all__ = [
 ]
 
 #: The bundled example experiments (``granmri serve`` without arguments).
-EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "example_experiments"
+EXAMPLE_DIR = bundled_examples()
 MODELS = ("gaussian", "parabola", "rotation")
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"

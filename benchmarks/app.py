@@ -64,8 +64,8 @@ def _app():
     import panel as pn
     from bokeh.document import Document
 
-    from app.data import DataSet
-    from app.main import create_app
+    from granmri_app.data import DataSet
+    from granmri_app.main import create_app
 
     app = create_app([])
     state = app.state
@@ -120,7 +120,7 @@ def _time_change(app, steps) -> tuple[float, float, float, float]:
 
 
 def _core_time(app) -> float:
-    from app.state import compute_profile
+    from granmri_app.state import compute_profile
 
     state = app.state
     ds = state.datasets[state.dataset]

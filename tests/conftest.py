@@ -41,3 +41,20 @@ def scene_signal(n_voxel=24, n_p=48, p_max=330.0, noise=0.002, rng=0, phase=0.4,
     s = s + noise * 1000.0 * (gen.standard_normal(s.shape) + 1j * gen.standard_normal(s.shape))
     meta = {"source": "experiment", "particle_radius_m": radius, **attrs}
     return PFGSignal(signal=s * np.exp(1j * phase), p=p, position=y, attrs=meta)
+
+
+# --------------------------------------------------------------------------- run summary
+_BROWSER_SKIPPED: set[str] = set()
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped and "browser" in report.keywords:
+        _BROWSER_SKIPPED.add(report.nodeid)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """One line at the end when the browser tests did not run (no chromium)."""
+    if _BROWSER_SKIPPED:
+        terminalreporter.write_line(
+            f"browser tests: {len(_BROWSER_SKIPPED)} skipped (no /usr/bin/chromium): "
+            "apt-get install chromium, as .ci/run does, to run them", yellow=True)

@@ -36,6 +36,7 @@ _COMMAND_MODULES = (
     "import_dump",
     "import_signal",
     "serve",
+    "examples",
 )
 
 

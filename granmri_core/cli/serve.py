@@ -49,12 +49,15 @@ def run(args) -> int:
     for raw in args.paths:
         if not Path(raw).exists():
             raise InputError("PATH", raw, "an existing file or folder to serve")
-    from app.main import serve  # lazy: Panel is heavy and optional for the other commands
-    from app.state import EXAMPLE_DIR
+    from granmri_app.main import serve  # lazy: Panel is heavy, the other commands need none
+    from granmri_app.state import EXAMPLE_DIR
 
     if not args.paths and not EXAMPLE_DIR.is_dir():
         print(f"granmri serve: no example folder at {EXAMPLE_DIR}; "
               "upload files in the page or pass PATHs")
+    elif not args.paths:
+        print(f"granmri serve: serving the bundled examples in {EXAMPLE_DIR} (read-only; "
+              "'granmri examples DIR' writes a copy of your own)", flush=True)
     if args.port:  # with port 0 Panel prints the URL it picked
         print(f"granmri dashboard: http://{args.address}:{args.port}/  (Ctrl+C to stop)",
               flush=True)

@@ -37,7 +37,7 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run",
                  "--disable-quic"]
-TIMEOUT_S = 20.0
+TIMEOUT_S = 60.0  # the first page load is slow on a loaded machine (two suites at once)
 
 #: JS: every profile layer the page draws, by legend entry: {dataset, x, y}. A legend
 #: label is "<data set>" or "<data set> — <role>"; its renderers' sources hold the data.
@@ -107,7 +107,7 @@ def served(tmp_path_factory):
     """Data folder and a running server (stopped at teardown)."""
     import panel as pn
 
-    from app.main import create_app
+    from granmri_app.main import create_app
 
     if not os.access(CHROMIUM, os.X_OK):
         pytest.skip(f"{CHROMIUM} not installed (apt-get install chromium)")

@@ -1,4 +1,4 @@
-"""Headless tests of the dashboard state (app.state, app.data): no browser, no server.
+"""Headless tests of the dashboard state (granmri_app.state, .data): no browser, no server.
 
 The state must fit exactly as :func:`granmri_core.processing.process.process` does for the same
 settings (it is the same code path, so arrays compare equal), keep the file picker
@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 from conftest import REPO, scene_profile, scene_signal
 
-from app.data import (
+from granmri_app.data import (
     DEFAULT_MAX_UPLOAD_BYTES,
     DataSet,
     FileCatalog,
@@ -25,7 +25,7 @@ from app.data import (
     read_profile_csv,
     save_upload,
 )
-from app.state import NO_REFERENCE, AppState
+from granmri_app.state import NO_REFERENCE, AppState
 from granmri_core.errors import FileFormatError, InputError
 from granmri_core.formats.hdf5 import (
     Geometry,
@@ -410,7 +410,8 @@ def test_average_trajectories_adds_the_core_dem_profile(tmp_path):
 
 # --------------------------------------------------------------------------- boundaries
 def test_state_and_core_do_not_import_panel():
-    code = ("import sys, app.state, app.data, app.export, granmri_core.cli; "
+    code = ("import sys, granmri_app.state, granmri_app.data, granmri_app.export, "
+            "granmri_core.cli; "
             "granmri_core.cli.build_parser(); "
             "bad = [m for m in ('panel', 'holoviews', 'bokeh') if m in sys.modules]; "
             "sys.exit(f'imported {bad}' if bad else 0)")
@@ -442,7 +443,7 @@ def test_dashboard_builds_and_exports(tmp_path):
     pytest.importorskip("panel")
     from bokeh.document import Document
 
-    from app.main import create_app
+    from granmri_app.main import create_app
 
     write_signal(tmp_path / "exp.h5", scene_signal())
     dem_frame().to_csv(tmp_path / "dem.csv", index=False)
@@ -474,7 +475,7 @@ def test_dashboard_simulates_in_a_worker_thread(tmp_path):
     pytest.importorskip("panel")
     import asyncio
 
-    from app.main import create_app
+    from granmri_app.main import create_app
 
     write_trajectories(tmp_path / "traj.h5", tiny_trajectories())
     app = create_app([tmp_path])
@@ -496,7 +497,7 @@ def test_serve_binds_localhost_and_serves_the_page(tmp_path):
     import socket
     import urllib.request
 
-    from app.main import serve
+    from granmri_app.main import serve
 
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
