@@ -52,9 +52,10 @@ def pytest_runtest_logreport(report):
         _BROWSER_SKIPPED.add(report.nodeid)
 
 
-def pytest_terminal_summary(terminalreporter):
-    """One line at the end when the browser tests did not run (no chromium)."""
-    if _BROWSER_SKIPPED:
-        terminalreporter.write_line(
+def pytest_unconfigure(config):
+    """One line at the very end (after the counts) when the browser tests did not run."""
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if _BROWSER_SKIPPED and reporter is not None:
+        reporter.write_line(
             f"browser tests: {len(_BROWSER_SKIPPED)} skipped (no /usr/bin/chromium): "
             "apt-get install chromium, as .ci/run does, to run them", yellow=True)
