@@ -82,6 +82,7 @@ def wheel(tmp_path_factory) -> Path:
     return whl
 
 
+@pytest.mark.slow
 def test_the_wheel_installs_the_project_under_its_own_names(wheel):
     with zipfile.ZipFile(wheel) as zf:
         names = zf.namelist()
