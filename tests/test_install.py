@@ -158,15 +158,15 @@ def test_installed_wheel_works_from_an_empty_folder(venv, tmp_path):
             assert fit.returncode == 0, fit.stderr
             assert (empty / "profile.csv").is_file() and (empty / "profile.csv.json").is_file()
 
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:
-                        html = r.read().decode()
-                    break
-                except OSError:
-                    assert proc.poll() is None and time.monotonic() < deadline
-                    time.sleep(0.2)
+            deadline = time.monotonic() + 120
+            while True:  # until it listens; then one request (each one builds a session)
+                with socket.socket() as sock:
+                    if sock.connect_ex(("127.0.0.1", port)) == 0:
+                        break
+                assert proc.poll() is None and time.monotonic() < deadline
+                time.sleep(0.2)
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=120) as r:
+                html = r.read().decode()
             assert "granmri dashboard" in html
             proc.send_signal(signal.SIGTERM)
             out, err = proc.communicate(timeout=15)

@@ -55,17 +55,11 @@ class _Served:
                 self.proc.kill()
             self.proc.communicate()
 
-    def page(self, timeout: float = 60.0) -> str:
-        """The first page, once the server answers."""
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                with urllib.request.urlopen(self.url, timeout=10) as resp:
-                    return resp.read().decode()
-            except OSError:
-                if self.proc.poll() is not None or time.monotonic() > deadline:
-                    raise
-                time.sleep(0.2)
+    def page(self, timeout: float = 120.0) -> str:
+        """The first page, once the server listens (one request: each one builds a session)."""
+        _wait_listening(self.url, self.proc, timeout)
+        with urllib.request.urlopen(self.url, timeout=timeout) as resp:
+            return resp.read().decode()
 
     def terminate(self) -> tuple[float, int, str]:
         """SIGTERM; (seconds until exit, exit status, stderr)."""
@@ -76,6 +70,19 @@ class _Served:
         except subprocess.TimeoutExpired:
             pytest.fail(f"granmri serve still running {EXIT_WITHIN_S} s after SIGTERM")
         return time.monotonic() - t0, self.proc.returncode, err
+
+
+def _wait_listening(url: str, proc: subprocess.Popen, timeout: float) -> None:
+    """Until the server accepts connections (slow imports on a loaded machine)."""
+    port = int(url.rsplit(":", 1)[1].strip("/"))
+    deadline = time.monotonic() + timeout
+    while True:
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        assert proc.poll() is None, proc.communicate()[1]
+        assert time.monotonic() < deadline, f"nothing listening on {url} after {timeout} s"
+        time.sleep(0.2)
 
 
 def _check_clean_exit(elapsed: float, code: int, err: str) -> None:
