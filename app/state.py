@@ -20,6 +20,8 @@ from typing import Any
 
 import param
 
+from granmri_core.examples import bundled_examples
+
 __all__ = [
     "EXAMPLE_DIR",
     "MODELS",
@@ -32,7 +34,7 @@ __all__ = [
 ]
 
 #: The bundled example experiments (``granmri serve`` without arguments).
-EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "example_experiments"
+EXAMPLE_DIR = bundled_examples()
 MODELS = ("gaussian", "parabola", "rotation")
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"

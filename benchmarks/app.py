@@ -64,8 +64,8 @@ def _app():
     import panel as pn
     from bokeh.document import Document
 
-    from app.data import DataSet
-    from app.main import create_app
+    from granmri_app.data import DataSet
+    from granmri_app.main import create_app
 
     app = create_app([])
     store = app.store
@@ -129,7 +129,7 @@ def _apply(store, setup: dict) -> None:
 
 
 def _core_time(app) -> float:
-    from app.store import compute_profile
+    from granmri_app.store import compute_profile
 
     store = app.store
     ds = store.datasets[store.state.dataset]

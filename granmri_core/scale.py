@@ -52,11 +52,13 @@ from .simulation.simulate import merge as merge_simulation
 from .simulation.sphere import DEFAULT_QUAD_TOL
 from .units import MIB
 
-__all__ = ["DEFAULT_CHUNK_BYTES", "LOCAL_SCHEDULERS", "chunk_grid", "simulate_file",
-           "average_file"]
+__all__ = ["DEFAULT_CHUNK_BYTES", "DEFAULT_CONNECT_TIMEOUT", "LOCAL_SCHEDULERS", "chunk_grid",
+           "simulate_file", "average_file"]
 
 #: Default budget of one chunk's trajectory arrays (position, omega and velocity if stored).
 DEFAULT_CHUNK_BYTES = 64 * MIB
+#: Seconds to wait for a scheduler address to answer (distributed's own default is 30 s).
+DEFAULT_CONNECT_TIMEOUT = 10.0
 #: Dask's local schedulers accepted by ``scheduler=``.
 LOCAL_SCHEDULERS = ("threads", "processes", "synchronous")
 # Partials merged per reduction task: a shallow tree, few tasks.
@@ -165,7 +167,10 @@ def _merge_all(parts: list, merge: Callable):
 
 
 # --------------------------------------------------------------------------- execution
-def _check_scheduler(scheduler, client, n_workers) -> None:
+def _check_scheduler(scheduler, client, n_workers, connect_timeout=DEFAULT_CONNECT_TIMEOUT
+                     ) -> None:
+    number("connect_timeout", connect_timeout, positive=True,
+           expected="a positive number of seconds")
     number("n_workers", n_workers, positive=True, integer=True, allow_none=True,
            expected="a positive integer or None")
     if scheduler is not None and client is not None:
@@ -204,7 +209,7 @@ def _map_reduce(task: Callable, path: str, grid: list[tuple[slice, slice]], extr
 
 
 @contextlib.contextmanager
-def _session(scheduler, client):
+def _session(scheduler, client, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """The (scheduler, client) to run on: one client per call for a scheduler address."""
     if client is not None or scheduler is None or scheduler in LOCAL_SCHEDULERS:
         yield scheduler, client
@@ -212,7 +217,7 @@ def _session(scheduler, client):
     from distributed import Client
 
     try:
-        own = Client(scheduler, set_as_default=False)
+        own = Client(scheduler, set_as_default=False, timeout=float(connect_timeout))
     except (OSError, TimeoutError) as err:  # unreachable, refused, wrong protocol
         raise InputError("scheduler", scheduler, f"a reachable Dask scheduler address ({err})"
                          ) from None
@@ -316,7 +321,8 @@ def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
                   store_samples: bool = False, chunk_samples: int | None = None,
                   chunk_particles: int | None = None,
                   chunk_bytes: int = DEFAULT_CHUNK_BYTES, scheduler: str | None = None,
-                  client=None, n_workers: int | None = None, progress: bool | None = None):
+                  client=None, n_workers: int | None = None, progress: bool | None = None,
+                  connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """:func:`granmri_core.simulation.simulate.simulate` of a trajectory file, chunk by chunk.
 
     Parameters
@@ -338,6 +344,8 @@ omega_model, time_model, faces, weights, store_samples
         Workers of the local ``threads``/``processes`` schedulers (default: CPU count).
     progress : bool, optional
         tqdm progress over chunks (default: only on a terminal).
+    connect_timeout : float
+        Seconds to wait for a scheduler address to answer before raising InputError.
 
     Returns
     -------
@@ -353,7 +361,7 @@ omega_model, time_model, faces, weights, store_samples
         The file or one of its chunks is not a valid trajectory file.
     """
     src = _source(path)
-    _check_scheduler(scheduler, client, n_workers)
+    _check_scheduler(scheduler, client, n_workers, connect_timeout)
     info = trajectory_info(src)
     grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
     settings = dict(sequence=sequence, case=case, method=method, n_satellites=n_satellites,
@@ -363,7 +371,7 @@ omega_model, time_model, faces, weights, store_samples
     # validate every setting before reading any chunk (stand-in radii and z extent)
     plan_simulation(info["geometry"], np.ones(1), info["n_sample"], rng=0, z_range=(0.0, 0.0),
                     **settings)
-    with _session(scheduler, client) as (on, cl):
+    with _session(scheduler, client, connect_timeout) as (on, cl):
         run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
                                 n_workers=n_workers, progress=progress)
         scan = _scan(grid, not isinstance(roi, ROI), run)
@@ -385,7 +393,7 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
                  spin_weights: str = "volume", chunk_samples: int | None = None,
                  chunk_particles: int | None = None, chunk_bytes: int = DEFAULT_CHUNK_BYTES,
                  scheduler: str | None = None, client=None, n_workers: int | None = None,
-                 progress: bool | None = None):
+                 progress: bool | None = None, connect_timeout: float = DEFAULT_CONNECT_TIMEOUT):
     """:func:`granmri_core.dem.average.average` of a trajectory file, chunk by chunk.
 
     Parameters
@@ -394,7 +402,8 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
         Trajectory file; with Dask, every worker must be able to open it.
     roi, voxel_size, include_fixed, z_center, height, tol, sequence, omega_model, spin_weights
         As in :func:`~granmri_core.dem.average.average` (same results to rounding).
-    chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress
+    chunk_samples, chunk_particles, chunk_bytes, scheduler, client, n_workers, progress, \
+connect_timeout
         As in :func:`simulate_file`.
 
     Returns
@@ -410,14 +419,14 @@ def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
         The file or one of its chunks is not a valid trajectory file.
     """
     src = _source(path)
-    _check_scheduler(scheduler, client, n_workers)
+    _check_scheduler(scheduler, client, n_workers, connect_timeout)
     info = trajectory_info(src)
     grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
     settings = dict(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
                     z_center=z_center, height=height, tol=tol, attrs=info["attrs"], source=src,
                     sequence=sequence, omega_model=omega_model, spin_weights=spin_weights)
     plan_average(info["geometry"], np.ones(1), (0.0, 0.0), **settings)  # validate first
-    with _session(scheduler, client) as (on, cl):
+    with _session(scheduler, client, connect_timeout) as (on, cl):
         run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
                                 n_workers=n_workers, progress=progress)
         # the default paper-bar centre: all samples and frames, as simulate_file

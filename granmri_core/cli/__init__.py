@@ -35,6 +35,7 @@ _COMMAND_MODULES = (
     "import_dump",
     "import_signal",
     "serve",
+    "examples",
 )
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .._atomic import atomic_paths
 from ..errors import InputError
 from ..formats.hdf5 import CASES
 from ..geometry.roi import ROI_KINDS
@@ -23,7 +24,7 @@ def register(subparsers) -> None:
         description="Simulate the 1D-resolved PFG signal an MRI experiment would record from "
         "TRAJ.h5 (granmri trajectory format): exact sphere integrals (default) or the paper's "
         "satellite points. With --case all, writes OUT_translation.h5, OUT_rotation.h5 and "
-        "OUT_both.h5 next to -o OUT.h5.")
+        "OUT_both.h5 next to -o OUT.h5, as one set (all three or none).")
     parser.add_argument("trajectories", metavar="TRAJ.h5", help="trajectory file")
     parser.add_argument("-o", "--output", metavar="SIGNAL.h5", required=True,
                         help="output signal file (for --case all: the name the three case "
@@ -82,6 +83,9 @@ def add_scale_arguments(parser) -> None:
                         help="run the chunks on Dask: threads, processes, or a distributed "
                         "scheduler address host:port (needs granmri[dask]; default: serially, "
                         "one chunk in memory at a time)")
+    parser.add_argument("--scheduler-timeout", metavar="S", default=None,
+                        help="seconds to wait for a scheduler address to answer (default "
+                        "10)")
     parser.add_argument("--chunk-samples", metavar="N", default=None,
                         help="samples per chunk (default: as many as fit in 64 MB)")
     parser.add_argument("--chunk-particles", metavar="N", default=None,
@@ -91,7 +95,11 @@ def add_scale_arguments(parser) -> None:
 
 def scale_options(args) -> dict:
     """Keyword arguments of granmri_core.scale from the flags of add_scale_arguments."""
+    from ..scale import DEFAULT_CONNECT_TIMEOUT
+
+    timeout = _number("--scheduler-timeout", args.scheduler_timeout)
     return {"scheduler": args.scheduler,
+            "connect_timeout": DEFAULT_CONNECT_TIMEOUT if timeout is None else timeout,
             "chunk_samples": _number("--chunk-samples", args.chunk_samples, integer=True),
             "chunk_particles": _number("--chunk-particles", args.chunk_particles,
                                        integer=True)}
@@ -139,12 +147,16 @@ def run(args) -> int:
                            time_model=args.time_model, faces=args.faces, weights=args.weights,
                            store_samples=store, **scale_options(args))
     signals = result if args.case == "all" else {args.case: result}
-    for case, path in targets.items():
-        sig = signals[case]
+    for sig in signals.values():
         sig.attrs["trajectory_file"] = str(args.trajectories)
         if seed is not None:
             sig.attrs["seed"] = seed
-        write_signal(path, sig)
+    # --case all: the three files are one set, all replaced or none (like CSV + sidecar)
+    with atomic_paths(*targets.values()) as temps:
+        for case, tmp in zip(targets, temps, strict=True):
+            write_signal(tmp, signals[case])
+    for case, path in targets.items():
+        sig = signals[case]
         print(f"wrote {path} ({case}, {args.method}: {sig.n_voxel} voxels x {sig.n_p} p, "
               f"{sig.attrs['n_particle_samples']} particle-samples in the ROI)")
     return 0

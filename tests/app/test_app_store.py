@@ -17,10 +17,10 @@ import pandas as pd
 import pytest
 from conftest import scene_profile, scene_signal
 
-import app.store as store_module
-from app.data import DataSet
-from app.state import NO_REFERENCE, FitSettings, SessionState
-from app.store import DataStore
+import granmri_app.store as store_module
+from granmri_app.data import DataSet
+from granmri_app.state import NO_REFERENCE, FitSettings, SessionState
+from granmri_app.store import DataStore
 from granmri_core.formats.hdf5 import write_signal
 from granmri_core.processing.decompose import TranslationalProfile
 from granmri_core.processing.process import process
@@ -233,7 +233,7 @@ def test_served_session_sends_one_update_per_change(tmp_path, monkeypatch):
     import panel as pn
     from bokeh.document import Document
 
-    from app.main import create_app
+    from granmri_app.main import create_app
 
     write_signal(tmp_path / "a.h5", scene_signal(rng=8))
     write_signal(tmp_path / "b.h5", scene_signal(n_voxel=12, rng=9))
