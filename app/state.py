@@ -15,7 +15,6 @@ widgets from these parameters.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import param

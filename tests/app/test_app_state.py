@@ -415,7 +415,8 @@ def test_average_trajectories_adds_the_core_dem_profile(tmp_path):
 
 # --------------------------------------------------------------------------- boundaries
 def test_state_and_core_do_not_import_panel():
-    code = ("import sys, granmri_app.state, granmri_app.store, granmri_app.plotdata, granmri_app.data, granmri_app.export, "
+    code = ("import sys, granmri_app.state, granmri_app.store, granmri_app.plotdata, "
+            "granmri_app.data, granmri_app.export, "
             "granmri_core.cli; "
             "granmri_core.cli.build_parser(); "
             "bad = [m for m in ('panel', 'holoviews', 'bokeh') if m in sys.modules]; "
