@@ -17,6 +17,9 @@ Never run in CI. Usage::
 
     .venv/bin/python example_experiments/build_examples.py --runs /work/dem_runs \
         --scene d060_U41_mu05 --scene d044_U17_mu01
+
+``--refit`` redoes only step 6 (and the hashes of step 7) on the bundled files, with the current
+``granmri process`` defaults: what a change of estimator needs, without the LAMMPS runs.
 """
 
 from __future__ import annotations
@@ -30,11 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from granmri_core.dem.average import average
+from granmri_core.dem.average import average, read_dem_profile
 from granmri_core.dem.dump import import_dump
 from granmri_core.formats.hdf5 import (
     Geometry,
     Trajectories,
+    read_signal,
     read_trajectories,
     write_signal,
     write_trajectories,
@@ -185,13 +189,35 @@ def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
     return prov
 
 
+def refit_scene(out: Path) -> dict:
+    """Step 6 again on the bundled signals of ``out`` (profiles, plot, provenance hashes)."""
+    prov = json.loads((out / "provenance.json").read_text())
+    dem = read_dem_profile(out / "dem_profile.csv")
+    t0 = time.perf_counter()
+    fits = {name: process(read_signal(out / f"{stem}.h5"))
+            for name, stem in (("experiment", "experiment"),
+                               ("translation", "simulated_translation"),
+                               ("rotation", "simulated_rotation"), ("both", "simulated_both"))}
+    prov.setdefault("timings_s", {})["process_4_signals_s"] = time.perf_counter() - t0
+    for name, prof in fits.items():
+        prof.to_csv(out / f"profile_{name}.csv")
+    prov["rotation_fraction"] = _plot(prov["scene"], out / "profiles.png", fits, dem,
+                                      prov["particle_radius_mean_m"])
+    prov["processing"] = (f"profiles refitted with granmri process defaults (model "
+                          f"{fits['both'].settings['model']}) by build_examples.py --refit")
+    files = sorted(p for p in out.iterdir() if p.is_file() and p.name != "provenance.json")
+    prov["files"] = {p.name: {"bytes": p.stat().st_size, "sha256": _sha256(p)} for p in files}
+    (out / "provenance.json").write_text(json.dumps(prov, indent=2, default=float) + "\n")
+    return prov
+
+
 def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4.2), constrained_layout=True)
     style = {"experiment": ("k", "o", "synthetic experiment"),
              "translation": ("C0", "s", "simulated case 1 (translation)"),
              "rotation": ("C1", "^", "simulated case 2 (rotation)"),
@@ -204,6 +230,9 @@ def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
                          marker=marker, ms=3, lw=0.8, ls="none", label=label)
         axes[1].errorbar(x, prof.variance / MM2_PER_S2, prof.variance_err / MM2_PER_S2, color=color,
                          marker=marker, ms=3, lw=0.8, ls="none", label=label)
+        if prof.kurtosis is not None:
+            axes[3].errorbar(x, prof.kurtosis, prof.kurtosis_err, color=color, marker=marker,
+                             ms=3, lw=0.8, ls="none", label=label)
     axes[0].plot(x_dem, dem.velocity / MM_PER_S, "r-", label="DEM direct average")
     axes[1].plot(x_dem, dem.variance / MM2_PER_S2, "r-", label="DEM ⟨u²⟩ (translation)")
     axes[1].plot(x_dem, dem.rotational_variance / MM2_PER_S2, "m--",
@@ -220,13 +249,15 @@ def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
     inside = (x_sim >= finite_dem.min()) & (x_sim <= finite_dem.max())
     axes[2].plot(x_sim[inside], 100 * frac_sim[inside], "C2D", ms=3,
                  label="simulated: case 2 / case 3 fitted variance")
-    for ax, ylabel in zip(axes, ("mean velocity (mm/s)", "velocity variance (mm²/s²)",
-                                 "rotational share of variance (%)"), strict=True):
+    for ax, ylabel in zip(axes, ("mean velocity (mm/s)", "apparent variance κ₂ (mm²/s²)",
+                                 "rotational share of variance (%)",
+                                 "excess kurtosis κ₄/κ₂² (heterogeneity)"), strict=True):
         ax.set_xlabel("distance from inner wall (mm)")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[2].set_ylim(0, 100)
+    axes[3].set_ylim(-1, 12)
     fig.suptitle(f"{scene}: DEM (LAMMPS) direct averages, simulated MRI cases 1-3 and the "
                  "synthetic experiment (annulus ROI)")
     fig.savefig(path, dpi=110)
@@ -249,8 +280,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene", action="append", required=True)
     parser.add_argument("--out", type=Path, default=HERE)
     parser.add_argument("--seed", type=int, default=20191)
+    parser.add_argument("--refit", action="store_true",
+                        help="only refit the bundled signals (step 6) and update the hashes")
     args = parser.parse_args(argv)
     for scene in args.scene:
+        if args.refit:
+            prov = refit_scene(args.out / scene)
+            print(f"{scene}: refitted; rotation share {prov['rotation_fraction']}")
+            continue
         t0 = time.perf_counter()
         prov = build_scene(args.runs, scene, args.out, args.seed)
         print(f"{scene}: {time.perf_counter() - t0:.1f} s; "
