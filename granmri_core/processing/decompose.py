@@ -32,7 +32,12 @@ __all__ = [
 ]
 
 _POSITION_NAMES = ("position_mm",)
-_VARIANCE_NAMES = ("translational_variance_mm2_per_s2", "variance_mm2_per_s2")
+#: Preferred translational columns: the spin-resolved (MRI-consistent) kappa2 of
+#: ``granmri average`` first, then a free-grain variance about the mean.
+_VARIANCE_NAMES = ("kappa2_translational_mm2_per_s2", "translational_variance_mm2_per_s2",
+                   "variance_mm2_per_s2")
+_SPIN_COLUMN = "kappa2_translational_mm2_per_s2"
+_CROSS_COLUMN = "kappa2_cross_mm2_per_s2"
 
 
 @dataclass
@@ -49,6 +54,11 @@ class TranslationalProfile:
         Standard error, m^2/s^2 (``None``: treated as exact).
     source : str
         Where it came from (recorded in the profile settings).
+    cross, cross_err : ndarray, shape (n,), optional
+        The DEM's own cross term 2 Cov_V(u, w.r0) of the second cumulant and its error,
+        m^2/s^2 (spin-resolved ``granmri average`` output).
+    definition : str
+        What ``variance`` is (spin-resolved kappa2 or a free-grain variance).
     excluded : ndarray, shape (m,), optional
         Positions, m, of rows the source flagged as having no usable variance
         (empty, single-particle or glued-only voxels of ``granmri average``);
@@ -60,6 +70,9 @@ class TranslationalProfile:
     variance_err: np.ndarray | None = None
     source: str = "in memory"
     excluded: np.ndarray | None = None
+    cross: np.ndarray | None = None
+    cross_err: np.ndarray | None = None
+    definition: str = "translational variance"
 
     def __post_init__(self) -> None:
         pos = np.asarray(self.position, dtype=np.float64)
@@ -84,6 +97,14 @@ class TranslationalProfile:
                                  "finite non-negative errors, one per position", self.source)
             err = err[order]
         self.position, self.variance, self.variance_err = pos, var, err
+        for name in ("cross", "cross_err"):
+            arr = getattr(self, name)
+            if arr is not None:
+                arr = np.asarray(arr, dtype=np.float64)
+                if arr.shape != var.shape:
+                    raise InputError(f"translational {name}", f"shape {arr.shape}",
+                                     f"one value per position {var.shape}", self.source)
+                setattr(self, name, arr[order])
 
 
 def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
@@ -105,6 +126,10 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
     src = str(path)
     df = tables.read_csv(path, what="CSV file")
     cols = list(df.columns)
+    if _SPIN_COLUMN in cols and not pd.to_numeric(df[_SPIN_COLUMN], errors="coerce").notna().any():
+        # a DEM average whose windows did not cover the sequence: no spin-resolved values
+        cols = [c for c in cols if not c.startswith("kappa2")]
+        df = df[cols]
     pos_col = _pick(cols, _POSITION_NAMES, lambda c: c.startswith("position") and c.endswith("_mm"))
     var_col = _pick(cols, _VARIANCE_NAMES,
                     lambda c: "variance" in c and c.endswith("mm2_per_s2") and "err" not in c
@@ -114,7 +139,8 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
     if var_col is None:
         raise FileFormatError("columns", cols[:6],
                               "a variance column such as 'variance_mm2_per_s2'", source=src)
-    err_col = var_col.replace("variance", "variance_err", 1)
+    err_col = (var_col.replace("_mm2_per_s2", "_err_mm2_per_s2") if var_col.startswith("kappa2")
+               else var_col.replace("variance", "variance_err", 1))
     excluded = None
     if "flag" in cols and len(df):
         # Rows the producer flagged (e.g. 'empty', 'single') may carry NaN: they are
@@ -129,15 +155,28 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
             excluded = pos_num[gap & np.isfinite(pos_num)] * MM
             df = df.loc[~gap]
     values = {}
+    spin = var_col == _SPIN_COLUMN
+    cross_cols = (_CROSS_COLUMN, _CROSS_COLUMN.replace("_mm2", "_err_mm2")) if spin else ()
+    for name in cross_cols:
+        if name in cols:
+            values[name] = pd.to_numeric(df[name], errors="coerce").to_numpy(np.float64)
     for name in (pos_col, var_col) + ((err_col,) if err_col in cols else ()):
         if len(df) == 0:
             raise FileFormatError(name, "no usable rows", "at least one data row", source=src)
         values[name] = tables.column_values(df, name, src, allow_nan=False)
     try:
+        cross = values.get(_CROSS_COLUMN)
+        cross_err = values.get(_CROSS_COLUMN.replace("_mm2", "_err_mm2"))
         return TranslationalProfile(
             position=values[pos_col] * MM, variance=values[var_col] * MM2_PER_S2,
             variance_err=values[err_col] * MM2_PER_S2 if err_col in values else None,
-            source=src, excluded=excluded)
+            source=src, excluded=excluded,
+            cross=None if cross is None else cross * MM2_PER_S2,
+            cross_err=None if cross_err is None else cross_err * MM2_PER_S2,
+            definition=("spin-resolved kappa2_translational (MRI-consistent: every spin of every "
+                        "grain slice, glued grains and the acquisition's windows)" if spin
+                        else f"free-grain variance about the mean ({var_col}; not "
+                        "MRI-consistent near walls and in voxels thinner than a grain)"))
     except InputError as err:
         raise FileFormatError(err.field, err.value, err.expected, source=src) from None
 

@@ -624,6 +624,19 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
     if model == "cumulant" and trans is not None:
         # second cumulants subtract exactly; what is left is rotation plus the cross term
         cross, cross_err = rolling_cross_term(prep_position(settings), res["velocity"], radius)
+        cross_src = ("cross term from the measured shear rate, grains rolling at half the "
+                     f"vorticity (-gamma_dot^2 R^2 / 5, +-{CROSS_TERM_REL_ERR:.0%} of it in the "
+                     "error)")
+        if isinstance(trans, TranslationalProfile) and trans.cross is not None:
+            pos = prep_position(settings)
+            ok = np.isfinite(trans.cross)
+            if ok.any():
+                dem_x = np.interp(pos, trans.position[ok], trans.cross[ok])
+                ce = trans.cross_err if trans.cross_err is not None else np.zeros_like(trans.cross)
+                dem_e = np.interp(pos, trans.position[ok], np.where(np.isfinite(ce), ce, 0.0)[ok])
+                cross = np.where(covered, dem_x, np.nan)
+                cross_err = np.where(covered, dem_e, np.nan)
+                cross_src = "cross term from the DEM's own spin-resolved kappa2_cross (its error)"
         with np.errstate(invalid="ignore"):
             rot = res["variance"] - trans_v - cross
             rot_err = np.sqrt(res["variance_err"]**2 + trans_err**2 + cross_err**2)
@@ -635,10 +648,9 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
             & ~np.isfinite(out["omega_variance"])
         settings["decomposition"] = (
             "second cumulants: <omega^2> = (k2_total - k2_translational - cross) / (0.4 R^2); "
-            "cross term from the measured shear rate, grains rolling at half the vorticity "
-            f"(-gamma_dot^2 R^2 / 5, +-{CROSS_TERM_REL_ERR:.0%} of it in the error); "
+            + cross_src + "; "
             + ("translational k2 from the translational signal (same estimator)"
-               if isinstance(trans, PFGSignal) else "translational variance from the CSV"))
+               if isinstance(trans, PFGSignal) else "translational input: " + trans.definition))
     elif isinstance(trans, PFGSignal):
         ratio = _ratio_fit(cfg, prep, res, t_prep, t_res)
         with np.errstate(invalid="ignore"):

@@ -153,3 +153,28 @@ def test_bundled_decomposition_routes_agree_with_the_rotation_only_signal():
     rel = np.abs(ratio.omega_variance / ref - 1)[band]
     assert np.mean(rel < 0.10) >= 0.8
     assert "cross term" in ratio.settings["decomposition"]
+
+
+def test_dem_route_uses_the_spin_resolved_translational_kappa2_and_its_cross_term(tmp_path):
+    """A DEM CSV with spin-resolved columns: k2_translational and the DEM's own cross term are
+    what the decomposition subtracts (the free-grain variance is ignored), and it says so."""
+    import pandas as pd
+
+    radius, w = 0.3e-3, 1200.0
+    u2, cross = 30e-6, -4e-6
+    pos = np.arange(20) * 1e-4
+    total = signal(P, 0.02, u2 + cross, radius, w)          # k2 = u2 + cross + 0.4 R^2 w
+    sig = PFGSignal(signal=1000 * np.broadcast_to(total, (20, P.size)), p=P, position=pos,
+                    attrs={"particle_radius_m": radius, "noise_sigma": 0.0})
+    csv = tmp_path / "dem.csv"
+    pd.DataFrame({"position_mm": pos * 1e3, "variance_mm2_per_s2": 99.0,
+                  "variance_err_mm2_per_s2": 1.0,
+                  "kappa2_translational_mm2_per_s2": u2 * 1e6,
+                  "kappa2_translational_err_mm2_per_s2": 0.1,
+                  "kappa2_cross_mm2_per_s2": cross * 1e6,
+                  "kappa2_cross_err_mm2_per_s2": 0.05, "flag": "ok"}).to_csv(csv, index=False)
+    prof = process(sig, translational=csv)
+    assert np.allclose(prof.omega_variance, w, rtol=2e-3)
+    assert np.allclose(prof.translational_variance, u2, rtol=1e-9)
+    assert "DEM's own" in prof.settings["decomposition"]
+    assert "spin-resolved" in prof.settings["decomposition"]
