@@ -26,6 +26,7 @@ about n_sigma errors of the windows before the drift; only the right model
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 
@@ -64,7 +65,8 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             amplitude: str = "free", n_sigma: float = 4.0, rel_tol: float = 0.01,
             min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
             s0_points: int = 6, model_tol: float = 1e-3,
-            n_sigma_cumulant: float = 3.0, homogeneous_translation: bool = False) -> Profile:
+            n_sigma_cumulant: float = 3.0, homogeneous_translation: bool = False,
+            ensemble_errors: bool = True) -> Profile:
     """Velocity, variance, fit window, errors (and rotation) per voxel of a PFG signal.
 
     Parameters
@@ -116,6 +118,11 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         model, shifts below this fraction of k2 pass the truncation test.
     n_sigma_cumulant : float
         Truncation-test threshold of the cumulant model, in standard errors of the shift.
+    ensemble_errors : bool
+        If the signal carries per-sample signals (``PFGSignal.samples``, written by
+        ``granmri simulate``), add the jackknife over samples to the errors of velocity,
+        variance, kurtosis and <omega^2>: the fluctuation of a finite DEM ensemble, which a
+        noise-free simulated signal's fit error does not contain.
     homogeneous_translation : bool
         Joint fit only: state that the translational velocities in each voxel are one
         homogeneous Gaussian ensemble (true of idealised scenes, not of sheared beds). Only
@@ -140,6 +147,16 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     where the chi-square test fails (flagged).
     """
     sig = signal if isinstance(signal, PFGSignal) else read_signal(signal)
+    if not isinstance(ensemble_errors, (bool, np.bool_)):
+        raise InputError("ensemble_errors", ensemble_errors, "True or False")
+    if ensemble_errors and sig.samples is not None and sig.samples.shape[0] >= 2:
+        kwargs = dict(p_max=p_max, model=model, radius=radius, translational=translational,
+                      fit_on=fit_on, noise_sigma=noise_sigma, joint=joint, amplitude=amplitude,
+                      n_sigma=n_sigma, rel_tol=rel_tol, min_points=min_points,
+                      max_windows=max_windows, min_snr=min_snr, s0_points=s0_points,
+                      model_tol=model_tol, n_sigma_cumulant=n_sigma_cumulant,
+                      homogeneous_translation=homogeneous_translation)
+        return _with_ensemble_errors(sig, kwargs)
     cfg = _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
                       max_windows, min_snr, s0_points, model_tol)
     trans = _resolve_translational(translational)
@@ -208,6 +225,50 @@ def _cumulant_fields(res) -> dict:
         return {}
     return {key: res[key] for key in ("kurtosis", "kurtosis_err", "cumulant_order",
                                       "variance_truncation_err")}
+
+
+# --------------------------------------------------------------------------- ensemble
+#: Fields whose jackknife error is added, as (value, error) attribute names.
+_JACKKNIFE_FIELDS = (("velocity", "velocity_err"), ("variance", "variance_err"),
+                     ("kurtosis", "kurtosis_err"), ("omega_variance", "omega_variance_err"),
+                     ("rotational_variance", "rotational_variance_err"))
+
+
+def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
+    """The profile of the whole signal, its errors widened by a jackknife over samples.
+
+    Leave-one-sample-out replicates (signal - samples[k], s0 - s0_samples[k]) are processed
+    with the same settings; var_jack = (n - 1)/n sum_k (theta_k - mean)^2. The fit error
+    (noise) and the jackknife (noise and ensemble) overlap, so the statistical part becomes
+    max(fit, jackknife); a truncation part stays on top of it.
+    """
+    samples, s0s = sig.samples, sig.s0_samples
+    n = samples.shape[0]
+    base = dataclasses.replace(sig, samples=None, s0_samples=None)
+    full = process(base, ensemble_errors=False, **kwargs)
+    reps = []
+    for k in range(n):
+        loo = dataclasses.replace(base, signal=sig.signal - samples[k], s0=sig.s0 - s0s[k])
+        reps.append(process(loo, ensemble_errors=False, **kwargs))
+    trunc = full.variance_truncation_err
+    for value, error in _JACKKNIFE_FIELDS:
+        v = getattr(full, value)
+        if v is None:
+            continue
+        stack = np.stack([getattr(r, value) for r in reps])
+        with np.errstate(invalid="ignore"):
+            jack = np.sqrt((n - 1) / n * np.sum((stack - stack.mean(axis=0)) ** 2, axis=0))
+            err = getattr(full, error)
+            if value == "variance" and trunc is not None:
+                stat = np.sqrt(np.maximum(err**2 - trunc**2, 0.0))
+                new = np.sqrt(np.fmax(stat, jack) ** 2 + trunc**2)
+            else:
+                new = np.fmax(err, jack)
+        setattr(full, error, np.where(np.isfinite(v), new, err))
+    full.settings["ensemble_errors"] = (f"jackknife over the file's {n} samples (leave one out, "
+                                        "same settings): statistical error = max(fit, "
+                                        "jackknife), truncation part added")
+    return full
 
 
 # --------------------------------------------------------------------------- validation

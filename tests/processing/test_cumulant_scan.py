@@ -178,3 +178,27 @@ def test_dem_route_uses_the_spin_resolved_translational_kappa2_and_its_cross_ter
     assert np.allclose(prof.translational_variance, u2, rtol=1e-9)
     assert "DEM's own" in prof.settings["decomposition"]
     assert "spin-resolved" in prof.settings["decomposition"]
+
+
+def test_simulated_signals_carry_their_ensemble_error():
+    """Noise-free simulated signal of a finite idealised ensemble (8 samples x 2500 spheres,
+    1 mm voxels): without samples the fit error is ~0 and z-scores against the nominal k2
+    are huge; with the jackknife over samples they are of order one (bound: |z| < 4 in >= 90 %
+    of voxels, rms z < 2.5)."""
+    from granmri_core import idealised_scene, simulate
+
+    u2, w2, radius = 20e-6, 1000.0, 0.3e-3
+    traj = idealised_scene(n_particles=2500, variance=u2, omega_var=w2, radius=radius,
+                           box_size=8e-3, n_samples=8, rng=11)
+    sig = simulate(traj, case="both", voxel_size=1e-3, store_samples=True, progress=False)
+    truth = u2 + 0.4 * radius**2 * w2
+    inner = slice(1, -1)                      # the box faces cut the outer voxels' spheres
+    with_jack = process(sig)
+    plain = process(sig, ensemble_errors=False)
+    z = ((with_jack.variance - truth) / with_jack.variance_err)[inner]
+    z_plain = ((plain.variance - truth) / plain.variance_err)[inner]
+    assert np.mean(np.abs(z) < 4) >= 0.9 and np.sqrt(np.mean(z**2)) < 2.5
+    assert np.median(np.abs(z_plain)) > 10
+    assert "jackknife" in with_jack.settings["ensemble_errors"]
+    zv = (with_jack.velocity / with_jack.velocity_err)[inner]
+    assert np.sqrt(np.mean(zv**2)) < 2.5
