@@ -52,7 +52,11 @@ def _flags(settings: dict) -> list[str]:
 
 
 def _compare(got: pd.DataFrame, expected: pd.DataFrame, what: str) -> None:
-    assert list(got.columns) == list(expected.columns), what
+    # the committed profile predates the spin-resolved columns (its full trajectories are not
+    # shipped, so it cannot be remade): every committed column is still written, in order
+    assert [c for c in got.columns if c in expected.columns] == list(expected.columns)
+    assert {"kappa2_mm2_per_s2", "kappa2_translational_mm2_per_s2",
+            "kappa2_cross_mm2_per_s2"} <= set(got.columns), what
     assert len(got) == len(expected), what
     for col in expected.columns:
         if col == "flag":
@@ -89,7 +93,11 @@ def test_average_matches_committed_format(scene, tmp_path, capsys):
                  "--roi", settings["roi"]]) == 0
     capsys.readouterr()
     got = _read(out)
-    assert list(got.columns) == list(expected.columns)
+    # the committed profile predates the spin-resolved columns (its full trajectories are not
+    # shipped, so it cannot be remade): every committed column is still written, in order
+    assert [c for c in got.columns if c in expected.columns] == list(expected.columns)
+    assert {"kappa2_mm2_per_s2", "kappa2_translational_mm2_per_s2",
+            "kappa2_cross_mm2_per_s2"} <= set(got.columns)
     assert len(got) == len(expected) == settings["n_voxel"]
     np.testing.assert_allclose(got["position_mm"], expected["position_mm"], rtol=RTOL)
     for frame in (got, expected):

@@ -138,10 +138,11 @@ def test_installed_wheel_works_from_an_empty_folder(venv, tmp_path):
                           stderr=subprocess.PIPE, text=True) as proc:
         try:
             where = _run(venv, empty, "python", "-c",
-                         "import importlib.util as u, granmri_core, granmri_app.state as s; "
+                         "import importlib.util as u, granmri_core, granmri_app.state as s, "
+                         "granmri_app.store as st; "
                          "print(granmri_core.__file__); print(s.__file__); "
                          "print(s.EXAMPLE_DIR); print(u.find_spec('app')); "
-                         "print(sorted(s.AppState().catalog.keys()))")
+                         "print(sorted(st.DataStore().catalog.keys()))")
             assert where.returncode == 0, where.stderr
             core, state, examples, app, keys = where.stdout.splitlines()
             site = str(venv["site"])

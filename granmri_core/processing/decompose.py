@@ -142,7 +142,18 @@ def read_translational_profile(path: str | os.PathLike) -> TranslationalProfile:
     err_col = (var_col.replace("_mm2_per_s2", "_err_mm2_per_s2") if var_col.startswith("kappa2")
                else var_col.replace("variance", "variance_err", 1))
     excluded = None
-    if "flag" in cols and len(df):
+    if var_col == _SPIN_COLUMN and len(df):
+        # spin-resolved columns: every spin counts (glued grains too), so a row is a gap only
+        # where its kappa2 (or error) is undefined, whatever the free-grain flag says
+        var_num = pd.to_numeric(df[var_col], errors="coerce").to_numpy(dtype=np.float64)
+        err_num = (pd.to_numeric(df[err_col], errors="coerce").to_numpy(dtype=np.float64)
+                   if err_col in cols else np.zeros(len(df)))
+        gap = ~(np.isfinite(var_num) & np.isfinite(err_num))
+        if gap.any():
+            pos_num = pd.to_numeric(df[pos_col], errors="coerce").to_numpy(dtype=np.float64)
+            excluded = pos_num[gap & np.isfinite(pos_num)] * MM
+            df = df.loc[~gap]
+    elif "flag" in cols and len(df):
         # Rows the producer flagged (e.g. 'empty', 'single') may carry NaN: they are
         # gaps, not errors. A NaN in a row flagged 'ok' is still an error below.
         flagged = df["flag"].str.strip().ne("ok").to_numpy()

@@ -70,8 +70,13 @@ def test_finite_only_output_feeds_process_translational(tmp_path, capsys):
     prof = read_translational_profile(out)
     df = pd.read_csv(out).sort_values("position_mm")
     assert np.all(df["flag"].str.startswith(("ok", "zero")))
-    np.testing.assert_allclose(prof.variance, df["variance_mm2_per_s2"] * 1e-6, rtol=1e-9)
-    np.testing.assert_allclose(prof.position, df["position_mm"] * 1e-3, rtol=1e-12)
+    # the spin-resolved (MRI-consistent) kappa2_translational is what process subtracts
+    spin = df.dropna(subset=["kappa2_translational_mm2_per_s2",
+                             "kappa2_translational_err_mm2_per_s2"])
+    np.testing.assert_allclose(prof.variance, spin["kappa2_translational_mm2_per_s2"] * 1e-6,
+                               rtol=1e-9)
+    np.testing.assert_allclose(prof.position, spin["position_mm"] * 1e-3, rtol=1e-12)
+    assert prof.definition.startswith("spin-resolved")
     assert "finite only" in json.loads((tmp_path / "dem.csv.json").read_text())["rows"]
 
 

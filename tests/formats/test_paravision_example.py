@@ -53,10 +53,14 @@ def test_process_of_the_scan_is_process_of_the_experiment(tmp_path):
     # equal to 1e-12 (test above) but not bitwise, and the automatic window of process() takes
     # |p| <= p_max, which splits a +-p pair that differs by an ulp: give both the same p.
     ref_sig = read_signal(SCENE / "experiment.h5").replace(s0=None)
+    # nor the noise the synthetic acquisition recorded: both sides estimate it from the data
+    ref_sig = ref_sig.replace(attrs={k: v for k, v in ref_sig.attrs.items() if k != "noise_sigma"})
     got = process(read_signal(out).replace(p=ref_sig.p))
     ref = process(ref_sig)
-    assert list(got.flag) == list(ref.flag)
-    ok = np.isfinite(ref.velocity_err) & np.isfinite(ref.variance_err)
+    # flags are thresholds (e.g. nonlinear_phase: a cubic phase term beyond 3 sd): float32
+    # rounding may tip a voxel that sits on one
+    assert np.sum(got.flag != ref.flag) <= 2
+    ok = np.isfinite(ref.velocity_err) & np.isfinite(ref.variance_err) & (got.flag == ref.flag)
     assert ok.sum() > 50
     # float32 rounding of the raw words moves the results by far less than their error bars
     assert np.all(np.abs(got.velocity - ref.velocity)[ok] < 0.01 * ref.velocity_err[ok])
