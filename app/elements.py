@@ -15,12 +15,17 @@ import math
 import holoviews as hv
 import numpy as np
 
+from . import plotdata
 from .store import DataStore
 
 __all__ = [
     "DIMS",
     "ROLE_COLORS",
     "PROFILE_PANELS",
+    "OMEGA_PANEL",
+    "KURTOSIS_PANEL",
+    "WINDOW_PANEL",
+    "FLAGGED_COLOR",
     "heatmap_element",
     "voxel_marker",
     "voxel_signal_element",
@@ -42,7 +47,7 @@ DIMS = {
     "phase": hv.Dimension("phase", label="phase of S/S0", unit="rad"),
     "velocity_mm_per_s": hv.Dimension("velocity_mm_per_s", label="mean velocity", unit="mm/s"),
     "velocity_err_mm_per_s": hv.Dimension("velocity_err_mm_per_s", label="error", unit="mm/s"),
-    "variance_mm2_per_s2": hv.Dimension("variance_mm2_per_s2", label="velocity variance ⟨u²⟩",
+    "variance_mm2_per_s2": hv.Dimension("variance_mm2_per_s2", label="apparent variance κ₂",
                                         unit="mm²/s²"),
     "variance_err_mm2_per_s2": hv.Dimension("variance_err_mm2_per_s2", label="error",
                                             unit="mm²/s²"),
@@ -50,7 +55,13 @@ DIMS = {
                                                unit="rad²/s²"),
     "omega_variance_err_rad2_per_s2": hv.Dimension("omega_variance_err_rad2_per_s2",
                                                    label="error", unit="rad²/s²"),
+    "kurtosis": hv.Dimension("kurtosis", label="excess kurtosis κ₄/κ₂²", unit="1"),
+    "kurtosis_err": hv.Dimension("kurtosis_err", label="error", unit="1"),
+    "p_max_s_per_m": hv.Dimension("p_max_s_per_m", label="fit window p_max", unit="s/m"),
     "dataset": hv.Dimension("dataset", label="data set"),
+    "value_text": hv.Dimension("value_text", label="value ± error"),
+    "flag": hv.Dimension("flag", label="flag"),
+    "route": hv.Dimension("route", label="⟨ω²⟩ route"),
 }
 ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
                "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
@@ -58,11 +69,20 @@ ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
 _EXTRA_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#1f77b4", "#ff7f0e")
 _PLOT = dict(width=420, height=300, tools=["hover"], show_grid=True, toolbar="right",
              fontscale=0.9)
+#: (value column, error column or None, title) of each profile panel, in layout order.
 PROFILE_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "Mean velocity profile"),
-                   ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
-                    "Velocity variance (Figs. 10d, 11, 12)"),
-                   ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
-                    "Angular velocity variance ⟨ω²⟩ (needs a reference)"))
+                  ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
+                   "Apparent variance κ₂ (Figs. 10d, 11, 12)"),
+                  ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
+                   "Angular velocity variance ⟨ω²⟩ (needs a reference)"),
+                  ("kurtosis", "kurtosis_err",
+                   "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"),
+                  ("p_max_s_per_m", None, "Fit window p_max chosen per voxel (automatic)"))
+#: Indices in :data:`PROFILE_PANELS` of the panels shown only for some settings.
+OMEGA_PANEL, KURTOSIS_PANEL, WINDOW_PANEL = 2, 3, 4
+#: Flagged voxels: hollow markers, grey outline and error bar.
+FLAGGED_COLOR = "#9e9e9e"
+_HOLLOW = "#ffffff"
 
 
 # --------------------------------------------------------------------------- elements
@@ -125,10 +145,16 @@ def voxel_summary(v: dict | None) -> str:
         return "_No signal loaded: pick a served file and press Load, or upload one._"
     if v["flag"] == "no fit":
         return f"**Voxel {v['voxel']}** at {v['position_mm']:.3g} mm: not fitted (see the error)."
+    kurt = ""
+    if v.get("model") == "cumulant" and np.isfinite(v.get("kurtosis", math.nan)):
+        order = "Gaussian fit" if v.get("cumulant_order") == 1 else "fit with κ₄"
+        kurt = (f"excess kurtosis {v['kurtosis']:.3g} ± {v['kurtosis_err']:.2g} "
+                f"({order}), ")
+    window = "chosen for this voxel" if v.get("auto_window") else "fixed"
     return (f"**Voxel {v['voxel']}** at {v['position_mm']:.3g} mm: "
             f"v = {v['velocity_mm_per_s']:.4g} mm/s, "
-            f"⟨u²⟩ = {v['variance_mm2_per_s2']:.4g} mm²/s², "
-            f"window |p| ≤ {v['p_max']:.4g} s/m, flag `{v['flag']}`")
+            f"κ₂ = {_pm(v['variance_mm2_per_s2'], v.get('variance_err_mm2_per_s2'))} mm²/s², "
+            f"{kurt}window |p| ≤ {v['p_max']:.4g} s/m ({window}), flag `{v['flag']}`")
 
 
 def scan_element(s: dict | None) -> hv.Overlay:
@@ -152,64 +178,105 @@ def scan_element(s: dict | None) -> hv.Overlay:
                    label="DEM average").opts(color="#d62728", line_width=1.5)
     return _framewise(points * bars * chosen * dem).opts(
         title="Variance against fit window (Figs. 7, 9)", legend_position="top_left",
-        xlabel="fit window p_max (s/m)", ylabel="velocity variance ⟨u²⟩ (mm²/s²)", **_PLOT)
+        xlabel="fit window p_max (s/m)", ylabel="apparent variance κ₂ (mm²/s²)", **_PLOT)
 
 
-def profile_data(table, names: list[str], column: str, err: str) -> list[tuple]:
-    """Per data set ``(name, x, y, yerr)`` of one profile panel, finite rows only."""
-    out = []
-    for name in names:
-        part = table[table["dataset"] == name]
-        out.append((name, *_finite(part["position_mm"], part[column],
-                                   _error_bars(part[err]))))
+def profile_data(table, names: list[str], column: str, err: str | None,
+                 shown: str | None = None) -> dict:
+    """One profile panel's data (:func:`app.plotdata.profile_panel`) and its ``title``.
+
+    The <omega^2> panel's title names the route that produced the shown data
+    set's values (:func:`app.plotdata.omega_title`).
+    """
+    out = plotdata.profile_panel(table, names, column, err)
+    titles = {c: t for c, _, t in PROFILE_PANELS}
+    out["title"] = (plotdata.omega_title(table, shown) if column == PROFILE_PANELS[OMEGA_PANEL][0]
+                    else titles.get(column, column))
+    routes = table.drop_duplicates("dataset").set_index("dataset")["route"] \
+        if len(table) else {}
+    for layer in out["layers"]:
+        layer["route"] = str(routes.get(layer["name"], "")) if len(table) else ""
     return out
 
 
-def profile_element(data: list[tuple], roles: dict[str, str], panel: int,
+def profile_element(data: dict | None, roles: dict[str, str], panel: int,
                     cache: dict | None = None) -> hv.Overlay:
-    """One profile panel (velocity, variance or <omega^2>): every data set overlaid.
+    """One profile panel (:data:`PROFILE_PANELS`): every data set overlaid.
 
     Fitted signals are markers with error bars (one point per voxel), direct
     averages and imported profiles lines with error bars (the paper's Figs. 10d,
-    11, 12). The layers follow ``data``, so a DynamicMap keeps its structure as
-    long as the list of data sets does. Legend entries mute (hide) their layers;
-    the muted state survives updates. ``cache`` (signature -> layers) returns the
-    very same elements for unchanged data, which Bokeh then does not resend.
+    11, 12). Flagged voxels (``ok`` False in the data) are hollow markers with grey
+    outline and error bar, and are left out of the y range; the hover shows value
+    ± error, the flags, the fit window and, for <omega^2>, the route. The layers
+    follow ``data["layers"]``, so a DynamicMap keeps its structure as long as the
+    list of data sets does. Legend entries mute (hide) their layers; the muted
+    state survives updates. ``cache`` (signature -> layers) returns the very same
+    elements for unchanged data, which Bokeh then does not resend.
     """
-    col, err, title = PROFILE_PANELS[panel]
-    colors = _colors([d[0] for d in data], roles)
+    col, err, _ = PROFILE_PANELS[panel]
+    data = data or {"layers": [], "y_range": None, "title": PROFILE_PANELS[panel][2]}
+    layers_in = data["layers"]
+    colors = _colors([d["name"] for d in layers_in], roles)
+    ydim = DIMS[col]
     layers = []
-    for name, x, y, e in data:
-        key = (panel, name, roles.get(name, ""), colors[name], signature((x, y, e)))
+    for d in layers_in:
+        name = d["name"]
+        key = (panel, name, roles.get(name, ""), colors[name], signature(d))
         if cache is not None and key in cache:
             layers += cache[key]
             continue
-        role = roles.get(name, "")
-        label = name if not role or role in name else f"{name} — {role}"
-        color = colors[name]
-        tag = np.full(len(x), name, dtype=object)  # the data set, for hover and tests
-        vdims = [DIMS[col], DIMS["dataset"]]
-        if role in ("DEM average", "profile"):
-            main = hv.Curve((x, y, tag), DIMS["position_mm"], vdims, label=label).opts(
-                line_width=2, line_dash="dashed" if role == "DEM average" else "solid",
-                tools=["hover"], framewise=True, color=color, muted_alpha=0.05)
-        else:
-            main = hv.Scatter((x, y, tag), DIMS["position_mm"], vdims, label=label).opts(
-                size=4, tools=["hover"], framewise=True, color=color, muted_alpha=0.05)
-        # error bars as Segments, a glyph: the legend mutes it with its markers
-        # (ErrorBars draws a Bokeh Whisker annotation, which legends cannot handle)
-        bars = hv.Segments((x, y - e, x, y + e), [DIMS["position_mm"], DIMS[col],
-                                                  "position_end_mm", "value_end"],
-                           label=label).opts(alpha=0.6, framewise=True, color=color,
-                                             muted_alpha=0.05)
+        layers += _profile_layers(d, roles.get(name, ""), colors[name], ydim, err is not None)
         if cache is not None:
-            cache[key] = [main, bars]
-        layers += [main, bars]
+            cache[key] = layers[-2:]
     if not layers:
-        layers = [hv.Curve(([], []), DIMS["position_mm"], DIMS[col]).opts(framewise=True)]
+        layers = [hv.Curve(([], []), DIMS["position_mm"], ydim).opts(framewise=True)]
+    opts = dict(_PLOT, width=600 if layers_in else 420)
+    if data.get("y_range") is not None:
+        opts["ylim"] = tuple(data["y_range"])
     return hv.Overlay(layers).opts(
-        title=title, legend_position="right", legend_opts={"click_policy": "mute"},
-        **dict(_PLOT, width=600 if data else 420))
+        title=data.get("title", ""), legend_position="right",
+        legend_opts={"click_policy": "mute"}, **opts)
+
+
+def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list:
+    """Main glyph and error bars of one data set in a profile panel (see profile_element)."""
+    name, x, y, e, ok = d["name"], d["x"], d["y"], d["err"], d["ok"]
+    label = name if not role or role in name else f"{name} — {role}"
+    n = len(x)
+    tag = np.full(n, name, dtype=object)  # the data set, for hover and tests
+    text = np.array([_pm(a, b) if has_err else f"{a:.4g}" for a, b in zip(y, e, strict=True)],
+                    dtype=object)
+    flag = np.asarray(d["flag"], dtype=object)
+    route = np.full(n, d.get("route", ""), dtype=object)
+    window = np.asarray(d.get("p_max", np.full(n, np.nan)), dtype=np.float64)
+    line = np.where(ok, color, FLAGGED_COLOR).astype(object)
+    fill = np.where(ok, color, _HOLLOW).astype(object)
+    hover = [("data set", "@dataset"), (ydim.pprint_label, "@value_text"), ("flag", "@flag"),
+             ("position (mm)", "@position_mm{0.000}")]
+    if np.isfinite(window).any():
+        hover.append(("fit window p_max (s/m)", "@p_max_s_per_m{0.0}"))
+    if route.any() and ydim.name.startswith("omega_"):
+        hover.append(("⟨ω²⟩ route", "@route"))
+    vdims = [ydim, DIMS["dataset"], DIMS["value_text"], DIMS["flag"], DIMS["route"],
+             hv.Dimension("p_max_s_per_m", label="fit window p_max", unit="s/m"),
+             "marker_line", "marker_fill"]
+    table = (x, y, tag, text, flag, route, window, line, fill)
+    if role in ("DEM average", "profile"):
+        main = hv.Curve(table, DIMS["position_mm"], vdims, label=label).opts(
+            line_width=2, line_dash="dashed" if role == "DEM average" else "solid",
+            tools=["hover"], hover_tooltips=hover, framewise=True, color=color,
+            muted_alpha=0.05)
+    else:
+        main = hv.Scatter(table, DIMS["position_mm"], vdims, label=label).opts(
+            size=5, tools=["hover"], hover_tooltips=hover, framewise=True,
+            line_color="marker_line", fill_color="marker_fill", muted_alpha=0.05)
+    # error bars as Segments, a glyph: the legend mutes it with its markers
+    # (ErrorBars draws a Bokeh Whisker annotation, which legends cannot handle)
+    bars = hv.Segments((x, y - e, x, y + e, line),
+                       [DIMS["position_mm"], ydim, "position_end_mm", "value_end"],
+                       ["bar_color"], label=label).opts(
+        alpha=0.6, framewise=True, color="bar_color", muted_alpha=0.05)
+    return [main, bars]
 
 
 def static_figure(store: DataStore) -> hv.Layout:
@@ -219,8 +286,13 @@ def static_figure(store: DataStore) -> hv.Layout:
     roles = {n: store.datasets[n].role for n in names}
     v = store.voxel_data()
     heat = heatmap_element(store.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
-    profiles = [profile_element(profile_data(table, names, col, err), roles, k)
-                for k, (col, err, _) in enumerate(PROFILE_PANELS)]
+    fit = store.fit_of()
+    shown = [k for k in range(len(PROFILE_PANELS))
+             if (k != KURTOSIS_PANEL or fit.model == "cumulant")
+             and (k != WINDOW_PANEL or fit.auto_window)]
+    profiles = [profile_element(profile_data(table, names, PROFILE_PANELS[k][0],
+                                             PROFILE_PANELS[k][1], store.state.dataset),
+                                roles, k) for k in shown]
     panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
               voxel_phase_element(v), scan_element(store.scan_data()), *profiles]
     title = f"granmri — {store.state.dataset}: {store.describe_settings()}"
@@ -238,6 +310,13 @@ def _framewise(overlay):
 #: Plotted values beyond this are dropped like NaN: a diverged fit (say 1e300) would
 #: overflow the axis-range arithmetic.
 _PLOT_LIMIT = 1e100
+
+
+def _pm(value, err) -> str:
+    """``value ± err`` (4 significant digits; the error alone if unknown)."""
+    if err is None or not np.isfinite(err) or err == 0:
+        return f"{value:.4g}"
+    return f"{value:.4g} ± {err:.2g}"
 
 
 def _error_bars(err) -> np.ndarray:

@@ -15,15 +15,23 @@ import numpy as np
 
 from granmri_core.errors import InputError
 
+from .plotdata import profile_panel
+
 __all__ = ["profiles_png"]
 
 _PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "mean velocity (mm/s)"),
-           ("variance_mm2_per_s2", "variance_err_mm2_per_s2", "velocity variance ⟨u²⟩ (mm²/s²)"),
-           ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2", "⟨ω²⟩ (rad²/s²)"))
+           ("variance_mm2_per_s2", "variance_err_mm2_per_s2", "apparent variance κ₂ (mm²/s²)"),
+           ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2", "⟨ω²⟩ (rad²/s²)"),
+           ("kurtosis", "kurtosis_err", "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"))
+
+
+_FLAGGED_GREY = "#9e9e9e"
 
 
 def profiles_png(store, dpi: int = 120) -> bytes:
-    """PNG of the velocity, variance (and, if any, <omega^2>) profiles of ``store``.
+    """PNG of the velocity, variance (and, if any, <omega^2> and kurtosis) profiles.
+
+    Flagged voxels (:func:`app.plotdata.profile_panel`) are drawn as hollow grey markers.
 
     Parameters
     ----------
@@ -43,18 +51,26 @@ def profiles_png(store, dpi: int = 120) -> bytes:
     table = store.profile_table()
     if table.empty:
         raise InputError("PNG export", "no profiles", "a fitted signal or a loaded profile")
-    has_omega = bool(table["omega_variance_rad2_per_s2"].notna().any())
-    panels = _PANELS if has_omega else _PANELS[:2]
+    panels = [p for p in _PANELS if p[0] in ("velocity_mm_per_s", "variance_mm2_per_s2")
+              or table[p[0]].notna().any()]
     fig = Figure(figsize=(4.4 * len(panels), 3.8), dpi=dpi, layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(panels)))
     for ax, (col, err, label) in zip(axes, panels, strict=True):
-        for name, part in table.groupby("dataset", sort=False):
-            if part[col].notna().any():
-                role = part["role"].iloc[0]
-                ax.errorbar(part["position_mm"], part[col], yerr=part[err].fillna(0.0),
-                            marker="o", ms=2.5, lw=1, capsize=1.5,
-                            ls="--" if role == "DEM average" else "-",
-                            label=f"{name} ({role})")
+        names = list(dict.fromkeys(table["dataset"]))
+        data = profile_panel(table, names, col, err)
+        for layer in data["layers"]:
+            if not len(layer["x"]):
+                continue
+            role = table.loc[table["dataset"] == layer["name"], "role"].iloc[0]
+            x, y, e, ok = layer["x"], layer["y"], layer["err"], layer["ok"]
+            line = ax.errorbar(x, y, yerr=e, marker="", lw=1, capsize=1.5,
+                               ls="--" if role == "DEM average" else "-",
+                               label=f"{layer['name']} ({role})")
+            color = line[0].get_color()
+            ax.plot(x[ok], y[ok], "o", ms=2.5, color=color)
+            ax.plot(x[~ok], y[~ok], "o", ms=3, mfc="none", mec=_FLAGGED_GREY)
+        if data["y_range"] is not None:
+            ax.set_ylim(*data["y_range"])
         ax.set_xlabel("distance from inner wall (mm)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)

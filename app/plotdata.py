@@ -17,9 +17,37 @@ import pandas as pd
 
 from .data import CASE_ROLES, PROFILE_COLUMNS, DataSet
 
-__all__ = ["heatmap_data", "voxel_data", "scan_data", "profile_table"]
+__all__ = [
+    "DECOMPOSITION_FLAGS",
+    "TABLE_EXTRA_COLUMNS",
+    "heatmap_data",
+    "voxel_data",
+    "scan_data",
+    "profile_table",
+    "profile_panel",
+    "route_label",
+    "omega_title",
+    "window_text",
+]
 
 _FINE_POINTS = 241
+#: Flags that concern only the rotational decomposition (<omega^2>): the apparent variance
+#: and the velocity of such a voxel stay valid (profile.FLAGS).
+DECOMPOSITION_FLAGS = frozenset({"unseparated", "no_translational", "decomposition_failed"})
+#: Numeric columns :func:`profile_table` adds to :data:`app.data.PROFILE_COLUMNS` (NaN where a
+#: data set has none), besides the text columns ``flag`` and ``route``.
+TABLE_EXTRA_COLUMNS = ("kurtosis", "kurtosis_err", "p_max_s_per_m")
+#: Short names of the core's decomposition routes (``Profile.settings["decomposition"]``
+#: starts with the key).
+_ROUTES = (("second cumulants", "κ₂ difference with rolling cross term"),
+           ("ratio S_total/S_trans", "ratio S_total/S_trans"),
+           ("linear", "linear difference V_total − ⟨u²⟩"),
+           ("exact rotation model", "rotation model with translational prior"),
+           ("joint fit", "joint fit"),
+           ("rotation-only signal", "rotation-only signal"))
+_CASE2_ROUTE = "rotation-only signal (Eq. 14: κ₂ / (0.4 R²))"
+#: Padding of an autoscaled range, fraction of its span.
+_PAD = 0.06
 
 
 def heatmap_data(ds: DataSet, prof=None) -> dict[str, np.ndarray]:
@@ -58,8 +86,12 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
     dict
         ``voxel``, ``position_mm``, ``p`` (s/m), ``magnitude``, ``real`` (S/S0 with
         the velocity phase removed), ``phase`` (rad), ``phase_line`` (v p, rad),
-        ``fit_p``/``fit_y`` (the fitted model on a fine grid), ``p_max`` (s/m),
-        ``velocity_mm_per_s``, ``variance_mm2_per_s2``, ``flag``.
+        ``fit_p``/``fit_y`` (the fitted model on a fine grid inside the voxel's fit
+        window |p| <= p_max only: outside it the model was not fitted), ``p_max`` (s/m),
+        ``auto_window`` (the core chose the window per voxel), ``model``,
+        ``velocity_mm_per_s``, ``variance_mm2_per_s2`` and its error (the apparent
+        variance, kappa_2 for the cumulant model), ``kurtosis`` and its error and
+        ``cumulant_order`` (cumulant model; NaN / 0 otherwise), ``flag``.
     """
     i = min(voxel, ds.signal.n_voxel - 1)
     p, norm = _normalised(ds, prof)
@@ -67,7 +99,10 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
            "magnitude": np.abs(norm[i]), "real": np.full_like(p, np.nan),
            "phase": np.unwrap(np.angle(norm[i])), "phase_line": np.full_like(p, np.nan),
            "fit_p": p, "fit_y": np.full_like(p, np.nan), "p_max": math.nan,
-           "velocity_mm_per_s": math.nan, "variance_mm2_per_s2": math.nan, "flag": "no fit"}
+           "auto_window": True, "model": "", "velocity_mm_per_s": math.nan,
+           "variance_mm2_per_s2": math.nan, "variance_err_mm2_per_s2": math.nan,
+           "kurtosis": math.nan, "kurtosis_err": math.nan, "cumulant_order": 0,
+           "flag": "no fit"}
     if prof is None:
         return out
     v = float(prof.velocity[i])
@@ -75,10 +110,15 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
         out["real"] = np.real(norm[i] * np.exp(-1j * v * p)) if np.isfinite(v) else out["real"]
     out["phase"] = np.asarray(prof.phase_unwrapped[i], dtype=np.float64)
     out["phase_line"] = v * p
-    fine = np.linspace(p.min(), p.max(), _FINE_POINTS)
-    out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine),
-               p_max=float(prof.p_max[i]), velocity_mm_per_s=v * 1e3,
-               variance_mm2_per_s2=float(prof.variance[i]) * 1e6, flag=str(prof.flag[i]))
+    p_max = float(prof.p_max[i])
+    fine = _window_grid(p, p_max)
+    out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine), p_max=p_max,
+               auto_window=prof.settings.get("p_max_fixed") is None,
+               model=str(prof.settings.get("model", "")), velocity_mm_per_s=v * 1e3,
+               variance_mm2_per_s2=float(prof.variance[i]) * 1e6,
+               variance_err_mm2_per_s2=float(prof.variance_err[i]) * 1e6,
+               kurtosis=_item(prof.kurtosis, i), kurtosis_err=_item(prof.kurtosis_err, i),
+               cumulant_order=int(_item(prof.cumulant_order, i, 0)), flag=str(prof.flag[i]))
     return out
 
 
@@ -129,35 +169,212 @@ def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
     Returns
     -------
     pandas.DataFrame
-        Columns ``dataset``, ``role`` and :data:`app.data.PROFILE_COLUMNS` (NaN
-        where a data set has no such quantity). A case-2 (rotation only)
-        signal's apparent variance is all rotational, so its <omega^2> column is
-        V / (0.4 R^2) (Eq. 14) with its own radius.
+        Columns ``dataset``, ``role``, :data:`app.data.PROFILE_COLUMNS` and
+        :data:`TABLE_EXTRA_COLUMNS` (NaN where a data set has no such quantity),
+        ``flag`` (the voxel's flags, "ok" for tables without any) and ``route``
+        (how its <omega^2> was obtained, :func:`route_label`; "" without one). A
+        case-2 (rotation only) signal's apparent variance is all rotational, so its
+        <omega^2> column is V / (0.4 R^2) (Eq. 14) with its own radius.
     """
     parts = []
     for name, ds in datasets.items():
+        settings = {}
         if ds.kind == "signal" and name in results:
             frame = results[name].to_dataframe()
+            settings = results[name].settings
         elif ds.kind == "profile":
             frame = ds.frame
         else:
             continue
-        part = pd.DataFrame({c: (frame[c].to_numpy(dtype=np.float64) if c in frame.columns
-                                 else np.full(len(frame), np.nan)) for c in PROFILE_COLUMNS})
+        part = pd.DataFrame({c: (pd.to_numeric(frame[c], errors="coerce").to_numpy(
+            dtype=np.float64) if c in frame.columns else np.full(len(frame), np.nan))
+            for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
+        flags = (frame["flag"].fillna("ok").astype(str).to_numpy() if "flag" in frame.columns
+                 else np.full(len(frame), "ok"))
         omega = part["omega_variance_rad2_per_s2"]
         if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
             scale = 0.4 * radius_m(name) ** 2
             part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
             part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
                                                       * 1e-6 / scale)
+            route = _CASE2_ROUTE
+        elif ds.kind == "profile":
+            route = "" if omega.isna().all() else (
+                "DEM direct average" if ds.role == "DEM average" else "imported profile")
+        else:
+            route = route_label(settings.get("decomposition"), flags)
         part.insert(0, "role", ds.role)
         part.insert(0, "dataset", name)
+        part["flag"] = flags
+        part["route"] = route
         parts.append(part)
     if not parts:
-        return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role")
-                                          else np.float64)
-                             for c in ("dataset", "role", *PROFILE_COLUMNS)})
+        return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role", "flag",
+                                                                "route") else np.float64)
+                             for c in ("dataset", "role", *PROFILE_COLUMNS,
+                                       *TABLE_EXTRA_COLUMNS, "flag", "route")})
     return pd.concat(parts, ignore_index=True)
+
+
+def route_label(decomposition: str | None, flags=()) -> str:
+    """Short name of the route that produced a profile's <omega^2>.
+
+    Parameters
+    ----------
+    decomposition : str or None
+        ``Profile.settings["decomposition"]`` (the core's description).
+    flags : sequence of str
+        The profile's voxel flags: a joint fit none of whose voxels is separated
+        is "joint fit (unseparated)".
+
+    Returns
+    -------
+    str
+        E.g. "κ₂ difference with rolling cross term", "ratio S_total/S_trans",
+        "joint fit (unseparated)", "rotation-only signal"; "" without a
+        decomposition; the core's text itself for an unknown route.
+    """
+    if not decomposition:
+        return ""
+    text = str(decomposition)
+    for key, label in _ROUTES:
+        if text.startswith(key):
+            if key == "joint fit":
+                unseparated = [_has_flag(f, "unseparated") for f in flags]
+                if unseparated and all(unseparated):
+                    return "joint fit (unseparated)"
+                if any(unseparated):
+                    return "joint fit (partly unseparated)"
+            return label
+    return text
+
+
+def omega_title(table: pd.DataFrame, shown: str | None) -> str:
+    """Title of the <omega^2> panel: the route of the shown data set (else of those plotted)."""
+    has = table[table["omega_variance_rad2_per_s2"].notna() & (table["route"] != "")]
+    routes = list(dict.fromkeys(has.loc[has["dataset"] == shown, "route"]))
+    if not routes:
+        routes = list(dict.fromkeys(has["route"]))
+    if not routes:
+        return "Angular velocity variance ⟨ω²⟩ (needs a translational reference)"
+    return "⟨ω²⟩ from " + "; ".join(routes)
+
+
+def window_text(prof, auto_window: bool) -> str:
+    """What the window widgets mean for a fit (Markdown, one line).
+
+    In automatic mode the core chooses p_max per voxel, so the slider's value does
+    not apply: the text gives the chosen range instead (the window profile panel
+    and the hover show each voxel's).
+    """
+    if not auto_window:
+        return "Fixed window: every voxel is fitted in |p| ≤ p_max."
+    pm = np.array([]) if prof is None else np.asarray(prof.p_max, dtype=np.float64)
+    pm = pm[np.isfinite(pm)]
+    if not len(pm):
+        return "Automatic window: chosen per voxel (no fitted voxel yet)."
+    lo, hi, mid = (float(f(pm)) for f in (np.min, np.max, np.median))
+    return (f"Automatic window, chosen per voxel: p_max {lo:.4g}–{hi:.4g} s/m "
+            f"(median {mid:.4g}; see the window profile). The value below is not used "
+            "until you set it, which fixes one window for every voxel.")
+
+
+def profile_panel(table: pd.DataFrame, names: list[str], column: str,
+                  err: str | None) -> dict[str, Any]:
+    """What one profile panel draws: per data set its finite rows, trust marks, the range.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        :func:`profile_table`.
+    names : list of str
+        Data sets in drawing order.
+    column, err : str
+        Value column and its error column (``None``: no error bars).
+
+    Returns
+    -------
+    dict
+        ``layers``: per data set ``{"name", "x", "y", "err", "flag", "ok", "p_max"}``
+        (finite rows only; ``p_max`` the voxel's fit window, s/m, NaN for direct
+        averages; ``ok`` False for a voxel whose flags concern this panel - any flag
+        for <omega^2>, any but :data:`DECOMPOSITION_FLAGS` for the other panels),
+        and ``y_range``: (low, high) of the unflagged values, padded (all values if
+        none is unflagged; ``None`` if nothing is plotted). Error bars are not part
+        of the range, so one wild error bar does not flatten the profile.
+    """
+    omega = column.startswith("omega_")
+    layers, kept, every = [], [], []
+    for name in names:
+        part = table[table["dataset"] == name]
+        e = part[err] if err is not None and err in part.columns else np.zeros(len(part))
+        flag = part["flag"].to_numpy(dtype=object) if "flag" in part.columns \
+            else np.full(len(part), "ok", dtype=object)
+        window = part["p_max_s_per_m"] if "p_max_s_per_m" in part.columns \
+            else np.full(len(part), np.nan)
+        x, y, e, flag, window = _finite(part["position_mm"], part[column], _error_bars(e),
+                                        flag, np.asarray(window, dtype=np.float64))
+        ok = np.array([_trusted(f, omega) for f in flag], dtype=bool)
+        layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
+                       "ok": ok, "p_max": window})
+        kept.append(y[ok])
+        every.append(y)
+    values = np.concatenate(kept) if kept else np.array([])
+    if not len(values):
+        values = np.concatenate(every) if every else np.array([])
+    return {"layers": layers, "y_range": _padded(values)}
+
+
+def _has_flag(flag: str, name: str) -> bool:
+    return name in str(flag).split(";")
+
+
+def _trusted(flag, omega: bool) -> bool:
+    """Whether a voxel with these flags is drawn as trusted in a panel."""
+    names = {f for f in str(flag).split(";") if f and f != "ok"}
+    return not (names if omega else names - DECOMPOSITION_FLAGS)
+
+
+def _padded(values: np.ndarray) -> tuple[float, float] | None:
+    if not len(values):
+        return None
+    lo, hi = float(np.min(values)), float(np.max(values))
+    span = hi - lo
+    pad = _PAD * span if span > 0 else max(abs(hi) * _PAD, 1e-12)
+    return lo - pad, hi + pad
+
+
+#: Plotted values beyond this are dropped like NaN: a diverged fit (say 1e300) would
+#: overflow the axis-range arithmetic.
+_PLOT_LIMIT = 1e100
+
+
+def _error_bars(err) -> np.ndarray:
+    """Error-bar half-lengths: unknown (NaN) or unplottable ones drawn as zero."""
+    err = np.asarray(err, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.abs(err) < _PLOT_LIMIT, err, 0.0)
+
+
+def _finite(x, y, *more):
+    """Rows where ``x`` and ``y`` are finite and plottable (HoloViews warns on NaN ranges)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        keep = (np.abs(x) < _PLOT_LIMIT) & (np.abs(y) < _PLOT_LIMIT)
+    return (x[keep], y[keep], *(np.asarray(m)[keep] for m in more))
+
+
+def _item(values, i: int, default=math.nan) -> float:
+    """``values[i]`` as a float (``default`` if the profile has no such field)."""
+    return default if values is None else float(values[i])
+
+
+def _window_grid(p: np.ndarray, p_max: float) -> np.ndarray:
+    """A fine p grid over the fit window |p| <= p_max within the sampled range (s/m)."""
+    if not np.isfinite(p_max) or not len(p):
+        return np.array([np.nan])
+    lo, hi = max(float(p.min()), -p_max), min(float(p.max()), p_max)
+    return np.linspace(lo, hi, _FINE_POINTS) if hi > lo else np.array([np.nan])
 
 
 def _variance_at(frame: pd.DataFrame | None, position_m: float) -> float:
@@ -190,10 +407,25 @@ def _normalised(ds: DataSet, prof) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _model_curve(prof, i: int, p: np.ndarray) -> np.ndarray:
-    """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised)."""
+    """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised).
+
+    Cumulant model: a exp(-k2 p^2/2) for order 1, a exp(-k2 p^2/2 + K k2^2 p^4/24) for
+    order 2, from the profile's variance (k2 of the chosen fit) and excess kurtosis K.
+    The core takes K from the widest admissible order-2 window, which may be wider than
+    the chosen one, so an order-2 curve is the chosen fit up to that difference.
+    """
     from granmri_core.signal.fitting import model_curve
 
     model = prof.settings.get("model", "gaussian")
+    if model == "cumulant":
+        a, k2 = float(prof.amplitude[i]), float(prof.variance[i])
+        order = int(_item(prof.cumulant_order, i, 1))
+        kurt = _item(prof.kurtosis, i, 0.0) if order >= 2 else 0.0
+        p2 = np.asarray(p, dtype=np.float64) ** 2
+        with np.errstate(over="ignore", invalid="ignore"):
+            log = -0.5 * k2 * p2 + (kurt * k2 * k2 * p2 * p2 / 24.0 if np.isfinite(kurt)
+                                    else 0.0)
+            return a * np.exp(np.minimum(log, 50.0))
     radius = prof.settings.get("radius_m") or 0.0
     trans, omega = prof.translational_variance, prof.omega_variance
     if model == "rotation" and trans is not None and omega is not None:

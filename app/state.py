@@ -33,7 +33,8 @@ __all__ = [
 
 #: The bundled example experiments (``granmri serve`` without arguments).
 EXAMPLE_DIR = Path(__file__).resolve().parent.parent / "example_experiments"
-MODELS = ("gaussian", "parabola", "rotation")
+#: Fit models offered; the first (the core's default, the cumulant estimator) is the default.
+MODELS = ("cumulant", "gaussian", "parabola", "rotation")
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"
 #: The parameters of :class:`FitSettings` that change a fit.
@@ -56,7 +57,7 @@ class FitSettings(param.Parameterized):
     auto_window = param.Boolean(default=True, label="Automatic window (p_max scan plateau)")
     p_max = param.Number(default=100.0, bounds=(0.0, 400.0), step=1.0,
                          label="Fit window |p| ≤ p_max (s/m)")
-    model = param.Selector(default="gaussian", objects=list(MODELS), label="Model")
+    model = param.Selector(default=MODELS[0], objects=list(MODELS), label="Model")
     fit_on = param.Selector(default="real", objects=list(FIT_ON), label="Fit on")
     radius_mm = param.Number(default=0.22, bounds=(0.0, 10.0), inclusive_bounds=(False, True),
                              step=0.01, label="Particle radius R (mm)")

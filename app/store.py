@@ -545,6 +545,11 @@ class DataStore(param.Parameterized):
         return plotdata.profile_table(self.datasets, self.results,
                                       lambda name: self.fit_of(name).radius_mm * 1e-3)
 
+    def window_text(self) -> str:
+        """What the window widgets mean for the shown fit (:func:`app.plotdata.window_text`)."""
+        _, prof = self.current()
+        return plotdata.window_text(prof, self.fit_of().auto_window)
+
     # ---------------------------------------------------------------- export
     def export_csv(self) -> bytes:
         """CSV of the shown data set's current fit (byte for byte ``granmri process``'s)."""

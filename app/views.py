@@ -27,7 +27,9 @@ import panel as pn
 import param
 
 from .elements import (
+    KURTOSIS_PANEL,
     PROFILE_PANELS,
+    WINDOW_PANEL,
     heatmap_element,
     profile_data,
     profile_element,
@@ -82,7 +84,11 @@ class _Live:
 
 
 class Plots(pn.viewable.Viewer):
-    """The seven plot panels, updated in place (and only when their data change)."""
+    """The nine plot panels, updated in place (and only when their data change).
+
+    The kurtosis panel is shown for the cumulant model, the window profile in
+    automatic-window mode (of the data set shown).
+    """
 
     store = param.ClassSelector(class_=DataStore)
 
@@ -149,7 +155,12 @@ class Plots(pn.viewable.Viewer):
                           if (d.kind == "signal" and n in s.results) or d.kind == "profile")
         table = s.profile_table()
         names = [n for n, _ in inventory]
-        data = [profile_data(table, names, col, err) for col, err, _ in PROFILE_PANELS]
+        data = [profile_data(table, names, col, err, s.state.dataset)
+                for col, err, _ in PROFILE_PANELS]
+        # panels that apply only to some settings of the data set shown
+        fit = s.fit_of()
+        self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
+        self.profiles[WINDOW_PANEL].visible = fit.auto_window
         if inventory == self._inventory:
             for live, panel_data in zip(self._profile_live, data, strict=True):
                 live.push(panel_data)
@@ -159,7 +170,7 @@ class Plots(pn.viewable.Viewer):
         self._inventory = inventory
         roles = dict(inventory)
         cache: dict = {}
-        self._profile_live = [_Live(lambda d, k=k: profile_element(d or [], roles, k, cache),
+        self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
                                     data=panel_data) for k, panel_data in enumerate(data)]
         for pane, live in zip(self.profiles, self._profile_live, strict=True):
             pane.object = live.dmap
@@ -181,6 +192,7 @@ class Plots(pn.viewable.Viewer):
                    pane(self.signal), pane(self.phase)),
             pn.Row(pane(self.scan), self.profiles[0]),
             pn.Row(self.profiles[1], self.profiles[2]),
+            pn.Row(self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL]),
         )
 
 
@@ -322,6 +334,7 @@ class FitControls(pn.viewable.Viewer):
         self.apply_all = pn.widgets.Button(label="Apply window & model to all signals", **wide)
         self.apply_all.on_click(lambda e: self.store.apply_to_all())
         self.settings = pn.Column(**wide)
+        self.window_note = pn.pane.Markdown("", css_classes=["granmri-window"], **wide)
         self._widgets: dict[int, tuple[FitSettings, list]] = {}
         st.param.watch(self._show, ["fit"])
         self.store.param.watch(self._enable, ["revision"])
@@ -335,11 +348,13 @@ class FitControls(pn.viewable.Viewer):
             known = self._widgets[id(fit)] = (fit, self._make(fit))
         live = set(map(id, self.store.state.fits.values()))
         self._widgets = {k: v for k, v in self._widgets.items() if k in live or k == id(fit)}
-        self.settings.objects = known[1]
+        self.settings.objects = [known[1][0], self.window_note, *known[1][1:]]
         self._enable()
 
+    @_held
     def _enable(self, *events) -> None:
         self.apply_all.disabled = len(self.store.state.fits) < 2
+        self.window_note.object = self.store.window_text()
 
     @staticmethod
     def _make(fit: FitSettings) -> list:
