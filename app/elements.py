@@ -150,7 +150,9 @@ def voxel_summary(v: dict | None) -> str:
         order = "Gaussian fit" if v.get("cumulant_order") == 1 else "fit with κ₄"
         kurt = (f"excess kurtosis {v['kurtosis']:.3g} ± {v['kurtosis_err']:.2g} "
                 f"({order}), ")
-    window = "chosen for this voxel" if v.get("auto_window") else "fixed"
+    setting = v.get("p_max_setting", math.nan)
+    window = "chosen for this voxel" if v.get("auto_window") else (
+        f"fixed at {setting:.4g} s/m" if np.isfinite(setting) else "fixed")
     return (f"**Voxel {v['voxel']}** at {v['position_mm']:.3g} mm: "
             f"v = {v['velocity_mm_per_s']:.4g} mm/s, "
             f"κ₂ = {_pm(v['variance_mm2_per_s2'], v.get('variance_err_mm2_per_s2'))} mm²/s², "
@@ -225,9 +227,10 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
         if cache is not None and key in cache:
             layers += cache[key]
             continue
-        layers += _profile_layers(d, roles.get(name, ""), colors[name], ydim, err is not None)
+        made = _profile_layers(d, roles.get(name, ""), colors[name], ydim, err is not None)
+        layers += made
         if cache is not None:
-            cache[key] = layers[-2:]
+            cache[key] = made
     if not layers:
         layers = [hv.Curve(([], []), DIMS["position_mm"], ydim).opts(framewise=True)]
     opts = dict(_PLOT, width=600 if layers_in else 420)
@@ -276,7 +279,17 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
                        [DIMS["position_mm"], ydim, "position_end_mm", "value_end"],
                        ["bar_color"], label=label).opts(
         alpha=0.6, framewise=True, color="bar_color", muted_alpha=0.05)
-    return [main, bars]
+    if role not in ("DEM average", "profile"):
+        return [main, bars]
+    # a line cannot be hollow point by point: flagged rows of a table get hollow markers
+    # (always a layer, possibly empty, so the panel keeps its structure)
+    bad = ~np.asarray(ok, dtype=bool)
+    marks = hv.Scatter((x[bad], y[bad], tag[bad], text[bad], flag[bad]), DIMS["position_mm"],
+                       [hv.Dimension("flagged_value", label=ydim.label, unit=ydim.unit),
+                        DIMS["dataset"], DIMS["value_text"], DIMS["flag"]], label=label).opts(
+        size=5, fill_color=_HOLLOW, line_color=FLAGGED_COLOR, framewise=True, tools=["hover"],
+        hover_tooltips=hover[:3], muted_alpha=0.05)
+    return [main, bars, marks]
 
 
 def static_figure(store: DataStore) -> hv.Layout:

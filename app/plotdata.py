@@ -88,7 +88,9 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
         the velocity phase removed), ``phase`` (rad), ``phase_line`` (v p, rad),
         ``fit_p``/``fit_y`` (the fitted model on a fine grid inside the voxel's fit
         window |p| <= p_max only: outside it the model was not fitted), ``p_max`` (s/m),
-        ``auto_window`` (the core chose the window per voxel), ``model``,
+        ``auto_window`` (the core chose the window per voxel), ``p_max_setting``
+        (the fixed window asked for, s/m; NaN in automatic mode: the cumulant model
+        fits the sampled |p| inside it, so ``p_max`` may be smaller), ``model``,
         ``velocity_mm_per_s``, ``variance_mm2_per_s2`` and its error (the apparent
         variance, kappa_2 for the cumulant model), ``kurtosis`` and its error and
         ``cumulant_order`` (cumulant model; NaN / 0 otherwise), ``flag``.
@@ -99,7 +101,8 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
            "magnitude": np.abs(norm[i]), "real": np.full_like(p, np.nan),
            "phase": np.unwrap(np.angle(norm[i])), "phase_line": np.full_like(p, np.nan),
            "fit_p": p, "fit_y": np.full_like(p, np.nan), "p_max": math.nan,
-           "auto_window": True, "model": "", "velocity_mm_per_s": math.nan,
+           "auto_window": True, "p_max_setting": math.nan, "model": "",
+           "velocity_mm_per_s": math.nan,
            "variance_mm2_per_s2": math.nan, "variance_err_mm2_per_s2": math.nan,
            "kurtosis": math.nan, "kurtosis_err": math.nan, "cumulant_order": 0,
            "flag": "no fit"}
@@ -114,6 +117,7 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
     fine = _window_grid(p, p_max)
     out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine), p_max=p_max,
                auto_window=prof.settings.get("p_max_fixed") is None,
+               p_max_setting=_number(prof.settings.get("p_max_fixed")),
                model=str(prof.settings.get("model", "")), velocity_mm_per_s=v * 1e3,
                variance_mm2_per_s2=float(prof.variance[i]) * 1e6,
                variance_err_mm2_per_s2=float(prof.variance_err[i]) * 1e6,
@@ -367,6 +371,13 @@ def _finite(x, y, *more):
 def _item(values, i: int, default=math.nan) -> float:
     """``values[i]`` as a float (``default`` if the profile has no such field)."""
     return default if values is None else float(values[i])
+
+
+def _number(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
 
 
 def _window_grid(p: np.ndarray, p_max: float) -> np.ndarray:

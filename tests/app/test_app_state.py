@@ -77,8 +77,8 @@ def assert_same_profile(got, want):
 
 # --------------------------------------------------------------------------- fitting
 @pytest.mark.parametrize("changes, core_kwargs", [
-    ({}, {"p_max": None, "model": "gaussian", "fit_on": "real"}),
-    ({"p_max": 150.0}, {"p_max": 150.0, "model": "gaussian", "fit_on": "real"}),
+    ({}, {"p_max": None, "model": "cumulant", "fit_on": "real"}),
+    ({"p_max": 150.0}, {"p_max": 150.0, "model": "cumulant", "fit_on": "real"}),
     ({"p_max": 120.0, "model": "parabola", "fit_on": "magnitude"},
      {"p_max": 120.0, "model": "parabola", "fit_on": "magnitude"}),
     ({"auto_window": False, "p_max": 200.0, "model": "rotation"},
@@ -100,6 +100,7 @@ def test_settings_change_profile_exactly_as_core(store, changes, core_kwargs):
 def test_window_change_changes_profile(store):
     add_signal(store)
     fit = store.state.fit
+    fit.model = "gaussian"  # the cumulant model snaps the window to the sampled |p|
     fit.p_max = 300.0
     wide = store.results["exp"].variance.copy()
     fit.p_max = 60.0
@@ -140,6 +141,7 @@ def test_variance_in_display_units_matches_truth(store):
 
 def test_plot_data_come_from_the_profile(store):
     add_signal(store)
+    store.state.fit.model = "gaussian"  # the cumulant model snaps the window to the sampled |p|
     store.state.fit.p_max = 150.0
     store.state.voxel = 7
     prof = store.results["exp"]

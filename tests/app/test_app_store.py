@@ -90,7 +90,7 @@ def test_switching_the_shown_data_set_changes_no_other_data_set(store, two_exper
     fit044 = store.state.fit
     assert fit044 is store.fit_of(d044)
     assert fit044.radius_mm == pytest.approx(R044 * 1e3)
-    assert fit044.translational == NO_REFERENCE and fit044.model == "gaussian"
+    assert fit044.translational == NO_REFERENCE and fit044.model == "cumulant"
     assert fit044.auto_window
     assert store.reference_for(d044) is None
     # d060 untouched: same settings, same fit object, same numbers in every table row
@@ -213,7 +213,7 @@ def test_reference_choices_and_removal(store):
 def test_fit_settings_alone():
     """The state layer: no data, no store (core arguments in SI units)."""
     fit = FitSettings(radius_mm=0.3)
-    assert fit.core_kwargs() == {"p_max": None, "model": "gaussian", "fit_on": "real",
+    assert fit.core_kwargs() == {"p_max": None, "model": "cumulant", "fit_on": "real",
                                  "radius": None}
     fit.param.update(auto_window=True, p_max=50.0)  # both at once: auto stays on
     assert fit.auto_window
