@@ -19,6 +19,7 @@ from .data import CASE_ROLES, PROFILE_COLUMNS, DataSet
 
 __all__ = [
     "DECOMPOSITION_FLAGS",
+    "trusted",
     "TABLE_EXTRA_COLUMNS",
     "heatmap_data",
     "voxel_data",
@@ -34,6 +35,15 @@ _FINE_POINTS = 241
 #: Flags that concern only the rotational decomposition (<omega^2>): the apparent variance
 #: and the velocity of such a voxel stay valid (profile.FLAGS).
 DECOMPOSITION_FLAGS = frozenset({"unseparated", "no_translational", "decomposition_failed"})
+#: Flags of the attenuation fit (window, model, truncation, variance ~ 0): not the velocity's.
+_ATTENUATION_FLAGS = frozenset({"zero_variance", "non_parabolic", "truncation", "no_plateau",
+                                "beyond_plateau"})
+#: Per panel (value column prefix), the flags that do not concern it; any other flag (an
+#: unknown one included) marks the voxel. ``nonlinear_phase`` scales the velocity's error
+#: only (the cumulant model removes the cubic phase before fitting the attenuation).
+_IGNORED_FLAGS = (("velocity", _ATTENUATION_FLAGS | DECOMPOSITION_FLAGS),
+                  ("omega_", frozenset({"nonlinear_phase"})),
+                  ("", DECOMPOSITION_FLAGS | {"nonlinear_phase"}))
 #: Numeric columns :func:`profile_table` adds to :data:`app.data.PROFILE_COLUMNS` (NaN where a
 #: data set has none), besides the text columns ``flag`` and ``route``.
 TABLE_EXTRA_COLUMNS = ("kurtosis", "kurtosis_err", "p_max_s_per_m")
@@ -46,6 +56,11 @@ _ROUTES = (("second cumulants", "κ₂ difference with rolling cross term"),
            ("joint fit", "joint fit"),
            ("rotation-only signal", "rotation-only signal"))
 _CASE2_ROUTE = "rotation-only signal (Eq. 14: κ₂ / (0.4 R²))"
+#: Values with errors beyond this many times their data set's median error do not set a
+#: panel's range (they are drawn).
+_WILD_ERROR = 10.0
+#: Panels whose range also ignores far-out values (see :func:`profile_panel`).
+_ROBUST_COLUMNS = ("kurtosis",)
 #: Padding of an autoscaled range, fraction of its span.
 _PAD = 0.06
 
@@ -301,13 +316,17 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
     dict
         ``layers``: per data set ``{"name", "x", "y", "err", "flag", "ok", "p_max"}``
         (finite rows only; ``p_max`` the voxel's fit window, s/m, NaN for direct
-        averages; ``ok`` False for a voxel whose flags concern this panel - any flag
-        for <omega^2>, any but :data:`DECOMPOSITION_FLAGS` for the other panels),
+        averages; ``ok`` False for a voxel whose flags concern this panel, see
+        :func:`trusted`),
         and ``y_range``: (low, high) of the unflagged values, padded (all values if
         none is unflagged; ``None`` if nothing is plotted). Error bars are not part
-        of the range, so one wild error bar does not flatten the profile.
+        of the range, so one wild error bar does not flatten the profile; nor are
+        undetermined values, whose error exceeds both :data:`_WILD_ERROR` times their
+        data set's median error and half the value (say the excess kurtosis where
+        kappa_2 ~ 0: drawn, but not setting the scale). For the excess kurtosis,
+        whose denominator kappa_2^2 makes it explode where the agitation vanishes,
+        values beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
     """
-    omega = column.startswith("omega_")
     layers, kept, every = [], [], []
     for name in names:
         part = table[table["dataset"] == name]
@@ -318,12 +337,14 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
             else np.full(len(part), np.nan)
         x, y, e, flag, window = _finite(part["position_mm"], part[column], _error_bars(e),
                                         flag, np.asarray(window, dtype=np.float64))
-        ok = np.array([_trusted(f, omega) for f in flag], dtype=bool)
+        ok = np.array([trusted(f, column) for f in flag], dtype=bool)
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
                        "ok": ok, "p_max": window})
-        kept.append(y[ok])
+        kept.append(y[ok & _determined(y, e, ok)])
         every.append(y)
     values = np.concatenate(kept) if kept else np.array([])
+    if column in _ROBUST_COLUMNS and len(values) >= 8:
+        values = values[_within_fences(values)]
     if not len(values):
         values = np.concatenate(every) if every else np.array([])
     return {"layers": layers, "y_range": _padded(values)}
@@ -333,10 +354,33 @@ def _has_flag(flag: str, name: str) -> bool:
     return name in str(flag).split(";")
 
 
-def _trusted(flag, omega: bool) -> bool:
-    """Whether a voxel with these flags is drawn as trusted in a panel."""
+def trusted(flag: str, column: str) -> bool:
+    """Whether a voxel with these flags is drawn as trusted in the panel of ``column``.
+
+    Velocity: not marked by the attenuation fit's flags nor the decomposition's.
+    <omega^2>: marked by every flag but ``nonlinear_phase``. Apparent variance,
+    kurtosis, window: marked by every flag but ``nonlinear_phase`` and
+    :data:`DECOMPOSITION_FLAGS`. Unknown flags mark every panel.
+    """
     names = {f for f in str(flag).split(";") if f and f != "ok"}
-    return not (names if omega else names - DECOMPOSITION_FLAGS)
+    ignored = next(skip for prefix, skip in _IGNORED_FLAGS if column.startswith(prefix))
+    return not (names - ignored)
+
+
+def _determined(y: np.ndarray, err: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Values not undetermined: error within :data:`_WILD_ERROR` times the data set's
+    median error, or within half the value (all if no errors are known)."""
+    known = err[ok & (err > 0)]
+    if not len(known):
+        return np.ones(len(err), dtype=bool)
+    return (err <= _WILD_ERROR * float(np.median(known))) | (err <= 0.5 * np.abs(y))
+
+
+def _within_fences(values: np.ndarray, k: float = 3.0) -> np.ndarray:
+    """Values inside Tukey's fences Q1 - k IQR, Q3 + k IQR."""
+    q1, q3 = np.percentile(values, [25.0, 75.0])
+    iqr = q3 - q1
+    return (values >= q1 - k * iqr) & (values <= q3 + k * iqr)
 
 
 def _padded(values: np.ndarray) -> tuple[float, float] | None:

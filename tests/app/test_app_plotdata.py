@@ -208,12 +208,42 @@ def test_flags_of_a_real_joint_fit_mark_only_the_omega_panel(store):
     table = store.profile_table()
     np.testing.assert_array_equal(table["flag"], prof.flag)
     var = plotdata.profile_panel(table, ["s"], "variance_mm2_per_s2", "variance_err_mm2_per_s2")
-    only_split = np.array([set(f.split(";")) <= plotdata.DECOMPOSITION_FLAGS | {"ok"}
-                           for f in var["layers"][0]["flag"]])
+    harmless = plotdata.DECOMPOSITION_FLAGS | {"ok", "nonlinear_phase"}
+    only_split = np.array([set(f.split(";")) <= harmless for f in var["layers"][0]["flag"]])
+    assert only_split.any()
     np.testing.assert_array_equal(var["layers"][0]["ok"], only_split)
     omega = plotdata.profile_panel(table, ["s"], "omega_variance_rad2_per_s2",
                                    "omega_variance_err_rad2_per_s2")
     assert not omega["layers"][0]["ok"].any()
+
+
+@pytest.mark.parametrize("flag, velocity, variance, omega", [
+    ("ok", True, True, True),
+    ("unseparated", True, True, False),
+    ("no_translational", True, True, False),
+    ("nonlinear_phase", False, True, True),  # the velocity's error was scaled
+    ("zero_variance", True, False, False),
+    ("truncation;non_parabolic", True, False, False),
+    ("low_snr", False, False, False),
+    ("a_flag_from_the_future", False, False, False),
+])
+def test_each_panel_is_marked_by_the_flags_that_concern_it(flag, velocity, variance, omega):
+    assert plotdata.trusted(flag, "velocity_mm_per_s") is velocity
+    for column in ("variance_mm2_per_s2", "kurtosis", "p_max_s_per_m"):
+        assert plotdata.trusted(flag, column) is variance
+    assert plotdata.trusted(flag, "omega_variance_rad2_per_s2") is omega
+
+
+def test_kurtosis_range_ignores_far_out_values():
+    """Where kappa_2 ~ 0 the excess kurtosis explodes: drawn, but not setting the range."""
+    k = np.array([0.4, 0.7, 1.0, 1.2, 0.9, 2.0, 3.5, 1.1, 0.8, -40.0, 1e6])
+    table = pd.DataFrame({"dataset": "a", "role": "experiment",
+                          "position_mm": np.arange(len(k), dtype=float), "kurtosis": k,
+                          "kurtosis_err": 0.1, "flag": "ok", "route": ""})
+    panel = plotdata.profile_panel(table, ["a"], "kurtosis", "kurtosis_err")
+    assert len(panel["layers"][0]["y"]) == len(k)  # every value drawn
+    lo, hi = panel["y_range"]
+    assert -1.0 < lo < 0.4 and 3.5 < hi < 4.0
 
 
 # --------------------------------------------------------------------------- item 3
