@@ -46,6 +46,9 @@ from .store import DataStore
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
+#: Profile panels shown only for some settings (rendered only when shown).
+_OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
+
 
 # --------------------------------------------------------------------------- viewers
 def _held(method):
@@ -105,6 +108,7 @@ class Plots(pn.viewable.Viewer):
         self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
         self._heat_key, self._heat = None, None
         self._pending = False
+        self._tick_doc = None  # the served document while a scheduled update runs
         self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
                                         css_classes=["granmri-voxel"])
         self.last_profiles_s = self.last_render_s = 0.0
@@ -124,8 +128,12 @@ class Plots(pn.viewable.Viewer):
 
     def _held_update(self, doc) -> None:
         self._pending = False
-        with pn.io.hold(doc):  # every changed model in one message
-            self.update()
+        self._tick_doc = doc
+        try:
+            with pn.io.hold(doc):  # every changed model in one message
+                self.update()
+        finally:
+            self._tick_doc = None
 
     def update(self, *events) -> None:
         """Push the store's current plot data to every panel (changed ones re-render)."""
@@ -164,16 +172,44 @@ class Plots(pn.viewable.Viewer):
         if inventory == self._inventory:
             for live, panel_data in zip(self._profile_live, data, strict=True):
                 live.push(panel_data)
+        else:
+            # New layers: new DynamicMaps, born with their data so that the first
+            # render already has the final structure (legend included).
+            self._inventory = inventory
+            roles = dict(inventory)
+            cache: dict = {}
+            self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
+                                        data=panel_data) for k, panel_data in enumerate(data)]
+            for k, (pane, live) in enumerate(zip(self.profiles, self._profile_live,
+                                                 strict=True)):
+                if k not in _OPTIONAL_PANELS:
+                    pane.object = live.dmap
+        self._attach_optional()
+
+    def _attach_optional(self) -> None:
+        """Give the optional panels their current DynamicMaps, only once they are shown.
+
+        A hidden panel is never rendered. In a served session the attachment waits for
+        the next tick, so the main panels of a new set of data sets reach the page in a
+        message of their own first (rendering every panel anew is the slow part).
+        """
+        def attach():
+            for k in _OPTIONAL_PANELS:
+                pane, dmap = self.profiles[k], self._profile_live[k].dmap
+                if pane.visible and pane.object is not dmap:
+                    pane.object = dmap
+
+        if not any(self.profiles[k].visible and self.profiles[k].object
+                   is not self._profile_live[k].dmap for k in _OPTIONAL_PANELS):
             return
-        # New layers: new DynamicMaps, born with their data so that the first
-        # render already has the final structure (legend included).
-        self._inventory = inventory
-        roles = dict(inventory)
-        cache: dict = {}
-        self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
-                                    data=panel_data) for k, panel_data in enumerate(data)]
-        for pane, live in zip(self.profiles, self._profile_live, strict=True):
-            pane.object = live.dmap
+        doc = self._tick_doc
+        if doc is None:
+            attach()
+        else:
+            def later():
+                with pn.io.hold(doc):
+                    attach()
+            doc.add_next_tick_callback(later)
 
     def _on_tap(self, x=None, y=None) -> None:
         ds, _ = self.store.current()
