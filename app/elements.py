@@ -256,12 +256,12 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
     fill = np.where(ok, color, _HOLLOW).astype(object)
     hover = [("data set", "@dataset"), (ydim.pprint_label, "@value_text"), ("flag", "@flag"),
              ("position (mm)", "@position_mm{0.000}")]
-    if np.isfinite(window).any():
-        hover.append(("fit window p_max (s/m)", "@p_max_s_per_m{0.0}"))
+    if np.isfinite(window).any() and ydim.name != "p_max_s_per_m":
+        hover.append(("fit window p_max (s/m)", "@window_s_per_m{0.0}"))
     if route.any() and ydim.name.startswith("omega_"):
         hover.append(("⟨ω²⟩ route", "@route"))
     vdims = [ydim, DIMS["dataset"], DIMS["value_text"], DIMS["flag"], DIMS["route"],
-             hv.Dimension("p_max_s_per_m", label="fit window p_max", unit="s/m"),
+             hv.Dimension("window_s_per_m", label="fit window p_max", unit="s/m"),
              "marker_line", "marker_fill"]
     table = (x, y, tag, text, flag, route, window, line, fill)
     if role in ("DEM average", "profile"):

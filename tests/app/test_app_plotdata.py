@@ -196,6 +196,15 @@ def test_flagged_voxel_is_hollow_grey_with_value_error_and_flag_in_the_hover():
     bars = next(el for el in overlay if el.label == "a — experiment"
                 and el.__class__.__name__ == "Segments")
     assert bars.dframe()["bar_color"].tolist()[3] == FLAGGED_COLOR
+    # the window panel: its value is the window itself (no clash with the hover column)
+    table = flagged_table().assign(p_max_s_per_m=[100.0, 150.0, 200.0, 250.0, np.nan, np.nan])
+    window = [c for c, _, _ in PROFILE_PANELS].index("p_max_s_per_m")
+    overlay = profile_element(profile_data(table, ["a"], "p_max_s_per_m", None),
+                              {"a": "experiment"}, window)
+    frame = next(el for el in overlay if el.__class__.__name__ == "Scatter").dframe()
+    assert frame["p_max_s_per_m"].tolist() == [100.0, 150.0, 200.0, 250.0]
+    assert frame["marker_fill"].tolist() == [frame["marker_fill"][0]] * 3 + ["#ffffff"]
+    assert frame["marker_fill"][0].startswith("#") and frame["value_text"][0] == "100"
 
 
 def test_flags_of_a_real_joint_fit_mark_only_the_omega_panel(store):
@@ -368,6 +377,13 @@ def test_dashboard_shows_kurtosis_and_window_panels_when_they_apply(tmp_path):
         app.state.fit.p_max = 150.0
         assert not plots.profiles[WINDOW_PANEL].visible
         assert app.fit.window_note.object.startswith("Fixed window")
+        # a hidden panel is not rendered: new data sets give it a new map only once shown
+        app.store.add(DataSet(name="other", kind="signal", role="experiment",
+                              signal=scene_signal(n_voxel=6, rng=13)))
+        kurt = plots.profiles[KURTOSIS_PANEL]
+        assert kurt.object is not plots._profile_live[KURTOSIS_PANEL].dmap
+        app.state.fit.model = "cumulant"
+        assert kurt.visible and kurt.object is plots._profile_live[KURTOSIS_PANEL].dmap
         assert app.store.state.error == ""
     finally:
         app.close()
