@@ -63,8 +63,10 @@ def profiles_png(store, dpi: int = 120) -> bytes:
                 continue
             role = table.loc[table["dataset"] == layer["name"], "role"].iloc[0]
             x, y, e, ok = layer["x"], layer["y"], layer["err"], layer["ok"]
-            line = ax.errorbar(x, y, yerr=e, marker="", lw=1, capsize=1.5,
-                               ls="--" if role == "DEM average" else "-",
+            # fitted signals: one marker per voxel (no line through flagged or far-out
+            # values); direct averages and imported tables: lines
+            style = {"DEM average": "--", "profile": "-"}.get(role, "")
+            line = ax.errorbar(x, y, yerr=e, marker="", lw=1, capsize=1.5, ls=style,
                                label=f"{layer['name']} ({role})")
             color = line[0].get_color()
             ax.plot(x[ok], y[ok], "o", ms=2.5, color=color)
