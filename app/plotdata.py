@@ -249,7 +249,8 @@ def route_label(decomposition: str | None, flags=()) -> str:
     Returns
     -------
     str
-        E.g. "κ₂ difference with rolling cross term", "ratio S_total/S_trans",
+        E.g. "κ₂ difference with rolling cross term" (or "with the DEM's cross
+        term" where the DEM gave its spin-resolved one), "ratio S_total/S_trans",
         "joint fit (unseparated)", "rotation-only signal"; "" without a
         decomposition; the core's text itself for an unknown route.
     """
@@ -258,6 +259,8 @@ def route_label(decomposition: str | None, flags=()) -> str:
     text = str(decomposition)
     for key, label in _ROUTES:
         if text.startswith(key):
+            if key == "second cumulants" and "DEM's own" in text:
+                return "κ₂ difference with the DEM's cross term"
             if key == "joint fit":
                 unseparated = [_has_flag(f, "unseparated") for f in flags]
                 if unseparated and all(unseparated):

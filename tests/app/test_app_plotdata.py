@@ -294,6 +294,9 @@ def test_route_of_rotation_only_signals():
     assert plotdata.route_label("joint fit of <u^2> and <omega^2>",
                                 ["unseparated", "ok"]) == "joint fit (partly unseparated)"
     assert plotdata.route_label(None) == "" and plotdata.route_label("new route") == "new route"
+    dem_cross = ("second cumulants: <omega^2> = (k2_total - k2_translational - cross) / "
+                 "(0.4 R^2); cross term from the DEM's own spin-resolved kappa2_cross (its error)")
+    assert plotdata.route_label(dem_cross) == "κ₂ difference with the DEM's cross term"
     rot = process(scene_signal(n_voxel=6, rng=9, source="simulation", case="rotation"),
                   model="rotation", p_max=100.0)
     assert plotdata.route_label(rot.settings["decomposition"], rot.flag) == \
