@@ -27,7 +27,9 @@ import panel as pn
 import param
 
 from .elements import (
+    KURTOSIS_PANEL,
     PROFILE_PANELS,
+    WINDOW_PANEL,
     heatmap_element,
     profile_data,
     profile_element,
@@ -43,6 +45,9 @@ from .state import FitSettings
 from .store import DataStore
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
+
+#: Profile panels shown only for some settings (rendered only when shown).
+_OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
 
 
 # --------------------------------------------------------------------------- viewers
@@ -82,7 +87,11 @@ class _Live:
 
 
 class Plots(pn.viewable.Viewer):
-    """The seven plot panels, updated in place (and only when their data change)."""
+    """The nine plot panels, updated in place (and only when their data change).
+
+    The kurtosis panel is shown for the cumulant model, the window profile in
+    automatic-window mode (of the data set shown).
+    """
 
     store = param.ClassSelector(class_=DataStore)
 
@@ -99,6 +108,7 @@ class Plots(pn.viewable.Viewer):
         self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
         self._heat_key, self._heat = None, None
         self._pending = False
+        self._tick_doc = None  # the served document while a scheduled update runs
         self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
                                         css_classes=["granmri-voxel"])
         self.last_profiles_s = self.last_render_s = 0.0
@@ -118,8 +128,12 @@ class Plots(pn.viewable.Viewer):
 
     def _held_update(self, doc) -> None:
         self._pending = False
-        with pn.io.hold(doc):  # every changed model in one message
-            self.update()
+        self._tick_doc = doc
+        try:
+            with pn.io.hold(doc):  # every changed model in one message
+                self.update()
+        finally:
+            self._tick_doc = None
 
     def update(self, *events) -> None:
         """Push the store's current plot data to every panel (changed ones re-render)."""
@@ -149,20 +163,53 @@ class Plots(pn.viewable.Viewer):
                           if (d.kind == "signal" and n in s.results) or d.kind == "profile")
         table = s.profile_table()
         names = [n for n, _ in inventory]
-        data = [profile_data(table, names, col, err) for col, err, _ in PROFILE_PANELS]
+        data = [profile_data(table, names, col, err, s.state.dataset)
+                for col, err, _ in PROFILE_PANELS]
+        # panels that apply only to some settings of the data set shown
+        fit = s.fit_of()
+        self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
+        self.profiles[WINDOW_PANEL].visible = fit.auto_window
         if inventory == self._inventory:
             for live, panel_data in zip(self._profile_live, data, strict=True):
                 live.push(panel_data)
+        else:
+            # New layers: new DynamicMaps, born with their data so that the first
+            # render already has the final structure (legend included).
+            self._inventory = inventory
+            roles = dict(inventory)
+            cache: dict = {}
+            self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
+                                        data=panel_data) for k, panel_data in enumerate(data)]
+            for k, (pane, live) in enumerate(zip(self.profiles, self._profile_live,
+                                                 strict=True)):
+                if k not in _OPTIONAL_PANELS:
+                    pane.object = live.dmap
+        self._attach_optional()
+
+    def _attach_optional(self) -> None:
+        """Give the optional panels their current DynamicMaps, only once they are shown.
+
+        A hidden panel is never rendered. In a served session the attachment waits for
+        the next tick, so the main panels of a new set of data sets reach the page in a
+        message of their own first (rendering every panel anew is the slow part).
+        """
+        def attach():
+            for k in _OPTIONAL_PANELS:
+                pane, dmap = self.profiles[k], self._profile_live[k].dmap
+                if pane.visible and pane.object is not dmap:
+                    pane.object = dmap
+
+        if not any(self.profiles[k].visible and self.profiles[k].object
+                   is not self._profile_live[k].dmap for k in _OPTIONAL_PANELS):
             return
-        # New layers: new DynamicMaps, born with their data so that the first
-        # render already has the final structure (legend included).
-        self._inventory = inventory
-        roles = dict(inventory)
-        cache: dict = {}
-        self._profile_live = [_Live(lambda d, k=k: profile_element(d or [], roles, k, cache),
-                                    data=panel_data) for k, panel_data in enumerate(data)]
-        for pane, live in zip(self.profiles, self._profile_live, strict=True):
-            pane.object = live.dmap
+        doc = self._tick_doc
+        if doc is None:
+            attach()
+        else:
+            def later():
+                with pn.io.hold(doc):
+                    attach()
+            doc.add_next_tick_callback(later)
 
     def _on_tap(self, x=None, y=None) -> None:
         ds, _ = self.store.current()
@@ -181,6 +228,7 @@ class Plots(pn.viewable.Viewer):
                    pane(self.signal), pane(self.phase)),
             pn.Row(pane(self.scan), self.profiles[0]),
             pn.Row(self.profiles[1], self.profiles[2]),
+            pn.Row(self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL]),
         )
 
 
@@ -322,6 +370,7 @@ class FitControls(pn.viewable.Viewer):
         self.apply_all = pn.widgets.Button(label="Apply window & model to all signals", **wide)
         self.apply_all.on_click(lambda e: self.store.apply_to_all())
         self.settings = pn.Column(**wide)
+        self.window_note = pn.pane.Markdown("", css_classes=["granmri-window"], **wide)
         self._widgets: dict[int, tuple[FitSettings, list]] = {}
         st.param.watch(self._show, ["fit"])
         self.store.param.watch(self._enable, ["revision"])
@@ -335,11 +384,13 @@ class FitControls(pn.viewable.Viewer):
             known = self._widgets[id(fit)] = (fit, self._make(fit))
         live = set(map(id, self.store.state.fits.values()))
         self._widgets = {k: v for k, v in self._widgets.items() if k in live or k == id(fit)}
-        self.settings.objects = known[1]
+        self.settings.objects = [known[1][0], self.window_note, *known[1][1:]]
         self._enable()
 
+    @_held
     def _enable(self, *events) -> None:
         self.apply_all.disabled = len(self.store.state.fits) < 2
+        self.window_note.object = self.store.window_text()
 
     @staticmethod
     def _make(fit: FitSettings) -> list:
