@@ -33,8 +33,9 @@ Volume fractions
 :func:`voxel_overlaps` gives sphere-slab fractions along q (closed form). :func:`roi_overlaps`
 gives the fraction of each sphere in each voxel of the ROI itself: sphere-box for the paper
 bar (its x and z faces included), sphere-shell for annulus voxels, sphere-slab for a box.
-The 3D volumes (:mod:`~granmri_core.geometry.volume`) are 1D integrals of closed-form section
-areas by adaptive Gauss-Kronrod, exact to :data:`QUADRATURE_TOL`.
+The sphere-box volumes (:mod:`~granmri_core.geometry.volume`) are 1D integrals of closed-form
+section areas by adaptive Gauss-Kronrod, exact to :data:`QUADRATURE_TOL`; the sphere-shell
+volumes are closed form (complete elliptic integrals), exact to a few ulp.
 """
 
 from __future__ import annotations
@@ -281,7 +282,8 @@ _ROI_BLOCK = 4096
 
 
 def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
-                 tol: float = QUADRATURE_TOL) -> tuple[np.ndarray, np.ndarray]:
+                 tol: float = QUADRATURE_TOL, shell_method: str = "closed",
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Voxels each sphere overlaps and the exact fraction of its volume in each.
 
     Unlike :func:`voxel_overlaps` (slabs along q only), the voxel here is the ROI's own:
@@ -297,7 +299,11 @@ def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
         Radii, m.
     roi : ROI
     tol : float
-        Absolute error target of each fraction (quadrature; ``box`` is closed form).
+        Absolute error target of each fraction (``paper`` quadrature; ``box`` and ``annulus``
+        are closed form unless ``shell_method="quadrature"``).
+    shell_method : {"closed", "quadrature"}
+        ``annulus`` sphere-cylinder volumes (:func:`~granmri_core.geometry.volume.cylinder_volume`);
+        ``"quadrature"`` is the previous method, kept as a reference.
 
     Returns
     -------
@@ -352,7 +358,8 @@ def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
             cut = np.abs(radii - d[:, None]) < r[:, None]
             rows, cols = np.nonzero(cut)
             if rows.size:
-                inside[rows, cols] = cylinder_volume(d[rows], r[rows], radii[rows, cols], tol) / (
+                inside[rows, cols] = cylinder_volume(
+                    d[rows], r[rows], radii[rows, cols], tol, method=shell_method) / (
                     (4.0 / 3.0) * math.pi * r[rows] ** 3)
             frac = np.diff(inside, axis=1)
         fraction[b] = np.clip(frac, 0.0, 1.0)

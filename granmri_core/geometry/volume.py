@@ -1,11 +1,14 @@
 """Exact volumes of spheres inside boxes and cylindrical shells.
 
-Both are 1D integrals of closed-form cross-section areas: a disk inside a rectangle (four
-quadrant areas) for boxes, a disk inside a straight strip (two circular segments) for the
-inside of a cylinder, sectioned perpendicular to the tangential direction. The integrand is
-analytic except where the section changes topology, so the integral is split there and taken
-by vectorised adaptive Gauss-Kronrod (see :func:`_section_pieces`). :data:`QUADRATURE_TOL` sets
-the accuracy; ``tests/test_roi.py`` measures it against mpmath, independent nested quadrature
+Boxes: a 1D integral of closed-form cross-section areas (a disk inside a rectangle, four
+quadrant areas). The integrand is analytic except where the section changes topology, so the
+integral is split there and taken by vectorised adaptive Gauss-Kronrod (see
+:func:`_section_pieces`); :data:`QUADRATURE_TOL` sets the accuracy.
+
+Cylinders and shells: closed form, complete elliptic integrals (:func:`cylinder_volume`),
+exact to a few ulp of the sphere volume. The previous quadrature (a disk inside a straight
+strip, sectioned perpendicular to the tangential direction) stays as ``method="quadrature"``,
+the reference. ``tests/geometry`` measures both against mpmath, independent nested quadrature
 and Monte-Carlo. Used by :func:`granmri_core.geometry.roi.roi_overlaps`.
 """
 
@@ -14,6 +17,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import special
+
+from ..errors import InputError
 
 __all__ = [
     "QUADRATURE_TOL",
@@ -309,8 +315,184 @@ def sphere_box_volume_fraction(centre, radius, lo, hi, *, tol: float = QUADRATUR
     return np.clip(out, 0.0, 1.0)
 
 
-def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL):
-    """Volume of each sphere (centre at distance d from the axis) inside r <= c, m^3.
+# ----------------------------------------------------------------- sphere-cylinder, closed form
+# Below this parameter m the moments J_n(m) come from their hypergeometric series: the K, E
+# expressions divide by m^n and would lose digits (J_2 loses ~log10(8 / m^2)).
+_SERIES_M = 0.1
+# Series coefficients of J_n(m) / J_n(0) = 2F1(1/2, n + 1/2; n + 1; m), n = 0, 1, 2 (enough terms
+# for 1e-17 at m = _SERIES_M); J_n(0) = pi/2, pi/4, 3 pi/16.
+_SERIES = np.ones((3, 18))
+for _n in range(3):
+    for _j in range(1, 18):
+        _SERIES[_n, _j] = _SERIES[_n, _j - 1] * (_j - 0.5) * (_n + _j - 0.5) / ((_n + _j) * _j)
+_J_AT_0 = np.array([0.5 * math.pi, 0.25 * math.pi, 0.1875 * math.pi])
+# 1 - m is floored here: at m = 1 (a sphere whose section is internally tangent to the far side
+# of the cylinder) K diverges although the volume does not; with the floor the log-divergent
+# terms stay ~35 and cancel to ~1e-15, and the floor itself changes the volume by ~1e-29.
+_M1_FLOOR = 1e-30
+# Spheres per block of the closed form (keeps its ~40 temporaries in cache).
+_CLOSED_BLOCK = 8192
+
+
+def _cel1(kc, p):
+    """Bulirsch's complete elliptic integral cel(kc, p, 1, 1) for p > 0, vectorised.
+
+    cel(kc, p, 1, 1) = int_0^{pi/2} dt / ((cos^2 t + p sin^2 t) sqrt(cos^2 t + kc^2 sin^2 t)).
+    Gauss (AGM) transformations with all quantities positive, so no cancellation; quadratic
+    convergence, ~3 steps for kc near 1, ~7 for kc = 1e-15. Steps after convergence leave the
+    value unchanged, so all elements iterate together.
+    """
+    kc = np.abs(kc)
+    a = np.ones_like(p)
+    p = np.sqrt(p)
+    b = 1.0 / p
+    e = kc.copy()
+    em = np.ones_like(p)
+    for _ in range(40):
+        f = a
+        a = a + b / p
+        g = e / p
+        b = 2.0 * (b + f * g)
+        p = g + p
+        g = em
+        em = em + kc
+        if np.all(np.abs(g - kc) <= g * 1e-9):  # error ~ (1e-9)^2
+            break
+        kc = 2.0 * np.sqrt(e)
+        e = kc * em
+    return 0.5 * math.pi * (b + a * em) / (em * (em + p))
+
+
+def _moments(m, m1):
+    """J_n(m) = int_0^{pi/2} sin^(2n) t / sqrt(1 - m sin^2 t) dt, n = 0, 1, 2, each (k,).
+
+    ``m1`` = 1 - m, formed by the caller without cancellation. Series for m < _SERIES_M,
+    otherwise K = J_0, J_1 = (K - E) / m, J_2 = (2 (1 + m) J_1 - K) / (3 m).
+    """
+    small = m < _SERIES_M
+    every = bool(np.all(small))
+    ms = m if every else m[small]
+    top = float(ms.max(initial=0.0))
+    # terms for ~1e-17: top^n_term < 1e-17
+    n_term = 1 if top == 0.0 else min(_SERIES.shape[1], 1 + int(-39.2 / math.log(top)))
+    acc = np.broadcast_to(_SERIES[:, n_term - 1, None], (3, ms.size))
+    for j in range(n_term - 2, -1, -1):  # Horner
+        acc = acc * ms
+        acc += _SERIES[:, j, None]
+    acc = acc * _J_AT_0[:, None]
+    if every:
+        return acc
+    out = np.empty((3, m.size))
+    out[:, small] = acc
+    big = ~small
+    if np.any(big):
+        mb = m[big]
+        k = special.ellipkm1(np.maximum(m1[big], _M1_FLOOR))
+        j1 = (k - special.ellipe(mb)) / mb
+        out[0, big] = k
+        out[1, big] = j1
+        out[2, big] = (2.0 * (1.0 + mb) * j1 - k) / (3.0 * mb)
+    return out
+
+
+def _cylinder_volume_closed(d, radius, c):
+    """Closed-form sphere volume inside the infinite cylinder r <= c, m^3 (see cylinder_volume).
+
+    ``d``, ``radius``, ``c``: float arrays of the same shape (k,), only spheres cut by the
+    cylinder surface (|c - d| < radius).
+    """
+    a = (c - d) ** 2
+    b = (c + d) ** 2
+    r2 = radius * radius
+    case_a = r2 <= b  # the cylinder's section is not inside the sphere's equatorial disk
+    g = (radius - c + d) * (radius + c - d)  # R^2 - a
+    span = np.where(case_a, g, 4.0 * c * d)  # y2 - y1
+    gap = np.where(case_a, (c + d - radius) * (c + d + radius),
+                   (radius - c - d) * (radius + c + d))  # y3 - y2
+    big_m = span + gap
+    m = span / big_m
+    m1 = gap / big_m
+    j0, j1, j2 = _moments(m, m1)
+    e = (c - d) * (c + d)
+    y2 = np.where(case_a, r2, b)
+    on = c == d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kc = np.sqrt(np.maximum(m1, _M1_FLOOR))
+        pole = r2 * r2 * ((c + d) / (c - d)) * _cel1(kc, np.where(on, 1.0, y2 / a))
+    pole = np.where(on, 0.0, pole)
+    integral = (2.0 / np.sqrt(big_m)) * (
+        (g * g * j0 - 2.0 * g * span * j1 + span * span * j2)
+        + e * ((a - 2.0 * r2) * j0 + span * j1) + pole)
+    winding = np.where(d < c, 1.0, np.where(on, 0.5, 0.0))
+    return (4.0 / 3.0) * math.pi * r2 * radius * winding - (2.0 / 3.0) * integral
+
+
+def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL, *, method: str = "closed"):
+    """Volume of each sphere inside the infinite cylinder r <= c, m^3.
+
+    Parameters
+    ----------
+    d : ndarray, shape (m,)
+        Distance of each sphere centre from the cylinder axis, m (>= 0).
+    radius : ndarray, shape (m,)
+        Sphere radii, m (> 0).
+    c : ndarray, shape (m,)
+        Cylinder radii, m (>= 0).
+    tol : float
+        Target absolute error of the ``"quadrature"`` method, as a fraction of the sphere
+        volume (unused by ``"closed"``).
+    method : {"closed", "quadrature"}
+        ``"closed"`` (default): complete elliptic integrals, below ~1e-14 of the sphere volume
+        everywhere (tests/geometry/test_volume.py, against mpmath). ``"quadrature"``: the
+        previous adaptive Gauss-Kronrod integral of section areas, kept as a reference.
+
+    Returns
+    -------
+    ndarray, shape (m,)
+
+    Notes
+    -----
+    In the plane normal to the axis (sphere centre at distance d, section disk of the
+    cylinder radius c), Green's theorem over the region inside both the cylinder and the
+    sphere's shadow, with the polar angle about the centre's projection, leaves
+    V = (4 pi / 3) R^3 H(c - d) - (2/3) int (R^2 - rho^2)^(3/2) (1 + (c^2 - d^2) / rho^2) dphi
+    over the arc of the cylinder's section inside the shadow (rho: distance from the
+    centre's projection, phi: azimuth on the cylinder; H(0) = 1/2). With u = rho^2 the integrand
+    is (R^2 - u)^2 (u + e) / (u sqrt(Q(u))), Q = (u - y1)(y2 - u)(y3 - u), between the two
+    lowest roots y1 = (c - d)^2 < y2 <= y3 of {(c + d)^2, R^2}: a complete elliptic integral.
+    With u = y1 + (y2 - y1) sin^2 t it is 2/sqrt(y3 - y1) times moments J_0..2 of
+    1/sqrt(1 - m sin^2 t), m = (y2 - y1)/(y3 - y1), plus e R^4 int dt / (u sqrt(...)), which is
+    Bulirsch's cel(k_c, y2/y1, 1, 1) / y1 with k_c^2 = 1 - m: a sum of positive terms.
+
+    Conditioning: every term is O(R^3) (the pole term's 1/y1 is cancelled by e = c^2 - d^2),
+    so the error is a few ulp of the sphere volume; the moments are series at small m (where
+    K-E differences would cancel), and at m = 1 (R = c + d, the shadow internally tangent to
+    the far side of the cylinder) the log-divergent K terms cancel (1 - m floored at 1e-30).
+    No case needs the quadrature; it is kept only as the ``"quadrature"`` reference.
+    """
+    if method == "quadrature":
+        return _cylinder_volume_quadrature(d, radius, c, tol)
+    if method != "closed":
+        raise InputError("method", method, "'closed' or 'quadrature'")
+    d, radius, c = (np.ravel(v) for v in np.broadcast_arrays(
+        *(np.asarray(v, dtype=np.float64) for v in (d, radius, c))))
+    shape = np.broadcast_shapes(np.shape(d), np.shape(radius), np.shape(c))
+    out = np.where(d + radius <= c, (4.0 / 3.0) * math.pi * radius**3, 0.0)
+    cut = np.flatnonzero(np.abs(c - d) < radius)
+    if cut.size == out.size:
+        dc, rc, cc = d, radius, c
+    else:
+        dc, rc, cc = d[cut], radius[cut], c[cut]
+    vol = np.empty(cut.size)
+    for s in range(0, cut.size, _CLOSED_BLOCK):
+        b = slice(s, s + _CLOSED_BLOCK)
+        vol[b] = _cylinder_volume_closed(dc[b], rc[b], cc[b])
+    out[cut] = vol
+    return out.reshape(shape)
+
+
+def _cylinder_volume_quadrature(d, radius, c, tol=QUADRATURE_TOL):
+    """Sphere volume inside r <= c by adaptive quadrature (the reference method), m^3.
 
     ``d``, ``radius``, ``c``: arrays of shape (m,).
 
@@ -348,7 +530,8 @@ def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL):
 
 
 def sphere_shell_volume_fraction(axis_distance, radius, r_lo, r_hi, *,
-                                 tol: float = QUADRATURE_TOL) -> np.ndarray:
+                                 tol: float = QUADRATURE_TOL, method: str = "closed",
+                                 ) -> np.ndarray:
     """Fraction of each sphere's volume between two coaxial cylinders r_lo <= r <= r_hi.
 
     Parameters
@@ -359,13 +542,18 @@ def sphere_shell_volume_fraction(axis_distance, radius, r_lo, r_hi, *,
     r_lo, r_hi : array_like, shape (m,) or scalar
         Shell radii, m (0 <= r_lo <= r_hi). The shell is unbounded along the axis.
     tol : float
-        Target absolute error, as a fraction of the sphere volume.
+        Target absolute error of ``method="quadrature"``, as a fraction of the sphere volume.
+    method : {"closed", "quadrature"}
+        See :func:`cylinder_volume`.
+
+    Returns
+    -------
+    ndarray, shape (m,)
 
     Notes
     -----
-    Exact: the volume inside each cylinder is a 1D integral of closed-form section areas
-    (see :func:`cylinder_volume`; the classical alternative, lens areas integrated over z,
-    needs ~3x the transcendental calls), by adaptive Gauss-Kronrod below ``tol``.
+    V(sphere in shell) = V(inside r_hi) - V(inside r_lo), each a closed-form complete elliptic
+    integral (:func:`cylinder_volume`), exact to a few ulp of the sphere volume.
     """
     d = np.atleast_1d(np.asarray(axis_distance, dtype=np.float64))
     r = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, dtype=np.float64), d.shape))
@@ -375,6 +563,6 @@ def sphere_shell_volume_fraction(axis_distance, radius, r_lo, r_hi, *,
     vol = (4.0 / 3.0) * math.pi * r**3
     for s in range(0, d.size, _BLOCK):
         b = slice(s, s + _BLOCK)
-        out[b] = (cylinder_volume(d[b], r[b], hi[b], tol)
-                  - cylinder_volume(d[b], r[b], lo[b], tol)) / vol[b]
+        out[b] = (cylinder_volume(d[b], r[b], hi[b], tol, method=method)
+                  - cylinder_volume(d[b], r[b], lo[b], tol, method=method)) / vol[b]
     return np.clip(out, 0.0, 1.0)
