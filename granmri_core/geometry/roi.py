@@ -279,6 +279,8 @@ def voxel_overlaps(q_centre: np.ndarray, radius: np.ndarray, edges: np.ndarray,
 # --------------------------------------------------------------------------- ROI voxels
 # spheres per block of roi_overlaps (bounds the quadrature's temporaries to ~100 MB)
 _ROI_BLOCK = 4096
+# spheres per block of the annulus fractions (closed form: ~1 kB of temporaries per sphere)
+_ANNULUS_BLOCK = 65536
 
 
 def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
@@ -333,37 +335,48 @@ def roi_overlaps(local_position: np.ndarray, radius: np.ndarray, roi: ROI, *,
         reach &= np.abs(pos[:, 0]) < hx + radius
         reach &= np.abs(pos[:, 2] - roi.z_center) < hz + radius
     cand = np.flatnonzero(reach)
+    if roi.kind == "annulus":
+        _annulus_fractions(pos, radius, first, cand, roi, k, fraction, tol, shell_method)
+        return np.clip(index, 0, n_voxel - 1), np.where(valid, fraction, 0.0)
     edge_at = edges[np.clip(index[cand][:, :, None] + np.array([0, 1]), 0, n_voxel)]  # (m, k, 2)
     for s in range(0, cand.size, _ROI_BLOCK):
         b = cand[s:s + _ROI_BLOCK]
         e = edge_at[s:s + _ROI_BLOCK]
         r, qc = radius[b], q[b]
-        if roi.kind == "paper":
-            cuts = np.concatenate([e[:, :, 0], e[:, -1:, 1]], axis=1) - qc[:, None]
-            row, z_mid, vol = prism_slices(pos[b, 0], pos[b, 2], r, -hx, hx, roi.z_center - hz,
-                                           roi.z_center + hz, cuts, tol)
-            where = qc[row] + z_mid
-            vox = np.searchsorted(edges, where, side="right") - 1
-            inside = (vox >= 0) & (vox < n_voxel)
-            slot = vox - first[b][row]
-            inside &= (slot >= 0) & (slot < k)
-            frac = np.zeros((b.size, k))
-            np.add.at(frac, (row[inside], slot[inside]),
-                      vol[inside] / ((4.0 / 3.0) * math.pi * r[row[inside]] ** 3))
-        else:  # annulus: differences of the volume inside consecutive edge cylinders
-            g = roi.geometry
-            d = np.hypot(pos[b, 0], pos[b, 1])
-            radii = g.inner_radius + np.concatenate([e[:, :, 0], e[:, -1:, 1]], axis=1)
-            inside = np.where(radii >= (d + r)[:, None], 1.0, 0.0)
-            cut = np.abs(radii - d[:, None]) < r[:, None]
-            rows, cols = np.nonzero(cut)
-            if rows.size:
-                inside[rows, cols] = cylinder_volume(
-                    d[rows], r[rows], radii[rows, cols], tol, method=shell_method) / (
-                    (4.0 / 3.0) * math.pi * r[rows] ** 3)
-            frac = np.diff(inside, axis=1)
+        cuts = np.concatenate([e[:, :, 0], e[:, -1:, 1]], axis=1) - qc[:, None]
+        row, z_mid, vol = prism_slices(pos[b, 0], pos[b, 2], r, -hx, hx, roi.z_center - hz,
+                                       roi.z_center + hz, cuts, tol)
+        where = qc[row] + z_mid
+        vox = np.searchsorted(edges, where, side="right") - 1
+        inside = (vox >= 0) & (vox < n_voxel)
+        slot = vox - first[b][row]
+        inside &= (slot >= 0) & (slot < k)
+        frac = np.zeros((b.size, k))
+        np.add.at(frac, (row[inside], slot[inside]),
+                  vol[inside] / ((4.0 / 3.0) * math.pi * r[row[inside]] ** 3))
         fraction[b] = np.clip(frac, 0.0, 1.0)
     return np.clip(index, 0, n_voxel - 1), np.where(valid, fraction, 0.0)
+
+
+def _annulus_fractions(pos, radius, first, cand, roi, k, fraction, tol, shell_method):
+    """Fill ``fraction[cand]`` with sphere-shell fractions: differences of the volume inside
+    consecutive edge cylinders (closed form; only the cylinders cutting a sphere cost)."""
+    n_voxel = roi.n_voxel
+    inner = roi.geometry.inner_radius
+    slots = np.arange(k + 1)
+    for s in range(0, cand.size, _ANNULUS_BLOCK):
+        b = cand[s:s + _ANNULUS_BLOCK]
+        d = np.hypot(pos[b, 0], pos[b, 1])
+        r = radius[b]
+        radii = inner + roi.edges[np.clip(first[b, None] + slots, 0, n_voxel)]  # (m, k + 1)
+        inside = (radii >= (d + r)[:, None]).astype(np.float64)
+        rows, cols = np.nonzero(np.abs(radii - d[:, None]) < r[:, None])
+        if rows.size:
+            rr = r[rows]
+            inside[rows, cols] = cylinder_volume(d[rows], rr, radii[rows, cols], tol,
+                                                 method=shell_method) / (
+                (4.0 / 3.0) * math.pi * rr**3)
+        fraction[b] = np.clip(np.diff(inside, axis=1), 0.0, 1.0)
 
 
 def voxel_volumes(roi: ROI, height: float | None = None) -> np.ndarray:

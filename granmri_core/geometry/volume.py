@@ -330,6 +330,10 @@ _J_AT_0 = np.array([0.5 * math.pi, 0.25 * math.pi, 0.1875 * math.pi])
 # of the cylinder) K diverges although the volume does not; with the floor the log-divergent
 # terms stay ~35 and cancel to ~1e-15, and the floor itself changes the volume by ~1e-29.
 _M1_FLOOR = 1e-30
+# The closed form's rounding error grows like eps R / sqrt(y3 - y1) (see cylinder_volume); below
+# this spread (y3 - y1) / R^2 (error ~1e-14 there) the quadrature, at _ILL_TOL, takes over.
+_ILL_SPREAD = 1e-3
+_ILL_TOL = 1e-12
 # Spheres per block of the closed form (keeps its ~40 temporaries in cache).
 _CLOSED_BLOCK = 8192
 
@@ -339,27 +343,33 @@ def _cel1(kc, p):
 
     cel(kc, p, 1, 1) = int_0^{pi/2} dt / ((cos^2 t + p sin^2 t) sqrt(cos^2 t + kc^2 sin^2 t)).
     Gauss (AGM) transformations with all quantities positive, so no cancellation; quadratic
-    convergence, ~3 steps for kc near 1, ~7 for kc = 1e-15. Steps after convergence leave the
-    value unchanged, so all elements iterate together.
+    convergence, ~3 steps for kc near 1, ~7 for kc = 1e-15. The steps needed depend on kc only
+    (the AGM of 1 and kc) and grow as kc falls, so the smallest kc sets the count for all;
+    steps after convergence leave the value unchanged.
     """
     kc = np.abs(kc)
+    q, e_s, em_s = float(kc.min(initial=1.0)), float(kc.min(initial=1.0)), 1.0
+    n_step = 1
+    while abs(em_s - q) > em_s * 1e-9 and n_step < 40:  # error ~ (1e-9)^2
+        em_s += q
+        q = 2.0 * math.sqrt(e_s)
+        e_s = q * em_s
+        n_step += 1
     a = np.ones_like(p)
     p = np.sqrt(p)
     b = 1.0 / p
     e = kc.copy()
     em = np.ones_like(p)
-    for _ in range(40):
+    for step in range(n_step):
         f = a
         a = a + b / p
         g = e / p
         b = 2.0 * (b + f * g)
         p = g + p
-        g = em
         em = em + kc
-        if np.all(np.abs(g - kc) <= g * 1e-9):  # error ~ (1e-9)^2
-            break
-        kc = 2.0 * np.sqrt(e)
-        e = kc * em
+        if step + 1 < n_step:
+            kc = 2.0 * np.sqrt(e)
+            e = kc * em
     return 0.5 * math.pi * (b + a * em) / (em * (em + p))
 
 
@@ -401,29 +411,34 @@ def _cylinder_volume_closed(d, radius, c):
     ``d``, ``radius``, ``c``: float arrays of the same shape (k,), only spheres cut by the
     cylinder surface (|c - d| < radius).
     """
-    a = (c - d) ** 2
-    b = (c + d) ** 2
+    dl, sm = c - d, c + d
+    a = dl * dl  # y1
     r2 = radius * radius
-    case_a = r2 <= b  # the cylinder's section is not inside the sphere's equatorial disk
-    g = (radius - c + d) * (radius + c - d)  # R^2 - a
-    span = np.where(case_a, g, 4.0 * c * d)  # y2 - y1
-    gap = np.where(case_a, (c + d - radius) * (c + d + radius),
-                   (radius - c - d) * (radius + c + d))  # y3 - y2
-    big_m = span + gap
-    m = span / big_m
-    m1 = gap / big_m
+    g = (radius - dl) * (radius + dl)  # R^2 - y1
+    gap = (sm - radius) * (sm + radius)  # (c + d)^2 - R^2
+    inside = gap < 0.0  # the cylinder's section inside the sphere's equatorial disk
+    if np.any(inside):
+        span = np.where(inside, 4.0 * c * d, g)  # y2 - y1
+        y2 = np.where(inside, sm * sm, r2)
+        gap = np.abs(gap)  # y3 - y2
+    else:
+        span, y2 = g, r2
+    inv_m = 1.0 / (span + gap)  # 1 / (y3 - y1)
+    m = span * inv_m
+    m1 = gap * inv_m
     j0, j1, j2 = _moments(m, m1)
-    e = (c - d) * (c + d)
-    y2 = np.where(case_a, r2, b)
-    on = c == d
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kc = np.sqrt(np.maximum(m1, _M1_FLOOR))
-        pole = r2 * r2 * ((c + d) / (c - d)) * _cel1(kc, np.where(on, 1.0, y2 / a))
-    pole = np.where(on, 0.0, pole)
-    integral = (2.0 / np.sqrt(big_m)) * (
-        (g * g * j0 - 2.0 * g * span * j1 + span * span * j2)
-        + e * ((a - 2.0 * r2) * j0 + span * j1) + pole)
-    winding = np.where(d < c, 1.0, np.where(on, 0.5, 0.0))
+    kc = np.sqrt(np.maximum(m1, _M1_FLOOR))
+    on = dl == 0.0
+    if np.any(on):  # centre on the cylinder: the pole term's two one-sided limits average to 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pole = (r2 * r2) * (sm / dl) * _cel1(kc, np.where(on, 1.0, y2 / a))
+        pole = np.where(on, 0.0, pole)
+        winding = np.where(dl > 0.0, 1.0, np.where(on, 0.5, 0.0))
+    else:
+        pole = (r2 * r2) * (sm / dl) * _cel1(kc, y2 / a)
+        winding = dl > 0.0
+    integral = ((g * j0 - 2.0 * span * j1) * g + span * span * j2
+                + (dl * sm) * ((a - 2.0 * r2) * j0 + span * j1) + pole) * (2.0 * np.sqrt(inv_m))
     return (4.0 / 3.0) * math.pi * r2 * radius * winding - (2.0 / 3.0) * integral
 
 
@@ -464,11 +479,16 @@ def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL, *, method: str = "closed")
     1/sqrt(1 - m sin^2 t), m = (y2 - y1)/(y3 - y1), plus e R^4 int dt / (u sqrt(...)), which is
     Bulirsch's cel(k_c, y2/y1, 1, 1) / y1 with k_c^2 = 1 - m: a sum of positive terms.
 
-    Conditioning: every term is O(R^3) (the pole term's 1/y1 is cancelled by e = c^2 - d^2),
-    so the error is a few ulp of the sphere volume; the moments are series at small m (where
-    K-E differences would cancel), and at m = 1 (R = c + d, the shadow internally tangent to
-    the far side of the cylinder) the log-divergent K terms cancel (1 - m floored at 1e-30).
-    No case needs the quadrature; it is kept only as the ``"quadrature"`` reference.
+    Conditioning: the terms in the bracket are O(R^4) (the pole term's 1/y1 is cancelled by
+    e = c^2 - d^2) and the prefactor is 2/sqrt(y3 - y1), so the error is ~eps R/sqrt(y3 - y1)
+    of the sphere volume: a few ulp whenever y3 - y1 = max(R^2, (c + d)^2) - (c - d)^2 is
+    comparable with R^2 (always in a Couette cell, where it is ~4 c^2). The moments are series
+    at small m (where K - E differences would cancel), and at m = 1 (R = c + d, the shadow
+    internally tangent to the far side of the cylinder) the log-divergent K terms cancel
+    (1 - m floored at 1e-30). Only where y3 - y1 < 1e-3 R^2 (centre within ~R/2000 of the
+    axis with c near R, or a cylinder thinner than ~R/2000 near the sphere's surface: tiny
+    bracket, large prefactor) the closed form would lose digits (measured 2e-13 at
+    y3 - y1 = 2e-8 R^2); those spheres take the quadrature at tol 1e-12.
     """
     if method == "quadrature":
         return _cylinder_volume_quadrature(d, radius, c, tol)
@@ -478,7 +498,7 @@ def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL, *, method: str = "closed")
         *(np.asarray(v, dtype=np.float64) for v in (d, radius, c))))
     shape = np.broadcast_shapes(np.shape(d), np.shape(radius), np.shape(c))
     out = np.where(d + radius <= c, (4.0 / 3.0) * math.pi * radius**3, 0.0)
-    cut = np.flatnonzero(np.abs(c - d) < radius)
+    cut = np.flatnonzero((np.abs(c - d) < radius) & (c > 0.0))
     if cut.size == out.size:
         dc, rc, cc = d, radius, c
     else:
@@ -487,6 +507,11 @@ def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL, *, method: str = "closed")
     for s in range(0, cut.size, _CLOSED_BLOCK):
         b = slice(s, s + _CLOSED_BLOCK)
         vol[b] = _cylinder_volume_closed(dc[b], rc[b], cc[b])
+    # ill-conditioned: y3 - y1 << R^2 (see Notes); the few such spheres take the quadrature
+    r2 = rc * rc
+    ill = np.flatnonzero(np.maximum(r2, (cc + dc) ** 2) - (cc - dc) ** 2 < _ILL_SPREAD * r2)
+    if ill.size:
+        vol[ill] = _cylinder_volume_quadrature(dc[ill], rc[ill], cc[ill], min(tol, _ILL_TOL))
     out[cut] = vol
     return out.reshape(shape)
 
@@ -503,13 +528,15 @@ def _cylinder_volume_quadrature(d, radius, c, tol=QUADRATURE_TOL):
     (sqrt(c^2 - a^2) -+ d)^2 = R^2 - a^2.
     """
     dd = np.where(d > 0.0, d, np.finfo(float).tiny)
-    # tangency of y = +Y at a*^2 = c^2 - s^2, s = (d^2 + c^2 - R^2) / (2d); c - s equals
-    # (R^2 - (d - c)^2) / (2d), formed without cancellation
-    c_minus_s = (radius - (d - c)) * (radius + (d - c)) / (2.0 * dd)
-    a_near = np.sqrt(np.clip(c_minus_s * (2.0 * c - c_minus_s), 0.0, None))
-    # tangency of y = -Y (only when the sphere reaches across the axis)
-    s_far = (radius**2 - d**2 - c**2) / (2.0 * dd)
-    a_far = np.where(s_far >= 0.0, np.sqrt(np.clip(c**2 - s_far**2, 0.0, None)), np.inf)
+    # centre on the axis (d -> 0): the breakpoints overflow to +-inf, which is their limit
+    with np.errstate(over="ignore", invalid="ignore"):
+        # tangency of y = +Y at a*^2 = c^2 - s^2, s = (d^2 + c^2 - R^2) / (2d); c - s equals
+        # (R^2 - (d - c)^2) / (2d), formed without cancellation
+        c_minus_s = (radius - (d - c)) * (radius + (d - c)) / (2.0 * dd)
+        a_near = np.sqrt(np.clip(c_minus_s * (2.0 * c - c_minus_s), 0.0, None))
+        # tangency of y = -Y (only when the sphere reaches across the axis)
+        s_far = (radius**2 - d**2 - c**2) / (2.0 * dd)
+        a_far = np.where(s_far >= 0.0, np.sqrt(np.clip(c**2 - s_far**2, 0.0, None)), np.inf)
     a_bp = np.stack([a_near, a_far], axis=1)
     ok = (a_bp < radius[:, None]) & (c_minus_s[:, None] > 0.0)
     rho_star = np.where(ok, np.sqrt(np.clip(radius[:, None] ** 2 - a_bp**2, 0.0, None)), -1.0)
