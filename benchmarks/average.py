@@ -8,6 +8,9 @@ touching each wall (r = R_i + R, R_o - R) and a random bulk between, 46 frames p
   ``annulus`` (sphere-shell fractions), particle-samples per second;
 - baseline: centre binning (each sphere counted whole in the voxel holding its centre, one
   ``np.bincount``), the cheap and wrong alternative the paper's correlation replaced;
+- annulus: the closed-form sphere-shell volumes against the previous adaptive quadrature
+  (``roi_overlaps(shell_method="quadrature")``, the same ``average()`` otherwise), speed and the
+  largest difference of any volume fraction and of the profiles;
 - accuracy: the paper-bar volume-fraction profile of centre binning and of the separable
   product of three slab fractions (phi_x phi_q phi_z, a common shortcut) against the exact
   sphere-box fractions.
@@ -18,8 +21,11 @@ Run alone with ``python -m benchmarks.average [--quick]``.
 from __future__ import annotations
 
 import argparse
+import functools
+import importlib
 import math
 import time
+from unittest import mock
 
 import numpy as np
 
@@ -29,15 +35,19 @@ from granmri_core.geometry.roi import (
     frame_angles,
     make_roi,
     profile_coordinate,
+    roi_overlaps,
     rotate_about_z,
     slab_volume_fraction,
     voxel_overlaps,
     voxel_volumes,
 )
 
-from ._common import fmt, markdown_table, pyplot, save_figure
+from ._common import best_time, fmt, markdown_table, pyplot, save_figure
 
 __all__ = ["run"]
+
+# the module, not the function of the same name that granmri_core.dem exports
+average_module = importlib.import_module("granmri_core.dem.average")
 
 GEOMETRY = Geometry("couette", inner_radius=0.016, outer_radius=0.02365)
 R = 3e-4
@@ -87,6 +97,30 @@ def _product_fraction(traj, region):
     return vol * (4 / 3 * math.pi * R**3) / (voxel_volumes(region) * traj.n_sample)
 
 
+def _annulus_vs_quadrature(traj, prof_closed, t_closed):
+    """The annulus average with the old quadrature shell volumes: time and differences."""
+    old = functools.partial(roi_overlaps, shell_method="quadrature")
+    with mock.patch.object(average_module, "roi_overlaps", old):
+        t_quad, prof_quad = _timed(lambda: average(traj, "annulus", z_center=1.5e-3,
+                                                   progress=False))
+    region = make_roi(GEOMETRY, "annulus")
+    end = traj.position[:, -1]
+    local = rotate_about_z(end, frame_angles(end, region)).reshape(-1, 3)
+    _, f_closed = roi_overlaps(local, R, region)
+    _, f_quad = roi_overlaps(local, R, region, shell_method="quadrature")
+    ok = prof_closed.n_contributions > 0
+    ps = traj.n_sample * traj.n_particle
+    return {
+        "rows": [["average(), annulus, closed-form shells", fmt(t_closed), fmt(ps / t_closed)],
+                 ["average(), annulus, quadrature shells (baseline)", fmt(t_quad),
+                  fmt(ps / t_quad)]],
+        "speedup": t_quad / t_closed, "rate": ps / t_closed,
+        "dphi": float(np.max(np.abs(f_closed - f_quad))),
+        "dprof": float(np.max(np.abs(prof_closed.volume_fraction - prof_quad.volume_fraction))),
+        "dvel": float(np.max(np.abs(prof_closed.velocity[ok] - prof_quad.velocity[ok]))),
+    }
+
+
 def _timed(func):
     start = time.perf_counter()
     out = func()
@@ -109,6 +143,18 @@ def run(quick: bool = False) -> str:
         rows.append([f"average(), {kind}", fmt(t), fmt(ps / t), f"{in_roi} voxels"])
         rows.append([f"centre binning (baseline), {kind}", fmt(t_base), fmt(ps / t_base), ""])
         profiles[kind] = (prof, base, region)
+    t_closed = best_time(lambda: average(traj, "annulus", z_center=1.5e-3, progress=False),
+                         repeat=3, min_time=0.0)
+    shells = _annulus_vs_quadrature(traj, profiles["annulus"][0], t_closed)
+    shell_table = markdown_table(["annulus shells", "time (s)", "particle-samples/s"],
+                                 shells["rows"], align="lrr")
+    shell_note = (f"closed form {shells['speedup']:.0f}x faster, {fmt(shells['rate'])} "
+                  f"particle-samples/s (target 5e5: "
+                  f"{'met' if shells['rate'] >= 5e5 else 'NOT met'}); max |Δφ| over all "
+                  f"{ps} spheres and voxels {fmt(shells['dphi'])} (the quadrature's own error at "
+                  f"its default tol 1e-8; tests/geometry/test_volume.py: closed form within 2e-14 "
+                  f"of mpmath), profiles: volume fraction {fmt(shells['dprof'])}, velocity "
+                  f"{fmt(shells['dvel'])} m/s")
     prof, base, region = profiles["paper"]
     prod = _product_fraction(traj, region)
     exact = prof.volume_fraction
@@ -124,7 +170,7 @@ def run(quick: bool = False) -> str:
                            align="lrrr")
     note = (f"{n} particles x {n_sample} window(s) x {n_frame} frames; the ROI ('paper': "
             "1 mm x 1 mm bar on both sides; 'annulus': every particle) sets the work.")
-    print(table, note, "", acc, sep="\n")
+    print(table, note, "", shell_table, shell_note, "", acc, sep="\n")
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6.5, 3.2))
     mm = prof.position * 1e3
@@ -139,7 +185,7 @@ def run(quick: bool = False) -> str:
     ax.legend(fontsize=7)
     image = save_figure(fig, "average.png")
     return "\n\n".join(["## Direct averaging", "Baseline measured in the same run.", table,
-                        note, acc, f"![average]({image.name})"])
+                        note, shell_table, shell_note + ".", acc, f"![average]({image.name})"])
 
 
 if __name__ == "__main__":  # pragma: no cover
