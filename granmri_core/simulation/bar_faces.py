@@ -40,7 +40,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import sparse
 
-from .sphere import _legendre_integrals, _rule, _sigma_rule, phasors
+from .sphere import _is_arithmetic, _legendre_integrals, _rule, _sigma_rule, phasors
 
 __all__ = ["FACE_LADDER", "face_nodes", "face_correction", "face_volume_correction"]
 
@@ -241,6 +241,10 @@ def _equispaced_rule(n: int, targets: tuple[float, ...]) -> tuple[np.ndarray, np
 def _amplitudes(mags: np.ndarray, n_nodes: int):
     """Amplitudes to evaluate at and the fold back to ``mags`` (None: direct)."""
     s_max = float(mags.max())
+    if n_nodes > _EQUISPACED_MAX and _is_arithmetic(mags):
+        # Chebyshev nodes would cost a cos/sin per node and amplitude; the equispaced
+        # magnitudes themselves cost one product each (and need no interpolation)
+        return mags, None
     if n_nodes // 2 < mags.size and s_max > 0:
         rule = _equispaced_rule if n_nodes <= _EQUISPACED_MAX else _sigma_rule
         sig, fold = rule(n_nodes, tuple(mags / s_max))
@@ -266,9 +270,80 @@ def _integrate(values, y_half, t_edges, n_nodes, fold, n_mag):
 def _chord_sum(base, phase, chord, svals):
     """sum over tau of base exp(i s phase) sinc(s chord), amplitude first: (S, n, M).
 
-    base, phase, chord: (n, M, T). The phasors come from :func:`phasors`, which uses a
-    recurrence for the equispaced amplitude nodes.
+    base, phase, chord: (n, M, T); svals (S,). With the chord integral written as
+    exp(i s phase) sinc(s chord) = [exp(i s (phase + chord)) - exp(i s (phase - chord))]
+    / (2 i s chord), each amplitude is one weighted sum of phasors, and for the equispaced
+    amplitude nodes one product per node gives the next amplitude (:func:`_chord_sum_split`).
+    Rows whose chord phase s_min max|chord| is too small for that difference (b nearly
+    normal to the chord, where it would cancel) and amplitude sets containing 0 take the
+    direct products of :func:`_chord_sum_direct`.
     """
+    positive = svals[svals > 0.0]
+    if positive.size == 0 or svals.min() < 0.0:
+        return _chord_sum_direct(base, phase, chord, svals)
+    # the split form's rounding is ~eps / (s max|chord|) of the term (chord = k_t x the chord
+    # half-length), below 1e-10 when s_min max|chord| >= _SPLIT_MIN
+    k_eff = np.max(np.abs(chord), axis=(1, 2)) * positive.min()
+    ok = k_eff >= _SPLIT_MIN
+    if ok.all():
+        return _chord_sum_split(base, phase, chord, svals)
+    out = np.empty((svals.size,) + base.shape[:2], dtype=np.complex128)
+    if ok.any():
+        out[:, ok] = _chord_sum_split(base[ok], phase[ok], chord[ok], svals)
+    out[:, ~ok] = _chord_sum_direct(base[~ok], phase[~ok], chord[~ok], svals)
+    return out
+
+
+# Smallest s_min max|chord| of a term for the split (difference) form of the chord integral.
+_SPLIT_MIN = 1e-5
+
+
+def _chord_sum_split(base, phase, chord, svals):
+    """:func:`_chord_sum` for amplitudes >= 0 and chords not too small.
+
+    The 2T node values are laid out node-first, (2T, n M), and weighted once; for equispaced
+    amplitudes the next amplitude is one product per node by exp(i (s_1 - s_0) z), otherwise
+    one cos/sin evaluation per node and amplitude. s = 0 is the plain sum of ``base``.
+    """
+    n, m, t = base.shape
+    with np.errstate(divide="ignore", invalid="ignore"):
+        g = np.where(chord != 0.0, (0.5 * base) / chord, 0.0)
+    z = np.empty((2 * t, n * m))
+    weight = np.empty((2 * t, n * m))
+    z[:t] = (phase + chord).reshape(n * m, t).T
+    z[t:] = (phase - chord).reshape(n * m, t).T
+    weight[:t] = g.reshape(n * m, t).T
+    np.negative(weight[:t], out=weight[t:])
+    out = np.empty((svals.size, n * m), dtype=np.complex128)
+    arithmetic = _is_arithmetic(svals)
+    e = np.empty(z.shape, dtype=np.complex128)
+    ratio = e
+    for j in range(svals.size):
+        if j and arithmetic:
+            e *= ratio
+        else:
+            arg = svals[j] * z
+            np.cos(arg, out=e.real)
+            np.sin(arg, out=e.imag)
+            if arithmetic:
+                step = svals[1] - svals[0]
+                if abs(step - 2.0 * svals[0]) <= 1e-12 * step:  # midpoints: e^2
+                    ratio = e * e
+                else:
+                    ratio = np.empty(z.shape, dtype=np.complex128)
+                    np.cos(step * z, out=ratio.real)
+                    np.sin(step * z, out=ratio.imag)
+            e *= weight
+        e.sum(axis=0, out=out[j])
+    zero = svals == 0.0
+    out *= (-1j / np.where(zero, 1.0, svals))[:, None]
+    if zero.any():
+        out[zero] = base.sum(axis=-1).reshape(n * m)
+    return out.reshape(svals.size, n, m)
+
+
+def _chord_sum_direct(base, phase, chord, svals):
+    """:func:`_chord_sum` by products of phasors and sincs (any amplitudes, any chord)."""
     e = phasors(phase, svals, mags_first=True)  # (S, n, M, T)
     arg = svals[:, None, None, None] * chord
     sinc = np.divide(phasors(chord, svals, mags_first=True).imag, arg, out=np.ones_like(arg),
@@ -354,6 +429,8 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     n = faces.shape[1]
     full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = _requests(faces)
     out = full_coef[:, None, None] * full
+    # every term's pieces, scattered onto the spheres once at the end
+    t_rows, t_coef, t_vals = [], [], []
     s_max = float(np.max(mags)) if mags.size else 0.0
     # (k_n, k_t) of each face: normals +x, -x, +z, -z; the tangent is the other axis
     k_norm = np.stack([b_x, -b_x, b_z, -b_z])
@@ -364,8 +441,10 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
         reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
         for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            vals = _segment(b_q[r[i]], kn[i], kt[i], s_d[i], t_edges[r[i]], mags, m_psi, m_sig)
-            out += _scatter(n, s_rows[i], s_coef[i], vals)
+            t_vals.append(_segment(b_q[r[i]], kn[i], kt[i], s_d[i], t_edges[r[i]], mags, m_psi,
+                                   m_sig))
+            t_rows.append(s_rows[i])
+            t_coef.append(s_coef[i])
     c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
     if c_rows.size:
         r = c_rows.astype(np.int64)
@@ -375,9 +454,13 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         reach = (np.abs(b_q[r]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
                  + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
         for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            vals = _corner(b_q[r[i]], ka[i], kc[i], c_a[i], c_c[i], t_edges[r[i]], mags,
-                           m_psi, m_sig)
-            out += _scatter(n, c_rows[i], c_coef[i], vals)
+            t_vals.append(_corner(b_q[r[i]], ka[i], kc[i], c_a[i], c_c[i], t_edges[r[i]], mags,
+                                  m_psi, m_sig))
+            t_rows.append(c_rows[i])
+            t_coef.append(c_coef[i])
+    if t_vals:
+        out += _scatter(n, np.concatenate(t_rows), np.concatenate(t_coef),
+                        np.concatenate(t_vals))
     return out
 
 
