@@ -144,9 +144,13 @@ def _psi_weights(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int) -> np.nd
     n, k1 = t_edges.shape
     safe = np.where(y_half > 0, y_half, 1.0)[:, None]
     lim = np.where(y_half[:, None] > 0, np.clip(t_edges / safe, -1.0, 1.0), 0.0)
-    s_lim = np.arcsin(lim) * (2.0 / math.pi)
-    q = np.matmul(_legendre_integrals(s_lim.ravel(), n_nodes).T.reshape(n, k1, n_nodes),
-                  _rule(n_nodes)[2])
+    # limits at the term's ends (most voxel edges) have the trivial weights 0 and w
+    weights = _rule(n_nodes)[1]
+    q = np.where((lim >= 1.0)[:, :, None], weights, 0.0)
+    inner = np.abs(lim) < 1.0
+    if inner.any():
+        s_lim = np.arcsin(lim[inner]) * (2.0 / math.pi)
+        q[inner] = _legendre_integrals(s_lim, n_nodes).T @ _rule(n_nodes)[2]
     return q[:, 1:] - q[:, :-1]
 
 
