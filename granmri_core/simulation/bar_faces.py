@@ -20,7 +20,9 @@ each a 2-D integral made analytic by two substitutions:
   weights, as for the slabs);
 - inside a slice, x = rho cos(theta) with theta over [0, acos(d/rho)] (segment) or
   [asin(d_g/rho), acos(d_f/rho)] (corner), scaled to [0, 1] for Gauss-Legendre; the
-  integral across the chord is closed form.
+  integral across the chord is closed form, written as a difference of two phasors,
+  exp(i s p) sinc(s c) = (exp(i s (p + c)) - exp(i s (p - c))) / (2 i s c), so that every
+  amplitude s of an equispaced set costs one complex product per node (:func:`_chord_sum`).
 
 At b = 0 the slice areas are closed forms and only the psi integral remains
 (:func:`face_volume_correction`). Negative distances (a centre outside the bar) are
@@ -485,8 +487,8 @@ def _batches(reach: np.ndarray, n_nodes, tol: float):
     for k in np.unique(key):
         idx = np.nonzero(key == k)[0]
         m_p, m_s = int(k // 10000), int(k % 10000)
-        # batches of a few hundred kB: the (S, n, M, T) work arrays stay in cache
-        step = max(16, 400000 // (m_p * m_s * max(4, m_p // 4 + 2)))
+        # batches of ~100-200 kB per work array: the (2T, n M) phasors stay in cache
+        step = max(16, 150000 // (m_p * m_s * max(4, m_p // 4 + 2)))
         for start in range(0, idx.size, step):
             yield idx[start:start + step], m_p, m_s
 
