@@ -288,7 +288,7 @@ def _chord_sum(base, phase, chord, svals):
     if positive.size == 0 or svals.min() < 0.0:
         return _chord_sum_direct(base, phase, chord, svals)
     # the split form's rounding is ~eps / (s max|chord|) of the term (chord = k_t x the chord
-    # half-length), below 1e-10 when s_min max|chord| >= _SPLIT_MIN
+    # half-length): below ~2e-13 when s_min max|chord| >= _SPLIT_MIN (3 % of the terms fall back)
     k_eff = np.max(np.abs(chord), axis=(1, 2)) * positive.min()
     ok = k_eff >= _SPLIT_MIN
     if ok.all():
@@ -301,7 +301,7 @@ def _chord_sum(base, phase, chord, svals):
 
 
 # Smallest s_min max|chord| of a term for the split (difference) form of the chord integral.
-_SPLIT_MIN = 1e-5
+_SPLIT_MIN = 1e-3
 
 
 def _chord_sum_split(base, phase, chord, svals):
