@@ -49,6 +49,7 @@ from ..errors import InputError
 from ..formats.hdf5 import Geometry
 from .volume import (
     QUADRATURE_TOL,
+    _cut_cylinder_volume,
     cylinder_volume,
     disk_rectangle_area,
     prism_slices,
@@ -372,10 +373,12 @@ def _annulus_fractions(pos, radius, first, cand, roi, k, fraction, tol, shell_me
         inside = (radii >= (d + r)[:, None]).astype(np.float64)
         rows, cols = np.nonzero(np.abs(radii - d[:, None]) < r[:, None])
         if rows.size:
-            rr = r[rows]
-            inside[rows, cols] = cylinder_volume(d[rows], rr, radii[rows, cols], tol,
-                                                 method=shell_method) / (
-                (4.0 / 3.0) * math.pi * rr**3)
+            rr, dd, cc = r[rows], d[rows], radii[rows, cols]
+            if shell_method == "closed" and np.all(cc > 0.0):  # all cut: skip the dispatch
+                vol = _cut_cylinder_volume(dd, rr, cc, tol)
+            else:
+                vol = cylinder_volume(dd, rr, cc, tol, method=shell_method)
+            inside[rows, cols] = vol / ((4.0 / 3.0) * math.pi * rr**3)
         fraction[b] = np.clip(np.diff(inside, axis=1), 0.0, 1.0)
 
 

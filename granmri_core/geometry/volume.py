@@ -503,17 +503,25 @@ def cylinder_volume(d, radius, c, tol=QUADRATURE_TOL, *, method: str = "closed")
         dc, rc, cc = d, radius, c
     else:
         dc, rc, cc = d[cut], radius[cut], c[cut]
-    vol = np.empty(cut.size)
-    for s in range(0, cut.size, _CLOSED_BLOCK):
-        b = slice(s, s + _CLOSED_BLOCK)
-        vol[b] = _cylinder_volume_closed(dc[b], rc[b], cc[b])
-    # ill-conditioned: y3 - y1 << R^2 (see Notes); the few such spheres take the quadrature
-    r2 = rc * rc
-    ill = np.flatnonzero(np.maximum(r2, (cc + dc) ** 2) - (cc - dc) ** 2 < _ILL_SPREAD * r2)
-    if ill.size:
-        vol[ill] = _cylinder_volume_quadrature(dc[ill], rc[ill], cc[ill], min(tol, _ILL_TOL))
-    out[cut] = vol
+    out[cut] = _cut_cylinder_volume(dc, rc, cc, tol)
     return out.reshape(shape)
+
+
+def _cut_cylinder_volume(d, radius, c, tol=QUADRATURE_TOL):
+    """:func:`cylinder_volume` (closed form) of spheres cut by the cylinder surface, m^3.
+
+    ``d``, ``radius``, ``c``: float arrays of shape (k,) with |c - d| < radius and c > 0.
+    """
+    vol = np.empty(d.size)
+    for s in range(0, d.size, _CLOSED_BLOCK):
+        b = slice(s, s + _CLOSED_BLOCK)
+        vol[b] = _cylinder_volume_closed(d[b], radius[b], c[b])
+    # ill-conditioned: y3 - y1 << R^2 (see Notes); the few such spheres take the quadrature
+    r2 = radius * radius
+    ill = np.flatnonzero(np.maximum(r2, (c + d) ** 2) - (c - d) ** 2 < _ILL_SPREAD * r2)
+    if ill.size:
+        vol[ill] = _cylinder_volume_quadrature(d[ill], radius[ill], c[ill], min(tol, _ILL_TOL))
+    return vol
 
 
 def _cylinder_volume_quadrature(d, radius, c, tol=QUADRATURE_TOL):
