@@ -42,6 +42,7 @@ RADIUS = 0.22e-3
 N_SAMPLES, N_PARTICLES = 30, 1000
 SATELLITES = (100, 500, 3500, 20000)
 SPEED_TARGET, WALL_TARGET = 1000.0, 2.0
+FACE_TARGET = 1.0  # s, the paper ROI with exact faces (issue 14)
 
 
 def _motion(rng, n_s, n_p, y, t, u_wall=0.041):
@@ -223,8 +224,8 @@ def run(quick: bool = False) -> str:
     by = {(f["roi"], f["faces"]): f for f in faces}
     t_exact, t_volume = by[("paper", "exact")]["time"], by[("paper", "volume")]["time"]
     verdict_faces = (f"paper ROI (Couette, 85 % of the spheres cut by a bar face): exact faces "
-                     f"{t_exact:.2f} s (target {WALL_TARGET:g} s: "
-                     f"{'met' if t_exact <= WALL_TARGET else 'NOT met'}), volume-weighted faces "
+                     f"{t_exact:.2f} s (target {FACE_TARGET:g} s: "
+                     f"{'met' if t_exact <= FACE_TARGET else 'NOT met'}), volume-weighted faces "
                      f"{t_volume:.2f} s with error "
                      f"{fmt(by[('paper', 'volume')]['excess_full'])} on the 30-sample scene")
     image = _plot(sat_rows, exact_err, bias, exact_time)
