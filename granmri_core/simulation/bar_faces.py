@@ -281,8 +281,8 @@ def _chord_sum(base, phase, chord, svals):
     / (2 i s chord), each amplitude is one weighted sum of phasors, and for the equispaced
     amplitude nodes one product per node gives the next amplitude (:func:`_chord_sum_split`).
     Rows whose chord phase s_min max|chord| is too small for that difference (b nearly
-    normal to the chord, where it would cancel) and amplitude sets containing 0 take the
-    direct products of :func:`_chord_sum_direct`.
+    normal to the chord, where it would cancel) take the sinc's power series
+    (:func:`_chord_sum_series`), or the direct products of :func:`_chord_sum_direct`.
     """
     positive = svals[svals > 0.0]
     if positive.size == 0 or svals.min() < 0.0:
@@ -296,7 +296,15 @@ def _chord_sum(base, phase, chord, svals):
     out = np.empty((svals.size,) + base.shape[:2], dtype=np.complex128)
     if ok.any():
         out[:, ok] = _chord_sum_split(base[ok], phase[ok], chord[ok], svals)
-    out[:, ~ok] = _chord_sum_direct(base[~ok], phase[~ok], chord[~ok], svals)
+    # the rest: the sinc's series where every chord phase is small, else direct products
+    rest = np.flatnonzero(~ok)
+    small = np.max(np.abs(chord[rest]), axis=(1, 2)) * svals.max() <= _SERIES_MAX
+    if _is_arithmetic(svals) and small.any():
+        r = rest[small]
+        out[:, r] = _chord_sum_series(base[r], phase[r], chord[r], svals)
+        rest = rest[~small]
+    if rest.size:
+        out[:, rest] = _chord_sum_direct(base[rest], phase[rest], chord[rest], svals)
     return out
 
 
@@ -345,6 +353,33 @@ def _chord_sum_split(base, phase, chord, svals):
     out *= (-1j / np.where(zero, 1.0, svals))[:, None]
     if zero.any():
         out[zero] = base.sum(axis=-1).reshape(n * m)
+    return out.reshape(svals.size, n, m)
+
+
+# Largest chord phase s |chord| of the sinc series; 8 terms leave < 1e-19 there.
+_SERIES_MAX = 0.5
+_SINC_SERIES = tuple((-1.0) ** p / math.factorial(2 * p + 1) for p in range(8))
+
+
+def _chord_sum_series(base, phase, chord, svals):
+    """:func:`_chord_sum` for equispaced amplitudes and chord phases s |chord| <= 0.5."""
+    n, m, t = base.shape
+    z = phase.reshape(n * m, t).T
+    w = base.reshape(n * m, t).T
+    k2 = (chord * chord).reshape(n * m, t).T
+    e = np.exp((1j * svals[0]) * z)
+    ratio = np.exp((1j * (svals[1] - svals[0])) * z) if svals.size > 1 else e
+    out = np.empty((svals.size, n * m), dtype=np.complex128)
+    for j in range(svals.size):
+        if j:
+            e *= ratio
+        x2 = (svals[j] * svals[j]) * k2
+        sinc = np.full(x2.shape, _SINC_SERIES[-1])
+        for c in _SINC_SERIES[-2::-1]:  # Horner in x^2
+            sinc *= x2
+            sinc += c
+        sinc *= w
+        (e * sinc).sum(axis=0, out=out[j])
     return out.reshape(svals.size, n, m)
 
 
