@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._validate import number
 from ..errors import FileFormatError, InputError
 from ..formats.hdf5 import PFGSignal, read_signal
 from ..signal import fitting
@@ -46,6 +47,7 @@ from .decompose import (
 )
 from .prepare import fit_line, prepare_signal, unwrap_against_line, wrap
 from .profile import FLAGS, OK, Profile, read_profile_csv
+from .settings import ProcessSettings
 from .windows import CHI2_PVALUE as _CHI2_PVALUE
 from .windows import fit_windows as _fit_windows
 from .windows import misfit_pvalue as _misfit_pvalue
@@ -157,15 +159,18 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
                       model_tol=model_tol, n_sigma_cumulant=n_sigma_cumulant,
                       homogeneous_translation=homogeneous_translation)
         return _with_ensemble_errors(sig, kwargs)
-    cfg = _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
-                      max_windows, min_snr, s0_points, model_tol)
+    cfg = ProcessSettings.checked(
+        MODELS, model=model, p_max=p_max, fit_on=fit_on, amplitude=amplitude, n_sigma=n_sigma,
+        rel_tol=rel_tol, min_points=min_points, max_windows=max_windows, min_snr=min_snr,
+        model_tol=model_tol, n_sigma_cumulant=n_sigma_cumulant,
+        homogeneous_translation=bool(homogeneous_translation)
+        if isinstance(homogeneous_translation, np.bool_) else homogeneous_translation)
+    s0_points = number("s0_points", s0_points, integer=True, minimum=2,
+                       expected="an integer >= 2")
     trans = _resolve_translational(translational)
     radius, radius_source = _resolve_radius(sig, radius, model == "rotation" or trans is not None)
     v_mode = _translation_mode(model, joint, trans, sig)
-    if not isinstance(homogeneous_translation, (bool, np.bool_)):
-        raise InputError("homogeneous_translation", homogeneous_translation, "True or False")
-    cfg.update(radius=radius, v_mode=v_mode, n_sigma_cumulant=float(n_sigma_cumulant),
-               homogeneous_translation=bool(homogeneous_translation))
+    cfg = dataclasses.replace(cfg, radius=radius, v_mode=v_mode)
 
     # Diverging fits and near-total attenuation overflow to inf/NaN on purpose: such voxels
     # are flagged (fit_failed, low_snr, ...), so numpy's warnings would only be noise.
@@ -176,7 +181,8 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         if recorded:
             prep.noise_method = ("recorded in the file (attrs noise_sigma: the noise the "
                                  "simulation or acquisition added)")
-        cfg["noise_dof"] = None if noise is not None else max(len(prep.p) - 2, 1)
+        cfg = dataclasses.replace(
+            cfg, noise_dof=None if noise is not None else max(len(prep.p) - 2, 1))
         settings = _settings(sig, cfg, prep, radius_source, trans)
         settings["_position"] = sig.position
 
@@ -185,8 +191,8 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             _check_same_grid(sig, trans, _source_of(translational))
             t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
                                     s0_points=s0_points)
-            t_cfg = dict(cfg, model="gaussian" if model == "rotation" else model, v_mode="free",
-                         noise_dof=max(len(t_prep.p) - 2, 1))
+            t_cfg = dataclasses.replace(cfg, model="gaussian" if model == "rotation" else model,
+                                        v_mode="free", noise_dof=max(len(t_prep.p) - 2, 1))
             t_res = _analyse(t_prep, t_cfg)
             trans_v, trans_err = t_res["variance"], t_res["variance_err"]
             covered = np.isfinite(trans_v)
@@ -272,32 +278,6 @@ def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
 
 
 # --------------------------------------------------------------------------- validation
-def _check_args(sig, p_max, model, fit_on, amplitude, n_sigma, rel_tol, min_points,
-                max_windows, min_snr, s0_points, model_tol) -> dict:
-    if model not in MODELS:
-        raise InputError("model", model, f"one of {MODELS}")
-    if fit_on not in ("real", "magnitude"):
-        raise InputError("fit_on", fit_on, "'real' or 'magnitude'")
-    if amplitude not in ("free", "fixed"):
-        raise InputError("amplitude", amplitude, "'free' or 'fixed'")
-    if p_max is not None:
-        if not isinstance(p_max, (int, float, np.floating, np.integer)) or not np.isfinite(p_max) \
-                or p_max <= 0:
-            raise InputError("p_max", p_max, "a finite positive window half-width (s/m)")
-    for name, value, lo in (("n_sigma", n_sigma, 0.0), ("rel_tol", rel_tol, 0.0),
-                            ("min_snr", min_snr, 0.0), ("model_tol", model_tol, 0.0)):
-        if not np.isfinite(value) or value < lo:
-            raise InputError(name, value, f"a finite number >= {lo}")
-    for name, value, lo in (("min_points", min_points, 3), ("max_windows", max_windows, 1),
-                            ("s0_points", s0_points, 2)):
-        if int(value) != value or value < lo:
-            raise InputError(name, value, f"an integer >= {lo}")
-    return dict(p_max=None if p_max is None else float(p_max), model=model, fit_on=fit_on,
-                amplitude=amplitude, n_sigma=float(n_sigma), rel_tol=float(rel_tol),
-                min_points=int(min_points), max_windows=int(max_windows),
-                min_snr=float(min_snr), model_tol=float(model_tol))
-
-
 def _check_noise(noise_sigma, n_voxel):
     if noise_sigma is None:
         return None
@@ -384,53 +364,53 @@ def _check_same_grid(sig, trans, source=None):
 
 
 def _settings(sig, cfg, prep, radius_source, trans) -> dict:
-    rule = ("fixed p_max" if cfg["p_max"] is not None else
+    rule = ("fixed p_max" if cfg.p_max is not None else
             "auto: widest window j of the run from the smallest in which |V_j - V_i| <= "
             "max(n_sigma sqrt(err_i^2 - err_j^2), rel_tol |V_i|) for every smaller window i")
-    if cfg["model"] == "cumulant":
+    if cfg.model == "cumulant":
         rule = ("cumulant: per voxel the (order, window) of smallest total error among those "
                 "where the next order moves k2 by <= n_sigma_cumulant sd + model_tol |k2| and "
                 "k2 agrees with every smaller window; truncation part in the error"
-                + ("; window fixed" if cfg["p_max"] is not None else ""))
+                + ("; window fixed" if cfg.p_max is not None else ""))
     trans_src = None
     if isinstance(trans, TranslationalProfile):
         trans_src = trans.source
     elif isinstance(trans, PFGSignal):
         trans_src = trans.attrs.get("description", "translational signal")
     return {
-        "kind": "granmri_profile", "model": cfg["model"], "fit_on": cfg["fit_on"],
-        "amplitude": cfg["amplitude"], "window_rule": rule, "p_max_fixed": cfg["p_max"],
-        "n_sigma": cfg["n_sigma"], "rel_tol": cfg["rel_tol"], "min_points": cfg["min_points"],
-        "max_windows": cfg["max_windows"], "min_snr": cfg["min_snr"],
-        "model_tol": cfg["model_tol"], "chi2_pvalue": _CHI2_PVALUE,
-        "n_sigma_cumulant": cfg["n_sigma_cumulant"],
+        "kind": "granmri_profile", "model": cfg.model, "fit_on": cfg.fit_on,
+        "amplitude": cfg.amplitude, "window_rule": rule, "p_max_fixed": cfg.p_max,
+        "n_sigma": cfg.n_sigma, "rel_tol": cfg.rel_tol, "min_points": cfg.min_points,
+        "max_windows": cfg.max_windows, "min_snr": cfg.min_snr,
+        "model_tol": cfg.model_tol, "chi2_pvalue": _CHI2_PVALUE,
+        "n_sigma_cumulant": cfg.n_sigma_cumulant,
         "s0_method": prep.s0_method, "noise_method": prep.noise_method,
         "phase": "line phi0 + v p, unwrapped outward from p = 0 then against the line, "
                  "weights |S|^2/sigma^2, points above min_snr in the fit window",
-        "radius_m": cfg["radius"], "radius_source": radius_source,
+        "radius_m": cfg.radius, "radius_source": radius_source,
         "translation_term": {"free": "apparent total variance", "zero": "none (<u^2> = 0)",
                              "joint": "joint fit of <u^2> and <omega^2>",
-                             "prior": "independent translational input"}[cfg["v_mode"]],
+                             "prior": "independent translational input"}[cfg.v_mode],
         "translational_source": trans_src, "n_p_input": int(sig.n_p),
-        "homogeneous_translation": cfg["homogeneous_translation"],
+        "homogeneous_translation": cfg.homogeneous_translation,
         "n_p_merged": int(len(prep.p)), "flags": FLAGS, "signal_attrs": dict(sig.attrs),
     }
 
 
 # --------------------------------------------------------------------------- analysis
 def _free_params(cfg, v_mode):
-    return (cfg["amplitude"] == "free", v_mode in ("free", "joint", "prior"),
-            cfg["model"] == "rotation")
+    return (cfg.amplitude == "free", v_mode in ("free", "joint", "prior"),
+            cfg.model == "rotation")
 
 
 def _analyse(prep, cfg, prior=None) -> dict:
     """Fit one prepared signal: normalise, scan windows, velocity, flags."""
-    if cfg["model"] == "cumulant":
+    if cfg.model == "cumulant":
         return _analyse_cumulant(prep, cfg)
     n_vox, n_u = prep.data.shape
     p, mult = prep.p, prep.mult
-    model, v_mode = cfg["model"], cfg["v_mode"]
-    min_snr = cfg["min_snr"]
+    model, v_mode = cfg.model, cfg.v_mode
+    min_snr = cfg.min_snr
     flags = {name: np.zeros(n_vox, dtype=bool) for name in FLAGS}
     s0, sigma = prep.s0, prep.sigma
     with np.errstate(invalid="ignore"):
@@ -441,7 +421,7 @@ def _analyse(prep, cfg, prior=None) -> dict:
     free = _free_params(cfg, v_mode)
     k = sum(free)
     grid, fixed_index = _grid(p, cfg, k)
-    radius = np.full(n_vox, cfg["radius"] if cfg["radius"] is not None else 0.0)
+    radius = np.full(n_vox, cfg.radius if cfg.radius is not None else 0.0)
     fixed = np.zeros((n_vox, 3))
     fixed[:, 0] = 1.0
     prior_mean = prior_sd = None
@@ -466,7 +446,7 @@ def _analyse(prep, cfg, prior=None) -> dict:
         return out
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = prep.corrected()[idx] / s0[idx, None]
-        y = corr.real if cfg["fit_on"] == "real" else np.abs(prep.data[idx]) / s0[idx, None]
+        y = corr.real if cfg.fit_on == "real" else np.abs(prep.data[idx]) / s0[idx, None]
         sig_n = sigma[idx] / s0[idx]
     w = mult[None, :] / sig_n[:, None] ** 2
 
@@ -476,7 +456,7 @@ def _analyse(prep, cfg, prior=None) -> dict:
     fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius[idx], free, fixed[idx],
                       sub(prior_mean), sub(prior_sd))
     par, ok = fw["params"], fw["ok"]
-    pm = grid[fw["index"]] if fixed_index is None else np.full(len(idx), cfg["p_max"])
+    pm = grid[fw["index"]] if fixed_index is None else np.full(len(idx), cfg.p_max)
     inwin = np.abs(p)[None, :] <= grid[fw["index"]][:, None] * (1 + 1e-12)
     with np.errstate(invalid="ignore", over="ignore"):
         mag = np.abs(fitting.model_curve(model, p, par[:, 0], par[:, 1], par[:, 2], radius[idx]))
@@ -491,7 +471,7 @@ def _analyse(prep, cfg, prior=None) -> dict:
     with np.errstate(invalid="ignore"):
         dof = np.maximum(fw["dof"], 1)
         excess = np.sqrt(np.maximum(fw["chi2"] / dof - 1.0, 0.0)) * sig_n
-        flags["non_parabolic"][idx] = (fw["pval"] < _CHI2_PVALUE) & (excess > cfg["model_tol"]) \
+        flags["non_parabolic"][idx] = (fw["pval"] < _CHI2_PVALUE) & (excess > cfg.model_tol) \
             & ~fail
         variance = np.where(fail, np.nan, fw["total"])
         err = np.where(fail, np.nan, fw["err"])
@@ -530,7 +510,7 @@ def _analyse_cumulant(prep, cfg) -> dict:
         s0_ok = np.isfinite(s0) & (s0 > 0)
         valid = ~prep.empty & np.isfinite(prep.velocity) & s0_ok
         flags["empty"] = prep.empty.copy()
-        flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg["min_snr"] * sigma))
+        flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg.min_snr * sigma))
     # the smallest window holds >= 8 points: the order-3 check (4 parameters) keeps 4 spare
     grid, fixed_index = _grid(p, cfg, 6)
     out = _empty_result(n_vox, n_u, len(grid))
@@ -550,11 +530,11 @@ def _analyse_cumulant(prep, cfg) -> dict:
         sig = sigma[idx, None]
         mag = np.abs(data)
         weight = mult[None, :] * (s0[idx, None] / sig) ** 2
-        phase_w = np.where(mag * np.sqrt(mult) >= cfg["min_snr"] * sig,
+        phase_w = np.where(mag * np.sqrt(mult) >= cfg.min_snr * sig,
                            mult * (mag / sig) ** 2, 0.0)
     cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid,
-                        n_sigma=cfg["n_sigma_cumulant"], rel_tol=cfg["model_tol"],
-                        fixed_index=fixed_index, magnitude=cfg["fit_on"] == "magnitude")
+                        n_sigma=cfg.n_sigma_cumulant, rel_tol=cfg.model_tol,
+                        fixed_index=fixed_index, magnitude=cfg.fit_on == "magnitude")
     fail = ~cs.ok
     flags["fit_failed"][idx] = fail
     flags["truncation"][idx] = ~cs.admissible & ~fail
@@ -600,12 +580,12 @@ def _velocity(prep, idx, use, weight, cfg) -> dict:
     if np.any(lacking):   # window too attenuated: measured |S| above min_snr anywhere
         mag = np.abs(data)
         sig = prep.sigma[idx, None]
-        alt = np.where(mag * np.sqrt(mult) >= cfg["min_snr"] * sig, mult * (mag / sig) ** 2, 0.0)
+        alt = np.where(mag * np.sqrt(mult) >= cfg.min_snr * sig, mult * (mag / sig) ** 2, 0.0)
         wt = np.where(lacking[:, None], alt, wt)
         b0, b1, _, vb1, _, chi2, n = fit_line(p, unw, wt)
     with np.errstate(invalid="ignore", divide="ignore"):
         dof = np.maximum(n - 2, 1)
-        pval = np.where(n > 2, _misfit_pvalue(chi2, dof, cfg["noise_dof"]), 1.0)
+        pval = np.where(n > 2, _misfit_pvalue(chi2, dof, cfg.noise_dof), 1.0)
         signif = pval < _CHI2_PVALUE
         infl = np.where(signif, np.maximum(np.sqrt(chi2 / dof), 1.0), 1.0)
         typical = np.sqrt(n / np.sum(wt, axis=1))      # rad, a typical point's phase noise
@@ -613,7 +593,7 @@ def _velocity(prep, idx, use, weight, cfg) -> dict:
         good = n >= 2
     return {"v": np.where(good, b1, np.nan), "err": np.where(good, np.sqrt(vb1) * infl, np.nan),
             "phi0": np.where(good, wrap(b0), np.nan),
-            "nonlinear": good & signif & (excess > cfg["model_tol"])}
+            "nonlinear": good & signif & (excess > cfg.model_tol)}
 
 
 def _put(arr, idx, values):
@@ -651,7 +631,7 @@ def _join_flags(flags: dict) -> np.ndarray:
 def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res, flags,
                settings) -> dict:
     """Rotational decomposition fields of the profile (empty dict if none asked for)."""
-    model, v_mode, radius = cfg["model"], cfg["v_mode"], cfg["radius"]
+    model, v_mode, radius = cfg.model, cfg.v_mode, cfg.radius
     if model != "rotation" and trans is None:
         return {}
     n_vox = len(prep.s0)
@@ -681,7 +661,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
                     impossible = (out["translational_variance"] < 0) \
                         | (out["omega_variance"] < 0) | (corr > 0.99)
                 flags["unseparated"] |= valid & (~sep | weak | impossible
-                                                 | (not cfg["homogeneous_translation"]))
+                                                 | (not cfg.homogeneous_translation))
     if model == "cumulant" and trans is not None:
         # second cumulants subtract exactly; what is left is rotation plus the cross term
         cross, cross_err = rolling_cross_term(prep_position(settings), res["velocity"], radius)
@@ -721,7 +701,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
         out["translational_variance_err"] = trans_err.copy()
         bad = np.isfinite(res["variance"]) & covered & ~np.isfinite(out["omega_variance"])
         flags["decomposition_failed"] |= bad
-        settings["decomposition"] = (f"ratio S_total/S_trans fitted with the {cfg['model']} "
+        settings["decomposition"] = (f"ratio S_total/S_trans fitted with the {cfg.model} "
                                      "model (rotation: exact Rot, <u^2> = 0)")
     elif isinstance(trans, TranslationalProfile):
         if model != "rotation":
@@ -773,17 +753,17 @@ def _ratio_fit(cfg, prep, res, t_prep, t_res) -> dict:
         c_tr = t_prep.corrected(t_res["phase_offset"], t_res["velocity"])[idx] \
             / t_prep.s0[idx, None]
         r = c_tot / c_tr
-        y = r.real if cfg["fit_on"] == "real" else np.abs(r)
+        y = r.real if cfg.fit_on == "real" else np.abs(r)
         sn_tot = (prep.sigma / prep.s0)[idx, None]
         sn_tr = (t_prep.sigma / t_prep.s0)[idx, None]
         var = (sn_tot**2 + np.abs(r) ** 2 * sn_tr**2) / (np.abs(c_tr) ** 2 * mult)
-        use = np.abs(c_tr) * np.sqrt(mult) / sn_tr >= max(5.0, cfg["min_snr"])
+        use = np.abs(c_tr) * np.sqrt(mult) / sn_tr >= max(5.0, cfg.min_snr)
         w = np.where(use & np.isfinite(var) & (var > 0), 1.0 / np.where(var > 0, var, 1.0), 0.0)
     y = np.where(w > 0, y, 0.0)
-    model = cfg["model"]
-    free = (cfg["amplitude"] == "free", model != "rotation", model == "rotation")
+    model = cfg.model
+    free = (cfg.amplitude == "free", model != "rotation", model == "rotation")
     grid, fixed_index = _grid(p, cfg, sum(free))
-    radius = np.full(len(idx), cfg["radius"])
+    radius = np.full(len(idx), cfg.radius)
     fixed = np.zeros((len(idx), 3))
     fixed[:, 0] = 1.0
     fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed)

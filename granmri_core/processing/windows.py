@@ -3,9 +3,9 @@
 For each curve (voxel) the model is fitted in every nested window |p| <= p_max of
 a grid, all windows and voxels in one vectorised batch; the window is then
 chosen by :func:`granmri_core.signal.fitting.plateau_index` (automatic) or fixed.
-``cfg`` is the settings dict built by :func:`granmri_core.processing.process.process`
-(keys ``model``, ``v_mode``, ``p_max``, ``min_points``, ``max_windows``,
-``n_sigma``, ``rel_tol``, ``noise_dof``).
+``cfg`` is the :class:`~granmri_core.processing.settings.ProcessSettings` of the call
+(fields ``model``, ``v_mode``, ``p_max``, ``min_points``, ``max_windows``, ``n_sigma``,
+``rel_tol``, ``noise_dof``).
 """
 
 from __future__ import annotations
@@ -32,14 +32,14 @@ def scan_grid(p, cfg, k):
     """
     absp = np.abs(p)
     n_u = len(p)
-    grid = fitting.window_grid(absp, min(max(cfg["min_points"], k + 2), n_u), cfg["max_windows"])
+    grid = fitting.window_grid(absp, min(max(cfg.min_points, k + 2), n_u), cfg.max_windows)
     if len(grid) == 0 and n_u >= k + 1:
         grid = np.array([absp.max()])
-    if cfg["p_max"] is None:
+    if cfg.p_max is None:
         return grid, None
-    inside = absp <= cfg["p_max"] * (1 + 1e-12)
+    inside = absp <= cfg.p_max * (1 + 1e-12)
     if np.count_nonzero(inside) < k + 1:
-        raise InputError("p_max", cfg["p_max"], f"a window |p| <= p_max holding at least {k + 1} "
+        raise InputError("p_max", cfg.p_max, f"a window |p| <= p_max holding at least {k + 1} "
                          f"p values (it holds {int(np.count_nonzero(inside))})")
     edge = absp[inside].max()
     grid = np.unique(np.r_[grid, edge])
@@ -70,7 +70,7 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
         ``index``, ``plateau``, ``no_plateau``; the scan ``scan_total`` and
         ``scan_err`` (n, n_window); ``abs_tol``.
     """
-    model = model or cfg["model"]
+    model = model or cfg.model
     n, n_u = y.shape
     n_w = len(grid)
     masks = np.abs(p)[None, :] <= grid[:, None] * (1 + 1e-12)
@@ -80,7 +80,7 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
     dof = np.zeros((n, n_w), dtype=int)
     ok = np.zeros((n, n_w), dtype=bool)
     sep = np.zeros((n, n_w), dtype=bool)
-    joint = model == "rotation" and cfg["v_mode"] == "joint" and free[1]
+    joint = model == "rotation" and cfg.v_mode == "joint" and free[1]
     block = max(1, BLOCK_ELEMENTS // max(n_w * n_u, 1))
     for lo in range(0, n, block):
         sl = slice(lo, min(n, lo + block))
@@ -122,14 +122,14 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
             total = par[..., 1] + scale * par[..., 2]
             err = np.sqrt(np.maximum(cov[..., 1, 1] + scale**2 * cov[..., 2, 2]
                                      + 2 * scale * cov[..., 1, 2], 0.0))
-        pval = np.where(dof > 0, misfit_pvalue(chi2, np.maximum(dof, 1), cfg["noise_dof"]), 1.0)
+        pval = np.where(dof > 0, misfit_pvalue(chi2, np.maximum(dof, 1), cfg.noise_dof), 1.0)
         infl = np.where((pval < CHI2_PVALUE) & (dof > 0), np.sqrt(chi2 / np.maximum(dof, 1)), 1.0)
     infl = np.maximum(infl, 1.0)
     total[~ok] = np.nan
     err[~ok] = np.nan
     abs_tol = 2e-6 / np.max(p**2)      # changes the signal by < 1e-6 anywhere sampled
-    plateau, consistent = fitting.plateau_index(total, err, n_sigma=cfg["n_sigma"],
-                                                rel_tol=cfg["rel_tol"], abs_tol=abs_tol)
+    plateau, consistent = fitting.plateau_index(total, err, n_sigma=cfg.n_sigma,
+                                                rel_tol=cfg.rel_tol, abs_tol=abs_tol)
     index = plateau if fixed_index is None else np.full(n, fixed_index)
     rows = np.arange(n)
     return {
