@@ -52,11 +52,7 @@ def _flags(settings: dict) -> list[str]:
 
 
 def _compare(got: pd.DataFrame, expected: pd.DataFrame, what: str) -> None:
-    # the committed profile predates the spin-resolved columns (its full trajectories are not
-    # shipped, so it cannot be remade): every committed column is still written, in order
-    assert [c for c in got.columns if c in expected.columns] == list(expected.columns)
-    assert {"kappa2_mm2_per_s2", "kappa2_translational_mm2_per_s2",
-            "kappa2_cross_mm2_per_s2"} <= set(got.columns), what
+    assert list(got.columns) == list(expected.columns), what
     assert len(got) == len(expected), what
     for col in expected.columns:
         if col == "flag":
@@ -107,4 +103,8 @@ def test_average_matches_committed_format(scene, tmp_path, capsys):
     profile = read_dem_profile(committed)
     assert isinstance(profile, DEMProfile)
     again = profile.to_csv(tmp_path / "again.csv")
-    _compare(_read(again), expected, f"{scene.name}/dem_profile.csv round trip")
+    written = _read(again)
+    # a profile without spin-resolved sums writes those columns as NaN (never invented)
+    extra = [c for c in written.columns if c not in expected.columns]
+    assert extra and written[extra].isna().all().all()
+    _compare(written[list(expected.columns)], expected, f"{scene.name}/dem_profile.csv round trip")

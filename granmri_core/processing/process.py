@@ -491,6 +491,12 @@ def _analyse(prep, cfg, prior=None) -> dict:
     out["separated"][idx] = fw["separated"] & ~fail
     out["params"][idx] = np.where(fail[:, None], np.nan, par)
     out["cov"][idx] = np.where(fail[:, None, None], np.nan, fw["cov"])
+    return _with_display_arrays(out, prep)
+
+
+def _with_display_arrays(out, prep) -> dict:
+    """Unwrapped phase, Eq. 19 point-wise velocity and S e^{-i phi0} / S0 of a result."""
+    p, s0 = prep.p, prep.s0
     with np.errstate(invalid="ignore", divide="ignore"):
         phi0 = out["phase_offset"]
         unw = unwrap_against_line(p, np.angle(prep.data), phi0, out["velocity"]) - phi0[:, None]
@@ -559,13 +565,7 @@ def _analyse_cumulant(prep, cfg) -> dict:
     out["params"][idx, 0] = cs.amplitude
     out["params"][idx, 1] = cs.k2
     out["params"][idx, 2] = 0.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        ph = out["phase_offset"]
-        unw_all = unwrap_against_line(p, np.angle(prep.data), ph, out["velocity"]) - ph[:, None]
-        out["phase_unwrapped"] = unw_all
-        out["velocity_pointwise"] = np.where(p != 0, unw_all / np.where(p != 0, p, 1.0), np.nan)
-        out["normalised"] = prep.data * np.exp(-1j * ph)[:, None] / s0[:, None]
-    return out
+    return _with_display_arrays(out, prep)
 
 
 def _velocity(prep, idx, use, weight, cfg) -> dict:
