@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON
 
 __all__ = ["GRADIENT_UNITS", "INSTRUMENTS_EXTRA", "gradient_to_p", "kspace_to_profile",
            "positive_scalar", "provenance_json", "read_number_list", "read_positions",
@@ -161,3 +161,25 @@ def read_number_list(path: Path, name: str, src: str) -> np.ndarray:
     if arr.size == 0 or not np.all(np.isfinite(arr)):
         raise FileFormatError(name, f"{arr.size} values", "finite numbers, one per line", src)
     return arr
+
+
+def finish_signal(profile: np.ndarray, p: np.ndarray, position: np.ndarray, attrs: dict,
+                  src: str):
+    """The imported :class:`~granmri_core.formats.hdf5.PFGSignal` (n_voxel, n_p) of a reader.
+
+    Records the gradient implied by the largest |p| (``implied_g_max_T_per_m``, a cross-check
+    of delta and Delta) and reports a signal the file format cannot hold as a FileFormatError
+    of the source (attribute errors stay InputErrors: they name the import option).
+    """
+    from .hdf5 import PFGSignal
+
+    if attrs.get("delta_s") and attrs.get("Delta_s") and np.any(p != 0):
+        attrs["implied_g_max_T_per_m"] = float(
+            np.max(np.abs(p)) / (GAMMA_PROTON * attrs["delta_s"] * attrs["Delta_s"]))
+    try:
+        return PFGSignal(signal=np.ascontiguousarray(profile.T), p=p, position=position,
+                         attrs=attrs)
+    except InputError as err:
+        if err.field.startswith("attrs."):
+            raise
+        raise FileFormatError(err.field, err.value, err.expected, source=src) from None

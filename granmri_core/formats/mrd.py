@@ -26,8 +26,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
-from ._instrument import kspace_to_profile, provenance_json, read_positions, require
+from ._instrument import (
+    finish_signal,
+    kspace_to_profile,
+    provenance_json,
+    read_positions,
+    require,
+)
 from .hdf5 import PFGSignal
 
 __all__ = ["COUNTERS", "is_mrd_file", "read_mrd"]
@@ -196,16 +201,7 @@ def read_mrd(path: str | os.PathLike, *, counter: str = "repetition",
                    "reconSpace.matrixSize.x": n_rec, "center_sample": centre,
                    "position": list(first.position), "read_dir": list(first.read_dir),
                    f"idx.{counter}": steps.tolist()}))
-    if out.get("delta_s") and out.get("Delta_s"):
-        out["implied_g_max_T_per_m"] = float(
-            np.max(np.abs(p)) / (GAMMA_PROTON * out["delta_s"] * out["Delta_s"]))
-    try:
-        return PFGSignal(signal=np.ascontiguousarray(profile.T), p=p, position=position,
-                         attrs=out)
-    except InputError as err:
-        if err.field.startswith("attrs."):
-            raise
-        raise FileFormatError(err.field, err.value, err.expected, source=src) from None
+    return finish_signal(profile, p, position, out, src)
 
 
 def _read_acquisitions(ismrmrd, path, dataset: str) -> list:

@@ -50,9 +50,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON
 from ._instrument import (
     GRADIENT_UNITS,
+    finish_signal,
     gradient_to_p,
     kspace_to_profile,
     positive_scalar,
@@ -274,19 +275,10 @@ def read_paravision(path: str | os.PathLike, *, grad_param: str | None = None,
                "x = offset + (n - N//2) FOV/N", **scans_meta, **pos_meta)
     if gradient is not None:
         out["import_gradient_T_per_m"] = gradient
-    if out.get("delta_s") and out.get("Delta_s") and np.any(p != 0):
-        out["implied_g_max_T_per_m"] = float(
-            np.max(np.abs(p)) / (GAMMA_PROTON * out["delta_s"] * out["Delta_s"]))
     if meta.get("g_max") is not None:
         out["import_g_max_T_per_m"] = meta["g_max"]
     out["import_parameters"] = provenance_json(scan.used)
-    try:
-        return PFGSignal(signal=np.ascontiguousarray(profile.T), p=p, position=position,
-                         attrs=out)
-    except InputError as err:
-        if err.field.startswith("attrs."):
-            raise
-        raise FileFormatError(err.field, err.value, err.expected, source=src) from None
+    return finish_signal(profile, p, position, out, src)
 
 
 # --------------------------------------------------------------------------- gradients

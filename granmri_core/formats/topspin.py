@@ -29,9 +29,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import FileFormatError, InputError
-from ..signal.models import GAMMA_PROTON
+from ..units import GAMMA_PROTON
 from ._instrument import (
     GRADIENT_UNITS,
+    finish_signal,
     gradient_to_p,
     kspace_to_profile,
     provenance_json,
@@ -234,16 +235,7 @@ def read_topspin(path: str | os.PathLike, *, fov: float | None = None,
                import_parameters=provenance_json(used))
     if gradient is not None:
         out["import_gradient_T_per_m"] = gradient
-    if out.get("delta_s") and out.get("Delta_s"):
-        out["implied_g_max_T_per_m"] = float(
-            np.max(np.abs(p)) / (GAMMA_PROTON * out["delta_s"] * out["Delta_s"]))
-    try:
-        return PFGSignal(signal=np.ascontiguousarray(profile.T), p=p, position=position,
-                         attrs=out)
-    except InputError as err:
-        if err.field.startswith("attrs."):
-            raise
-        raise FileFormatError(err.field, err.value, err.expected, source=src) from None
+    return finish_signal(profile, p, position, out, src)
 
 
 def _reason(err: Exception) -> str:
