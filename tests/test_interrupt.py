@@ -177,10 +177,16 @@ def test_files_written_together_appear_together(tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "replace", replace_and_interrupt)
     a, b = tmp_path / "p.csv", tmp_path / "p.csv.json"
-    with pytest.raises(KeyboardInterrupt):
-        with atomic_paths(a, b) as (ta, tb):
-            ta.write_text("x\n")
-            tb.write_text("{}\n")
+    # a suite started from a background shell inherits SIGINT ignored: this test needs
+    # Python's own handler, whatever the parent shell set
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with atomic_paths(a, b) as (ta, tb):
+                ta.write_text("x\n")
+                tb.write_text("{}\n")
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert len(calls) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["p.csv", "p.csv.json"]
     assert a.read_text() == "x\n" and b.read_text() == "{}\n"
