@@ -16,6 +16,7 @@ import holoviews as hv
 import numpy as np
 
 from . import plotdata
+from .plotdata import error_bars, plottable
 from .store import DataStore
 
 __all__ = [
@@ -116,9 +117,9 @@ def voxel_signal_element(v: dict | None, use_real: bool = True) -> hv.Overlay:
     ylabel = "Re(S/S0·e^(−ivp)) (1)" if use_real else "|S/S0| (1)"
     win = v["p_max"] if np.isfinite(v["p_max"]) else 0.0
     span = hv.VSpan(-win, win).opts(color="#ffd54f", alpha=0.25)
-    points = hv.Scatter(_finite(v["p"], y), DIMS["p"], DIMS["signal"]).opts(
+    points = hv.Scatter(plottable(v["p"], y), DIMS["p"], DIMS["signal"]).opts(
         color="#222222", size=4)
-    fit = hv.Curve(_finite(v["fit_p"], v["fit_y"]), DIMS["p"], DIMS["signal"]).opts(
+    fit = hv.Curve(plottable(v["fit_p"], v["fit_y"]), DIMS["p"], DIMS["signal"]).opts(
         color="#d62728", line_width=2)
     title = f"Voxel {v['voxel']}: data and fit, window shaded (Fig. 10b)"
     return _framewise(span * points * fit).opts(title=title, xlabel="p (s/m)", ylabel=ylabel,
@@ -130,9 +131,9 @@ def voxel_phase_element(v: dict | None) -> hv.Overlay:
     v = v or _empty_voxel()
     win = v["p_max"] if np.isfinite(v["p_max"]) else 0.0
     span = hv.VSpan(-win, win).opts(color="#ffd54f", alpha=0.25)
-    points = hv.Scatter(_finite(v["p"], v["phase"]), DIMS["p"], DIMS["phase"]).opts(
+    points = hv.Scatter(plottable(v["p"], v["phase"]), DIMS["p"], DIMS["phase"]).opts(
         color="#222222", size=4)
-    line = hv.Curve(_finite(v["p"], v["phase_line"]), DIMS["p"], DIMS["phase"]).opts(
+    line = hv.Curve(plottable(v["p"], v["phase_line"]), DIMS["p"], DIMS["phase"]).opts(
         color="#1f77b4", line_width=2)
     title = f"Phase; slope v = {v['velocity_mm_per_s']:.4g} mm/s (Fig. 10c)"
     return _framewise(span * points * line).opts(title=title, xlabel="p (s/m)",
@@ -165,8 +166,8 @@ def scan_element(s: dict | None) -> hv.Overlay:
         s = {"p_max_grid": np.array([]), "variance_mm2_per_s2": np.array([]),
              "variance_err_mm2_per_s2": np.array([]), "p_max": 0.0,
              "reference_mm2_per_s2": math.nan}
-    grid, var, err = _finite(s["p_max_grid"], s["variance_mm2_per_s2"],
-                             _error_bars(s["variance_err_mm2_per_s2"]))
+    grid, var, err = plottable(s["p_max_grid"], s["variance_mm2_per_s2"],
+                             error_bars(s["variance_err_mm2_per_s2"]))
     vdim = DIMS["variance_mm2_per_s2"]
     points = hv.Scatter((grid, var), DIMS["p_max"], vdim, label="fit").opts(
         color="#1f77b4", size=6, tools=["hover"])
@@ -176,7 +177,7 @@ def scan_element(s: dict | None) -> hv.Overlay:
         color="#d62728", line_dash="dashed")
     ref = s["reference_mm2_per_s2"]
     lo, hi = (grid.min(), grid.max()) if len(grid) else (0.0, 1.0)
-    dem = hv.Curve(_finite([lo, hi], [ref, ref]), DIMS["p_max"], vdim,
+    dem = hv.Curve(plottable([lo, hi], [ref, ref]), DIMS["p_max"], vdim,
                    label="DEM average").opts(color="#d62728", line_width=1.5)
     return _framewise(points * bars * chosen * dem).opts(
         title="Variance against fit window (Figs. 7, 9)", legend_position="top_left",
@@ -320,31 +321,11 @@ def _framewise(overlay):
     return overlay
 
 
-#: Plotted values beyond this are dropped like NaN: a diverged fit (say 1e300) would
-#: overflow the axis-range arithmetic.
-_PLOT_LIMIT = 1e100
-
-
 def _pm(value, err) -> str:
     """``value ± err`` (4 significant digits; the error alone if unknown)."""
     if err is None or not np.isfinite(err) or err == 0:
         return f"{value:.4g}"
     return f"{value:.4g} ± {err:.2g}"
-
-
-def _error_bars(err) -> np.ndarray:
-    """Error-bar half-lengths: unknown (NaN) or unplottable ones drawn as zero."""
-    err = np.asarray(err, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        return np.where(np.abs(err) < _PLOT_LIMIT, err, 0.0)
-
-
-def _finite(x, y, *more):
-    """Rows where ``x`` and ``y`` are finite and plottable (HoloViews warns on NaN ranges)."""
-    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        keep = (np.abs(x) < _PLOT_LIMIT) & (np.abs(y) < _PLOT_LIMIT)
-    return (x[keep], y[keep], *(np.asarray(m)[keep] for m in more))
 
 
 def _colors(names, roles) -> dict[str, str]:

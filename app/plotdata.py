@@ -19,6 +19,8 @@ from .data import CASE_ROLES, PROFILE_COLUMNS, DataSet
 
 __all__ = [
     "DECOMPOSITION_FLAGS",
+    "error_bars",
+    "plottable",
     "trusted",
     "TABLE_EXTRA_COLUMNS",
     "heatmap_data",
@@ -338,7 +340,7 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
             else np.full(len(part), "ok", dtype=object)
         window = part["p_max_s_per_m"] if "p_max_s_per_m" in part.columns \
             else np.full(len(part), np.nan)
-        x, y, e, flag, window = _finite(part["position_mm"], part[column], _error_bars(e),
+        x, y, e, flag, window = plottable(part["position_mm"], part[column], error_bars(e),
                                         flag, np.asarray(window, dtype=np.float64))
         ok = np.array([trusted(f, column) for f in flag], dtype=bool)
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
@@ -400,14 +402,14 @@ def _padded(values: np.ndarray) -> tuple[float, float] | None:
 _PLOT_LIMIT = 1e100
 
 
-def _error_bars(err) -> np.ndarray:
+def error_bars(err) -> np.ndarray:
     """Error-bar half-lengths: unknown (NaN) or unplottable ones drawn as zero."""
     err = np.asarray(err, dtype=np.float64)
     with np.errstate(invalid="ignore"):
         return np.where(np.abs(err) < _PLOT_LIMIT, err, 0.0)
 
 
-def _finite(x, y, *more):
+def plottable(x, y, *more):
     """Rows where ``x`` and ``y`` are finite and plottable (HoloViews warns on NaN ranges)."""
     x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
     with np.errstate(invalid="ignore"):
