@@ -10,9 +10,14 @@ The steps every voxel goes through before its attenuation is fitted
    shift the rest by 2 pi), fitted by weighted least squares with weights
    |S|^2 / sigma^2 (the inverse variance of the phase); phi_0 is the constant
    receiver phase offset;
-3. the noise sigma (per real/imaginary component, signal units): from the
-   imaginary part of the phase-corrected signal, which carries no signal for a
-   symmetric velocity distribution, unless given;
+3. the noise sigma (per real/imaginary component, signal units), unless given:
+   from the Hermitian symmetry of the acquisition where p is sampled at +p and -p
+   (the signal of any mixture of spins is E[exp(i p phi)] times the receiver phase
+   exp(i phi_0), so S(p) - exp(2 i phi_0) conj S(-p) is noise alone, whatever the
+   velocity distribution, glued grains, grain slices or mean spin), with phi_0 fitted
+   in closed form; otherwise (fewer than ``MIN_NOISE_PAIRS`` pairs) from the imaginary
+   part of the phase-corrected signal, which carries signal too when the voxel's
+   phase is not linear in p (a mixture) and then over-estimates the noise;
 4. S0: the p = 0 scans where sampled, else the file's ``s0``, else a
    parabola c0 + c2 p^2 fitted to the phase-corrected real part of the
    ``s0_points`` lowest-|p| points (S0 = c0).
@@ -30,6 +35,7 @@ __all__ = [
     "wrap",
     "fit_line",
     "phase_slope_estimate",
+    "pair_noise",
     "prepare_signal",
     "unwrap_against_line",
 ]
@@ -38,6 +44,8 @@ __all__ = [
 P_MERGE_TOL = 1e-9
 #: Relative floor of the noise estimate (of the voxel's largest |S|): numerical precision.
 SIGMA_FLOOR = 1e-12
+#: Pairs of +p/-p values needed for the Hermitian noise estimate (else the imaginary part).
+MIN_NOISE_PAIRS = 4
 #: Voxels whose largest |S| is below this fraction of the profile's largest are empty.
 EMPTY_TOL = 1e-9
 
@@ -62,6 +70,8 @@ class PreparedSignal:
         Phase-corrected S0 (signal units); may be <= 0 for noise-only voxels.
     empty : ndarray of bool, shape (n_voxel,)
     s0_method, noise_method : str
+    noise_dof : int or None
+        Degrees of freedom of an estimated ``sigma`` (None: given, known exactly).
     """
 
     p: np.ndarray
@@ -74,6 +84,7 @@ class PreparedSignal:
     empty: np.ndarray
     s0_method: str
     noise_method: str
+    noise_dof: int | None = None
 
     def corrected(self, phase_offset=None, velocity=None) -> np.ndarray:
         """Signal with the phase line removed, S e^{-i(phi_0 + v p)}, shape (n_voxel, n_u)."""
@@ -232,14 +243,24 @@ def prepare_signal(p, signal, *, s0=None, noise_sigma=None, min_snr: float = 3.0
     floor = np.maximum(SIGMA_FLOOR * peak, 1e-300)
 
     phi0, v = phase_slope_estimate(pu, data)
-    given = noise_sigma is not None
-    if given:
+    noise_dof = None
+    if noise_sigma is not None:
         sigma = np.broadcast_to(np.asarray(noise_sigma, dtype=np.float64), (n_vox,)).copy()
         sigma = np.maximum(sigma, floor)
         noise_method = "given (noise_sigma)"
     else:
-        sigma = None
-        noise_method = "imaginary part after phase correction (rms, n_u - 2 dof)"
+        sigma, noise_dof = pair_noise(pu, mult, data)
+        if sigma is not None:
+            sigma = np.maximum(sigma, floor)
+            noise_method = (f"Hermitian symmetry of the {(noise_dof + 1) // 2} +p/-p pairs: rms of "
+                            "S(p) - exp(2i phi_0) conj S(-p), phi_0 fitted "
+                            f"({noise_dof} dof; exact for any mixture of spin phases)")
+        else:
+            noise_dof = max(n_u - 2, 1)
+            noise_method = ("imaginary part after phase correction (rms, n_u - 2 dof; fewer "
+                            f"than {MIN_NOISE_PAIRS} +p/-p pairs sampled; over-estimates the "
+                            "noise of voxels whose phase is not linear in p)")
+    given = sigma is not None
     phase = np.angle(data)
     for _ in range(n_iter):
         # first pass: every point, weighted by |S|^2 (noise-only points weigh little);
@@ -275,7 +296,56 @@ def prepare_signal(p, signal, *, s0=None, noise_sigma=None, min_snr: float = 3.0
                          f"{min(s0_points, n_u)} lowest-|p| points (S0 = c0)")
     return PreparedSignal(p=pu, mult=mult, data=data, phase_offset=phi0, velocity=v,
                           sigma=sigma, s0=s0_est, empty=empty, s0_method=s0_method,
-                          noise_method=noise_method)
+                          noise_method=noise_method, noise_dof=noise_dof)
+
+
+def pair_noise(p, mult, data):
+    """Noise per component from the Hermitian symmetry of +p/-p pairs.
+
+    Parameters
+    ----------
+    p : ndarray, shape (n_u,)
+        Sorted unique p, s/m.
+    mult : ndarray of int, shape (n_u,)
+        Scans merged into each p.
+    data : ndarray, complex, shape (n_voxel, n_u)
+
+    Returns
+    -------
+    sigma : ndarray, shape (n_voxel,), or None
+        Noise standard deviation per real/imaginary component of one scan; None when
+        fewer than ``MIN_NOISE_PAIRS`` pairs are sampled.
+    dof : int or None
+        2 n_pairs - 1 (one phase fitted per voxel).
+
+    Notes
+    -----
+    For any distribution of spin phase rates phi in the voxel, S(p) = exp(i phi_0)
+    E[exp(i p phi)] and S(-p) = exp(i phi_0) conj E[exp(i p phi)], so
+    r(p) = S(p) - exp(2 i phi_0) conj S(-p) = 0 without noise. With independent noise of
+    variance sigma^2 / m per component, each component of r has variance sigma^2 c,
+    c = 1/m(p) + 1/m(-p). exp(2 i phi_0) minimising sum |r|^2 / c is the phase of
+    sum S(p) S(-p) / c, and sum |r|^2 / c has expectation sigma^2 (2 n_pairs - 1).
+    """
+    p = np.asarray(p, dtype=np.float64)
+    if p.size < 2:
+        return None, None
+    tol = P_MERGE_TOL * float(np.max(np.abs(p)))
+    pos = np.flatnonzero(p > tol)
+    j = np.clip(np.searchsorted(p, -p[pos]), 1, p.size - 1)
+    j = np.where(np.abs(p[j - 1] + p[pos]) < np.abs(p[j] + p[pos]), j - 1, j)
+    match = np.abs(p[j] + p[pos]) <= max(tol, 1e-300)
+    a_idx, b_idx = pos[match], j[match]
+    n_pairs = a_idx.size
+    if n_pairs < MIN_NOISE_PAIRS:
+        return None, None
+    c = 1.0 / mult[a_idx] + 1.0 / mult[b_idx]
+    a = data[:, a_idx]
+    b = np.conj(data[:, b_idx])
+    rot = np.exp(1j * np.angle(np.sum(a * np.conj(b) / c, axis=1)))
+    r2 = np.abs(a - rot[:, None] * b) ** 2 / c
+    dof = 2 * n_pairs - 1
+    return np.sqrt(np.sum(r2, axis=1) / dof), dof
 
 
 def _s0_low_p(pu, mult, data, phi0, v, n_points):

@@ -94,8 +94,10 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
     fit_on : {"real", "magnitude"}
         Fit the phase-corrected real part (no Rician noise bias) or |S| (the paper).
     noise_sigma : float or ndarray (n_voxel,), optional
-        Noise per real/imaginary component of one scan, signal units; default
-        estimated from the imaginary part after phase correction.
+        Noise per real/imaginary component of one scan, signal units; default the
+        file's recorded ``noise_sigma`` attribute, else estimated from the Hermitian
+        symmetry of the +p/-p pairs (:func:`~granmri_core.processing.prepare.pair_noise`),
+        else from the imaginary part after phase correction.
     joint : bool, optional
         ``rotation`` only: fit <u^2> and <omega^2> together from this signal (the
         p^4 signature). Default: joint unless a translational input is given or
@@ -181,8 +183,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         if recorded:
             prep.noise_method = ("recorded in the file (attrs noise_sigma: the noise the "
                                  "simulation or acquisition added)")
-        cfg = dataclasses.replace(
-            cfg, noise_dof=None if noise is not None else max(len(prep.p) - 2, 1))
+        cfg = dataclasses.replace(cfg, noise_dof=None if noise is not None else prep.noise_dof)
         settings = _settings(sig, cfg, prep, radius_source, trans)
         settings["_position"] = sig.position
 
@@ -192,7 +193,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
                                     s0_points=s0_points)
             t_cfg = dataclasses.replace(cfg, model="gaussian" if model == "rotation" else model,
-                                        v_mode="free", noise_dof=max(len(t_prep.p) - 2, 1))
+                                        v_mode="free", noise_dof=t_prep.noise_dof)
             t_res = _analyse(t_prep, t_cfg)
             trans_v, trans_err = t_res["variance"], t_res["variance_err"]
             covered = np.isfinite(trans_v)
