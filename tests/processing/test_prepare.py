@@ -46,7 +46,8 @@ def test_pair_estimate_weights_repeated_scans():
     p = np.r_[P, [100.0] * 3, [-100.0] * 3]
     sigma = 1.5
     clean = mixture(p, 300, 3)
-    noisy = clean + sigma * (gen.standard_normal(clean.shape) + 1j * gen.standard_normal(clean.shape))
+    noisy = clean + sigma * (gen.standard_normal(clean.shape)
+                             + 1j * gen.standard_normal(clean.shape))
     prep = prepare_signal(p, noisy)
     assert prep.mult.max() == 3
     assert np.mean(prep.sigma**2) / sigma**2 == pytest.approx(1.0, abs=0.05)
