@@ -46,6 +46,10 @@ def register(subparsers) -> None:
                         help="rotation model: fit <u^2> and <omega^2> jointly from this signal "
                         "(the p^4 signature; also the default for --model rotation without "
                         "--translational unless the file's case is 'rotation', then <u^2> = 0)")
+    parser.add_argument("--truncation-pool", metavar="N", type=int, default=4,
+                        help="cumulant model: truncation error from the mean next-order shift "
+                        "of the voxels within N positions (default 4; 0: each voxel's own "
+                        "shift, more conservative)")
     parser.add_argument("--noise-sigma", metavar="SIGMA", default=None,
                         help="known noise per real/imaginary component, signal units "
                         "(default: estimated from the data)")
@@ -70,7 +74,8 @@ def run(args) -> int:
         radius=None if radius_mm is None else radius_mm * MM,
         translational=args.translational, fit_on=args.fit_on, noise_sigma=noise,
         joint=True if args.joint else None,
-        homogeneous_translation=args.homogeneous_translation)
+        homogeneous_translation=args.homogeneous_translation,
+        truncation_pool=args.truncation_pool)
     profile.settings["source"] = str(args.signal)
     profile.to_csv(out)
     n_flag = int(sum(f != "ok" for f in profile.flag))

@@ -12,11 +12,22 @@ Window and order rule (truncation error counted): order K in window j is *admiss
 next order does not move k2 beyond its noise, |k2[K+1] - k2[K]| <= n_sigma sd + rel_tol |k2|,
 with sd^2 = err[K+1]^2 - err[K]^2 (nested fits: the variance of the difference is the difference
 of the variances), in every window of the unbroken run from the smallest. Its uncertainty is
-sqrt(err^2 + t^2) with the truncation part t^2 = max(d^2 - sd^2, 0), d the next order's shift
-(an unbiased estimate of the squared systematic). Among the admissible (order, window) pairs,
-orders 1 and 2, the one with the smallest total uncertainty is chosen per voxel; so a voxel whose
-data show no kurtosis is fitted as a Gaussian in a wide window, a heterogeneous one with k4 in a
-window where k6 does not matter. The choice is recorded per voxel (``order``, ``p_max``).
+sqrt(err^2 + t^2) with the truncation part t the larger of (a) the mean next-order shift d over
+the voxels within ``pool`` positions (the systematic part of d varies smoothly across a gap, its
+noise does not: the mean keeps the first and averages the second away) and (b) the voxel's own
+shift beyond ``OWN_SHIFT_SIGMA`` of its standard deviations, t^2 = max(d^2 - 4 sd^2, 0) (a voxel
+unlike its neighbours, such as a wall voxel with glued grains); ``pool=0``: the voxel's own
+full shift. Among the admissible (order, window) pairs, orders 1 and 2, the one with the smallest
+total uncertainty is chosen per voxel; so a voxel whose data show no kurtosis is fitted as a
+Gaussian in a wide window, a heterogeneous one with k4 in a window where k6 does not matter. The
+choice is recorded per voxel (``order``, ``p_max``).
+
+Geometric tail (order 3 reported): heavy-tailed agitation (lognormal temperatures) makes the
+shifts over orders decay slowly, each the same sign, so the truncated k2 reads low by more than
+the last shift. Where in the chosen order-2 window the shifts d1 = k2[2] - k2[1] (significant)
+and d2 = k2[3] - k2[2] have a ratio r = d2 / d1 in (0, ``AITKEN_MAX_RATIO``), k2 is Aitken's
+extrapolation k2[3] + d2 r / (1 - r) with the statistical error of order 3 and the tail
+d2 r / (1 - r) as its truncation part.
 """
 
 from __future__ import annotations
@@ -33,7 +44,12 @@ __all__ = ["CumulantScan", "scan_cumulants", "ORDERS"]
 
 #: Even orders the rule chooses from (the third is only the check of the second).
 ORDERS = (1, 2)
-_SHIFT_DEBIAS = 0.0
+#: Largest ratio of successive order shifts of k2 taken as a converging geometric tail.
+AITKEN_MAX_RATIO = 0.6
+#: A voxel's own next-order shift counts beyond this many of its standard deviations.
+OWN_SHIFT_SIGMA = 2.0
+#: Default half-width (voxels) of the neighbourhood whose mean shift estimates the truncation.
+DEFAULT_POOL = 4
 
 
 @dataclass(frozen=True)
@@ -157,10 +173,10 @@ def _linear_fits_from(fits_a, wm, y, basis, s):
     return out
 
 
-def _select(fits, n_sigma, rel_tol, fixed_index):
+def _select(fits, n_sigma, rel_tol, fixed_index, pool):
     """Per-voxel (order, window) of smallest total error among the admissible (module notes)."""
     n, n_w = fits[1]["k2"].shape
-    total, run = {}, {}
+    total, run, pooled_t2 = {}, {}, {}
     with np.errstate(invalid="ignore"):
         for o in ORDERS:
             k, e = fits[o]["k2"], fits[o]["k2_err"]
@@ -170,7 +186,14 @@ def _select(fits, n_sigma, rel_tol, fixed_index):
             d = kn - k
             var_d = np.maximum(en**2 - e**2, 0.0)
             passed = np.abs(d) <= n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k)
-            t2 = np.where(testable, np.maximum(d**2 - _SHIFT_DEBIAS * var_d, 0.0), 0.0)
+            if pool:
+                d_bar, _ = _pooled(np.where(testable, d, np.nan), var_d, pool)
+                own = np.maximum(d**2 - OWN_SHIFT_SIGMA**2 * var_d, 0.0)
+                t2 = np.where(testable, np.fmax(np.where(np.isfinite(d_bar), d_bar**2, d**2),
+                                                own), 0.0)
+            else:
+                t2 = np.where(testable, d**2, 0.0)
+            pooled_t2[o] = t2
             acc = fits[o]["ok"] & (passed | ~testable)
             # the plateau test makes ~n_w^2/2 correlated comparisons per voxel: one more sigma
             _, consistent = plateau_index(np.where(fits[o]["ok"], k, np.nan), e,
@@ -209,7 +232,7 @@ def _select(fits, n_sigma, rel_tol, fixed_index):
         tot4 = np.where(run4, np.sqrt(e4**2 + np.where(test4, d4**2, 0.0)), np.inf)
     kwin = np.where(run4.any(axis=1), np.argmin(tot4, axis=1), index)
     shift4 = np.where(test4, np.abs(d4), 0.0)[np.arange(n), kwin]
-    return order, index, admissible, (kwin, shift4), total
+    return order, index, admissible, (kwin, shift4), total, pooled_t2
 
 
 def _odd_all(p, phase, phase_w, masks, s):
@@ -243,7 +266,7 @@ def _odd_all(p, phase, phase_w, masks, s):
 
 def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: float = 3.0,
                    rel_tol: float = 1e-3, fixed_index: int | None = None,
-                   magnitude: bool = False) -> CumulantScan:
+                   magnitude: bool = False, pool: int = DEFAULT_POOL) -> CumulantScan:
     """Cumulant fits in every window of ``grid`` and the per-voxel choice (module notes).
 
     Parameters
@@ -268,6 +291,9 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
         Use this window for every voxel (orders still chosen by the rule).
     magnitude : bool
         Fit |S|/S0 (the paper's choice; Rician-biased at low SNR) instead of the real part.
+    pool : int
+        Half-width (voxels, in the order of ``data``) of the neighbourhood whose mean
+        next-order shift is the truncation error (module notes); 0: each voxel's own shift.
 
     Returns
     -------
@@ -296,8 +322,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
         # removes the log-transform bias (the normal equations of all windows are one matrix
         # product whatever their weights)
         fits = _linear_fits_from(fits, wm, y, basis, s)
-        order, index, admissible, (kwin, shift4), total = _select(fits, n_sigma, rel_tol,
-                                                                   fixed_index)
+        order, index, admissible, (kwin, shift4), total, pooled_t2 = _select(
+            fits, n_sigma, rel_tol, fixed_index, pool)
         # the chosen window, fitted exactly (data domain), with the next order for its
         # truncation part
         win = masks[index] * weight
@@ -331,7 +357,16 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
             nxt_e = np.select([order == o for o in ORDERS],
                               [fits_exact[o + 1].k2_err for o in ORDERS], np.nan)
             shift2 = np.maximum(shift2 - 0.5 * np.maximum(nxt_e**2 - stat_e**2, 0.0), 0.0)
+        if pool and fixed_index is None:
+            nxt_e1 = np.select([order == o for o in ORDERS],
+                               [fits_exact[o + 1].k2_err for o in ORDERS], np.nan)
+            own = np.maximum(shift2 - OWN_SHIFT_SIGMA**2 * np.maximum(nxt_e1**2 - stat_e**2, 0.0),
+                             0.0)
+            pool = np.select([order == o for o in ORDERS],
+                             [pooled_t2[o][rows, index] for o in ORDERS], np.nan)
+            shift2 = np.fmax(pool, own)
         trunc_e = np.where(nxt_ok, np.sqrt(shift2), 0.0)
+    k2, stat_e, trunc_e, tail = _aitken(fits_exact, order, k2, stat_e, trunc_e, n_sigma)
     tot_e = np.sqrt(stat_e**2 + trunc_e**2)
     ok = np.isfinite(k2) & np.isfinite(tot_e)
 
@@ -379,6 +414,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     for key in out:
         out[key] = np.where(nan_if, np.nan, out[key])
     out.update(k1=k1, k1_err=k1_err)
+    # order 3: the order-2 window's k2 extrapolated over orders 1-3 (geometric tail)
+    order = np.where(tail & ok, 3, order)
     return CumulantScan(order=order, index=index, admissible=admissible & ok,
                         k1_nonlinear=cubic & np.isfinite(k1), offset=offset, k3=k3, chi2=chi2,
                         dof=dof,
@@ -411,3 +448,40 @@ def _real_windows(data, inv_s0, odd, p, magnitude):
     b0, k1, k3 = (np.where(np.isfinite(a), a, 0.0) for a in (b0, k1, k3))
     model = b0[..., None] + k1[..., None] * p - k3[..., None] * p**3 / 6.0
     return np.real(data[:, None, :] * np.exp(-1j * model)) * inv_s0[:, None, None]
+
+
+def _aitken(fe, order, k2, stat_e, trunc_e, n_sigma):
+    """Geometric-tail (Aitken) extrapolation of k2 over orders 1-3 in the chosen window."""
+    k1_, k2_, k3_ = fe[1].k2, fe[2].k2, fe[3].k2
+    e1, e2, e3 = fe[1].k2_err, fe[2].k2_err, fe[3].k2_err
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d1, d2 = k2_ - k1_, k3_ - k2_
+        r = d2 / d1
+        sd1 = np.sqrt(np.maximum(e2**2 - e1**2, 0.0))
+        use = ((order == 2) & fe[3].ok & (fe[3].dof >= 1) & (r > 0) & (r < AITKEN_MAX_RATIO)
+               & (np.abs(d1) > n_sigma * sd1))
+        tail = d2 * r / (1.0 - r)
+        new = k3_ + tail
+        new_t = np.abs(tail)
+    return (np.where(use, new, k2), np.where(use, e3, stat_e), np.where(use, new_t, trunc_e),
+            use)
+
+
+def _pooled(d, var, half):
+    """Mean of ``d`` over the voxels i-half..i+half (voxel order) and its variance; NaN skipped."""
+    valid = np.isfinite(d) & np.isfinite(var)
+    dz = np.where(valid, d, 0.0)
+    vz = np.where(valid, var, 0.0)
+    pad = ((1, 0),) + ((0, 0),) * (d.ndim - 1)
+    c_d = np.pad(np.cumsum(dz, axis=0), pad)
+    c_v = np.pad(np.cumsum(vz, axis=0), pad)
+    c_n = np.pad(np.cumsum(valid, axis=0), pad)
+    n = d.shape[0]
+    lo = np.clip(np.arange(n) - half, 0, n)
+    hi = np.clip(np.arange(n) + half + 1, 0, n)
+    cnt = (c_n[hi] - c_n[lo]).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = (c_d[hi] - c_d[lo]) / cnt
+        var_mean = (c_v[hi] - c_v[lo]) / cnt**2
+    mean = np.where(cnt > 0, mean, np.nan)
+    return mean, np.where(cnt > 0, var_mean, np.nan)

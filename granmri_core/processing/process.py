@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -36,7 +37,7 @@ from .._validate import number
 from ..errors import FileFormatError, InputError
 from ..formats.hdf5 import PFGSignal, read_signal
 from ..signal import fitting
-from .cumulant_scan import scan_cumulants
+from .cumulant_scan import AITKEN_MAX_RATIO, DEFAULT_POOL, scan_cumulants
 from .decompose import (
     CROSS_TERM_REL_ERR,
     TranslationalProfile,
@@ -68,7 +69,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             min_points: int = 5, max_windows: int = 16, min_snr: float = 3.0,
             s0_points: int = 6, model_tol: float = 1e-3,
             n_sigma_cumulant: float = 3.0, homogeneous_translation: bool = False,
-            ensemble_errors: bool = True) -> Profile:
+            ensemble_errors: bool = True, truncation_pool: int = DEFAULT_POOL) -> Profile:
     """Velocity, variance, fit window, errors (and rotation) per voxel of a PFG signal.
 
     Parameters
@@ -122,6 +123,12 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         model, shifts below this fraction of k2 pass the truncation test.
     n_sigma_cumulant : float
         Truncation-test threshold of the cumulant model, in standard errors of the shift.
+    truncation_pool : int
+        Cumulant model: the truncation error of a voxel's k2 is the larger of the mean
+        next-order shift over the voxels within this many positions of it (heterogeneity of
+        agitation varies smoothly across a gap, the noise of one voxel's shift does not) and
+        its own shift beyond 2 of its standard errors. 0: every voxel's own full shift (more
+        conservative, ~20-40 % larger errors on Gaussian data).
     ensemble_errors : bool
         If the signal carries per-sample signals (``PFGSignal.samples``, written by
         ``granmri simulate``), add the jackknife over samples to the errors of velocity,
@@ -159,12 +166,14 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
                       n_sigma=n_sigma, rel_tol=rel_tol, min_points=min_points,
                       max_windows=max_windows, min_snr=min_snr, s0_points=s0_points,
                       model_tol=model_tol, n_sigma_cumulant=n_sigma_cumulant,
-                      homogeneous_translation=homogeneous_translation)
+                      homogeneous_translation=homogeneous_translation,
+                      truncation_pool=truncation_pool)
         return _with_ensemble_errors(sig, kwargs)
     cfg = ProcessSettings.checked(
         MODELS, model=model, p_max=p_max, fit_on=fit_on, amplitude=amplitude, n_sigma=n_sigma,
         rel_tol=rel_tol, min_points=min_points, max_windows=max_windows, min_snr=min_snr,
         model_tol=model_tol, n_sigma_cumulant=n_sigma_cumulant,
+        truncation_pool=truncation_pool,
         homogeneous_translation=bool(homogeneous_translation)
         if isinstance(homogeneous_translation, np.bool_) else homogeneous_translation)
     s0_points = number("s0_points", s0_points, integer=True, minimum=2,
@@ -195,43 +204,43 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             t_cfg = dataclasses.replace(cfg, model="gaussian" if model == "rotation" else model,
                                         v_mode="free", noise_dof=t_prep.noise_dof)
             t_res = _analyse(t_prep, t_cfg)
-            trans_v, trans_err = t_res["variance"], t_res["variance_err"]
+            trans_v, trans_err = t_res.variance, t_res.variance_err
             covered = np.isfinite(trans_v)
         elif isinstance(trans, TranslationalProfile):
             trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
 
         res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
-        flags = res["flags"]
+        flags = res.flags
         s0 = prep.s0.copy()
         if prep.s0_method.startswith("parabola"):
             # no p = 0 sample and no file s0: the fitted model extrapolates S0 best
-            a = res["amplitude"]
+            a = res.amplitude
             good = np.isfinite(a) & (a > 0)
             s0 = np.where(good, s0 * a, s0)
-            res["normalised"] = res["normalised"] / np.where(good, a, 1.0)[:, None]
-            res["amplitude"] = np.where(good, 1.0, a)
+            res.normalised = res.normalised / np.where(good, a, 1.0)[:, None]
+            res.amplitude = np.where(good, 1.0, a)
             settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
                                       "extrapolation to p = 0)")
         extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
                            flags, settings)
         settings.pop("_position")
     return Profile(
-        position=sig.position.copy(), velocity=res["velocity"], velocity_err=res["velocity_err"],
-        variance=res["variance"], variance_err=res["variance_err"], p_max=res["p_max"],
-        n_points=res["n_points"], flag=_join_flags(flags), s0=s0,
-        noise_sigma=prep.sigma, phase_offset=res["phase_offset"], amplitude=res["amplitude"],
-        chi2_red=res["chi2_red"], p=prep.p, signal_normalised=res["normalised"],
-        phase_unwrapped=res["phase_unwrapped"], velocity_pointwise=res["velocity_pointwise"],
-        scan_p_max=res["grid"], scan_variance=res["scan_variance"],
-        scan_variance_err=res["scan_variance_err"], settings=settings,
+        position=sig.position.copy(), velocity=res.velocity, velocity_err=res.velocity_err,
+        variance=res.variance, variance_err=res.variance_err, p_max=res.p_max,
+        n_points=res.n_points, flag=_join_flags(flags), s0=s0,
+        noise_sigma=prep.sigma, phase_offset=res.phase_offset, amplitude=res.amplitude,
+        chi2_red=res.chi2_red, p=prep.p, signal_normalised=res.normalised,
+        phase_unwrapped=res.phase_unwrapped, velocity_pointwise=res.velocity_pointwise,
+        scan_p_max=res.grid, scan_variance=res.scan_variance,
+        scan_variance_err=res.scan_variance_err, settings=settings,
         **_cumulant_fields(res), **extra)
 
 
 def _cumulant_fields(res) -> dict:
-    if "kurtosis" not in res:
+    if res.kurtosis is None:
         return {}
-    return {key: res[key] for key in ("kurtosis", "kurtosis_err", "cumulant_order",
-                                      "variance_truncation_err")}
+    return {key: getattr(res, key) for key in ("kurtosis", "kurtosis_err", "cumulant_order",
+                                               "variance_truncation_err")}
 
 
 # --------------------------------------------------------------------------- ensemble
@@ -371,7 +380,11 @@ def _settings(sig, cfg, prep, radius_source, trans) -> dict:
     if cfg.model == "cumulant":
         rule = ("cumulant: per voxel the (order, window) of smallest total error among those "
                 "where the next order moves k2 by <= n_sigma_cumulant sd + model_tol |k2| and "
-                "k2 agrees with every smaller window; truncation part in the error"
+                "k2 agrees with every smaller window; truncation part in the error: the larger of "
+                f"the mean next-order shift over +-{cfg.truncation_pool} neighbouring voxels and "
+                "the voxel's own shift beyond 2 sd (0 neighbours: its own full shift); order 2 "
+                "with a converging geometric tail of the shifts over orders 1-3 (ratio < "
+                f"{AITKEN_MAX_RATIO}): k2 of order 3 plus the tail (Aitken), order 3 reported"
                 + ("; window fixed" if cfg.p_max is not None else ""))
     trans_src = None
     if isinstance(trans, TranslationalProfile):
@@ -384,7 +397,7 @@ def _settings(sig, cfg, prep, radius_source, trans) -> dict:
         "n_sigma": cfg.n_sigma, "rel_tol": cfg.rel_tol, "min_points": cfg.min_points,
         "max_windows": cfg.max_windows, "min_snr": cfg.min_snr,
         "model_tol": cfg.model_tol, "chi2_pvalue": _CHI2_PVALUE,
-        "n_sigma_cumulant": cfg.n_sigma_cumulant,
+        "n_sigma_cumulant": cfg.n_sigma_cumulant, "truncation_pool": cfg.truncation_pool,
         "s0_method": prep.s0_method, "noise_method": prep.noise_method,
         "phase": "line phi0 + v p, unwrapped outward from p = 0 then against the line, "
                  "weights |S|^2/sigma^2, points above min_snr in the fit window",
@@ -404,7 +417,7 @@ def _free_params(cfg, v_mode):
             cfg.model == "rotation")
 
 
-def _analyse(prep, cfg, prior=None) -> dict:
+def _analyse(prep, cfg, prior=None) -> VoxelFit:
     """Fit one prepared signal: normalise, scan windows, velocity, flags."""
     if cfg.model == "cumulant":
         return _analyse_cumulant(prep, cfg)
@@ -435,10 +448,7 @@ def _analyse(prep, cfg, prior=None) -> dict:
         # an exact translational value is a prior far narrower than any fit error
         prior_sd[:, 1] = np.where(known, np.maximum(te, 1e-9 * np.abs(tv) + 1e-16), np.inf)
 
-    out = _empty_result(n_vox, n_u, len(grid))
-    out["grid"] = grid
-    out["flags"] = flags
-    out["n_params"] = k
+    out = VoxelFit.empty(n_vox, n_u, grid, flags, k)
     idx = np.flatnonzero(valid)
     if len(grid) == 0:
         flags["too_few_points"] |= ~prep.empty
@@ -456,58 +466,57 @@ def _analyse(prep, cfg, prior=None) -> dict:
 
     fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius[idx], free, fixed[idx],
                       sub(prior_mean), sub(prior_sd))
-    par, ok = fw["params"], fw["ok"]
-    pm = grid[fw["index"]] if fixed_index is None else np.full(len(idx), cfg.p_max)
-    inwin = np.abs(p)[None, :] <= grid[fw["index"]][:, None] * (1 + 1e-12)
+    par, ok = fw.params, fw.ok
+    pm = grid[fw.index] if fixed_index is None else np.full(len(idx), cfg.p_max)
+    inwin = np.abs(p)[None, :] <= grid[fw.index][:, None] * (1 + 1e-12)
     with np.errstate(invalid="ignore", over="ignore"):
         mag = np.abs(fitting.model_curve(model, p, par[:, 0], par[:, 1], par[:, 2], radius[idx]))
     snr = mag * np.sqrt(mult)[None, :] / sig_n[:, None]
     vel = _velocity(prep, idx, inwin & (snr >= min_snr), mult * (mag / sig_n[:, None]) ** 2, cfg)
 
-    fail = ~ok | ~np.isfinite(fw["total"])
+    fail = ~ok | ~np.isfinite(fw.total)
     flags["fit_failed"][idx] = fail
     flags["too_few_points"][idx] = np.count_nonzero(inwin & (snr >= 1.0), axis=1) < k + 2
-    flags["no_plateau"][idx] = fw["no_plateau"] & (fixed_index is None) & ~fail
-    flags["beyond_plateau"][idx] = (fixed_index is not None) & (fw["index"] > fw["plateau"]) & ~fail
+    flags["no_plateau"][idx] = fw.no_plateau & (fixed_index is None) & ~fail
+    flags["beyond_plateau"][idx] = (fixed_index is not None) & (fw.index > fw.plateau) & ~fail
     with np.errstate(invalid="ignore"):
-        dof = np.maximum(fw["dof"], 1)
-        excess = np.sqrt(np.maximum(fw["chi2"] / dof - 1.0, 0.0)) * sig_n
-        flags["non_parabolic"][idx] = (fw["pval"] < _CHI2_PVALUE) & (excess > cfg.model_tol) \
+        dof = np.maximum(fw.dof, 1)
+        excess = np.sqrt(np.maximum(fw.chi2 / dof - 1.0, 0.0)) * sig_n
+        flags["non_parabolic"][idx] = (fw.pval < _CHI2_PVALUE) & (excess > cfg.model_tol) \
             & ~fail
-        variance = np.where(fail, np.nan, fw["total"])
-        err = np.where(fail, np.nan, fw["err"])
-        flags["zero_variance"][idx] = ~fail & (variance <= np.maximum(2 * err, fw["abs_tol"]))
+        variance = np.where(fail, np.nan, fw.total)
+        err = np.where(fail, np.nan, fw.err)
+        flags["zero_variance"][idx] = ~fail & (variance <= np.maximum(2 * err, fw.abs_tol))
     flags["nonlinear_phase"][idx] = vel["nonlinear"]
-    scan = fw["scan_total"]
-    out.update(p_max=_put(out["p_max"], idx, pm), n_points=_put(out["n_points"], idx,
-                                                                np.count_nonzero(inwin, axis=1)))
+    scan = fw.scan_total
+    out.p_max = _put(out.p_max, idx, pm)
+    out.n_points = _put(out.n_points, idx, np.count_nonzero(inwin, axis=1))
     for key, value in (("variance", variance), ("variance_err", err),
                        ("amplitude", np.where(fail, np.nan, par[:, 0])),
-                       ("chi2_red", fw["chi2"] / dof), ("velocity", vel["v"]),
+                       ("chi2_red", fw.chi2 / dof), ("velocity", vel["v"]),
                        ("velocity_err", vel["err"]), ("phase_offset", vel["phi0"])):
-        out[key][idx] = value
-    out["scan_variance"][idx] = scan
-    out["scan_variance_err"][idx] = fw["scan_err"]
-    out["separated"] = np.zeros(n_vox, dtype=bool)
-    out["separated"][idx] = fw["separated"] & ~fail
-    out["params"][idx] = np.where(fail[:, None], np.nan, par)
-    out["cov"][idx] = np.where(fail[:, None, None], np.nan, fw["cov"])
+        getattr(out, key)[idx] = value
+    out.scan_variance[idx] = scan
+    out.scan_variance_err[idx] = fw.scan_err
+    out.separated[idx] = fw.separated & ~fail
+    out.params[idx] = np.where(fail[:, None], np.nan, par)
+    out.cov[idx] = np.where(fail[:, None, None], np.nan, fw.cov)
     return _with_display_arrays(out, prep)
 
 
-def _with_display_arrays(out, prep) -> dict:
+def _with_display_arrays(out: VoxelFit, prep) -> VoxelFit:
     """Unwrapped phase, Eq. 19 point-wise velocity and S e^{-i phi0} / S0 of a result."""
     p, s0 = prep.p, prep.s0
     with np.errstate(invalid="ignore", divide="ignore"):
-        phi0 = out["phase_offset"]
-        unw = unwrap_against_line(p, np.angle(prep.data), phi0, out["velocity"]) - phi0[:, None]
-        out["phase_unwrapped"] = unw
-        out["velocity_pointwise"] = np.where(p != 0, unw / np.where(p != 0, p, 1.0), np.nan)
-        out["normalised"] = prep.data * np.exp(-1j * phi0)[:, None] / s0[:, None]
+        phi0 = out.phase_offset
+        unw = unwrap_against_line(p, np.angle(prep.data), phi0, out.velocity) - phi0[:, None]
+        out.phase_unwrapped = unw
+        out.velocity_pointwise = np.where(p != 0, unw / np.where(p != 0, p, 1.0), np.nan)
+        out.normalised = prep.data * np.exp(-1j * phi0)[:, None] / s0[:, None]
     return out
 
 
-def _analyse_cumulant(prep, cfg) -> dict:
+def _analyse_cumulant(prep, cfg) -> VoxelFit:
     """The cumulant estimator: k1 and k2 (+k4) per voxel, window and order by the rule."""
     n_vox, n_u = prep.data.shape
     p, mult = prep.p, prep.mult
@@ -520,11 +529,7 @@ def _analyse_cumulant(prep, cfg) -> dict:
         flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg.min_snr * sigma))
     # the smallest window holds >= 8 points: the order-3 check (4 parameters) keeps 4 spare
     grid, fixed_index = _grid(p, cfg, 6)
-    out = _empty_result(n_vox, n_u, len(grid))
-    out.update(grid=grid, flags=flags, n_params=3)
-    for key in ("kurtosis", "kurtosis_err", "variance_truncation_err"):
-        out[key] = np.full(n_vox, np.nan)
-    out["cumulant_order"] = np.zeros(n_vox, dtype=int)
+    out = VoxelFit.empty(n_vox, n_u, grid, flags, 3, cumulant=True)
     idx = np.flatnonzero(valid)
     if len(grid) == 0:
         flags["too_few_points"] |= ~prep.empty
@@ -541,7 +546,8 @@ def _analyse_cumulant(prep, cfg) -> dict:
                            mult * (mag / sig) ** 2, 0.0)
     cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid,
                         n_sigma=cfg.n_sigma_cumulant, rel_tol=cfg.model_tol,
-                        fixed_index=fixed_index, magnitude=cfg.fit_on == "magnitude")
+                        fixed_index=fixed_index, magnitude=cfg.fit_on == "magnitude",
+                        pool=cfg.truncation_pool)
     fail = ~cs.ok
     flags["fit_failed"][idx] = fail
     flags["truncation"][idx] = ~cs.admissible & ~fail
@@ -552,20 +558,20 @@ def _analyse_cumulant(prep, cfg) -> dict:
         dof = np.maximum(cs.dof, 1)
         flags["zero_variance"][idx] = ~fail & (cs.k2 <= 2 * cs.k2_err)
         phi0 = wrap(cs.offset)
-    out.update(p_max=_put(out["p_max"], idx, np.where(fail, np.nan, pm)),
-               n_points=_put(out["n_points"], idx, np.count_nonzero(inwin, axis=1)))
+    out.p_max = _put(out.p_max, idx, np.where(fail, np.nan, pm))
+    out.n_points = _put(out.n_points, idx, np.count_nonzero(inwin, axis=1))
     for key, value in (("variance", cs.k2), ("variance_err", cs.k2_err),
                        ("amplitude", cs.amplitude), ("chi2_red", cs.chi2 / dof),
                        ("velocity", cs.k1), ("velocity_err", cs.k1_err), ("phase_offset", phi0),
                        ("kurtosis", cs.kurtosis), ("kurtosis_err", cs.kurtosis_err),
                        ("variance_truncation_err", cs.k2_trunc_err),
                        ("cumulant_order", cs.order)):
-        out[key][idx] = value
-    out["scan_variance"][idx] = cs.scan_k2
-    out["scan_variance_err"][idx] = cs.scan_err
-    out["params"][idx, 0] = cs.amplitude
-    out["params"][idx, 1] = cs.k2
-    out["params"][idx, 2] = 0.0
+        getattr(out, key)[idx] = value
+    out.scan_variance[idx] = cs.scan_k2
+    out.scan_variance_err[idx] = cs.scan_err
+    out.params[idx, 0] = cs.amplitude
+    out.params[idx, 1] = cs.k2
+    out.params[idx, 2] = 0.0
     return _with_display_arrays(out, prep)
 
 
@@ -603,20 +609,59 @@ def _put(arr, idx, values):
     return arr
 
 
-def _empty_result(n_vox, n_u, n_w) -> dict:
-    nan = np.full(n_vox, np.nan)
-    return {
-        "separated": np.zeros(n_vox, dtype=bool),
-        "variance": nan.copy(), "variance_err": nan.copy(), "velocity": nan.copy(),
-        "velocity_err": nan.copy(), "phase_offset": nan.copy(), "amplitude": nan.copy(),
-        "chi2_red": nan.copy(), "p_max": nan.copy(), "n_points": np.zeros(n_vox, dtype=int),
-        "scan_variance": np.full((n_vox, n_w), np.nan),
-        "scan_variance_err": np.full((n_vox, n_w), np.nan),
-        "params": np.full((n_vox, 3), np.nan), "cov": np.full((n_vox, 3, 3), np.nan),
-        "phase_unwrapped": np.full((n_vox, n_u), np.nan),
-        "velocity_pointwise": np.full((n_vox, n_u), np.nan),
-        "normalised": np.full((n_vox, n_u), np.nan + 0j),
-    }
+@dataclass
+class VoxelFit:
+    """Per-voxel results of one analysed signal, filled in by :func:`_analyse`.
+
+    Arrays are over the signal's n_voxel voxels (SI units); ``scan_*`` (n_voxel, n_window),
+    ``params``/``cov`` (n_voxel, 3) / (n_voxel, 3, 3) of (a, V, W), display arrays
+    (n_voxel, n_u). The cumulant fields are None for the other models.
+    """
+
+    grid: np.ndarray
+    flags: dict
+    n_params: int
+    separated: np.ndarray
+    variance: np.ndarray
+    variance_err: np.ndarray
+    velocity: np.ndarray
+    velocity_err: np.ndarray
+    phase_offset: np.ndarray
+    amplitude: np.ndarray
+    chi2_red: np.ndarray
+    p_max: np.ndarray
+    n_points: np.ndarray
+    scan_variance: np.ndarray
+    scan_variance_err: np.ndarray
+    params: np.ndarray
+    cov: np.ndarray
+    phase_unwrapped: np.ndarray
+    velocity_pointwise: np.ndarray
+    normalised: np.ndarray
+    kurtosis: np.ndarray | None = None
+    kurtosis_err: np.ndarray | None = None
+    variance_truncation_err: np.ndarray | None = None
+    cumulant_order: np.ndarray | None = None
+
+    @classmethod
+    def empty(cls, n_vox, n_u, grid, flags, n_params, *, cumulant=False) -> VoxelFit:
+        """All-NaN results (nothing fitted yet)."""
+        n_w = len(grid)
+
+        def nan(*shape):
+            return np.full((n_vox, *shape), np.nan)
+
+        extra = {}
+        if cumulant:
+            extra = dict(kurtosis=nan(), kurtosis_err=nan(), variance_truncation_err=nan(),
+                         cumulant_order=np.zeros(n_vox, dtype=int))
+        return cls(grid=grid, flags=flags, n_params=n_params,
+                   separated=np.zeros(n_vox, dtype=bool), variance=nan(), variance_err=nan(),
+                   velocity=nan(), velocity_err=nan(), phase_offset=nan(), amplitude=nan(),
+                   chi2_red=nan(), p_max=nan(), n_points=np.zeros(n_vox, dtype=int),
+                   scan_variance=nan(n_w), scan_variance_err=nan(n_w), params=nan(3),
+                   cov=nan(3, 3), phase_unwrapped=nan(n_u), velocity_pointwise=nan(n_u),
+                   normalised=np.full((n_vox, n_u), np.nan + 0j), **extra)
 
 
 def _join_flags(flags: dict) -> np.ndarray:
@@ -638,7 +683,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
     n_vox = len(prep.s0)
     scale = 0.4 * radius**2
     out = {}
-    par, cov = res["params"], res["cov"]
+    par, cov = res.params, res.cov
     if model == "rotation":
         with np.errstate(invalid="ignore", divide="ignore"):
             out["translational_variance"] = par[:, 1].copy()
@@ -648,11 +693,11 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
             if v_mode in ("joint", "prior"):
                 out["u_omega_correlation"] = cov[:, 1, 2] / np.sqrt(cov[:, 1, 1] * cov[:, 2, 2])
             if v_mode == "joint":
-                valid = np.isfinite(res["variance"])
-                sep = res["separated"]
+                valid = np.isfinite(res.variance)
+                sep = res.separated
                 for key in out:
                     out[key] = np.where(sep, out[key], np.nan)
-                weak = scale * out["omega_variance_err"] > np.abs(res["variance"])
+                weak = scale * out["omega_variance_err"] > np.abs(res.variance)
                 # <u^2> and <omega^2> separate only through p^4, which heterogeneous agitation
                 # moves too (SPEC section 8): the split is trusted only when the user states
                 # that the translation is a homogeneous Gaussian ensemble, and never with an
@@ -665,7 +710,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
                                                  | (not cfg.homogeneous_translation))
     if model == "cumulant" and trans is not None:
         # second cumulants subtract exactly; what is left is rotation plus the cross term
-        cross, cross_err = rolling_cross_term(prep_position(settings), res["velocity"], radius)
+        cross, cross_err = rolling_cross_term(prep_position(settings), res.velocity, radius)
         cross_src = ("cross term from the measured shear rate, grains rolling at half the "
                      f"vorticity (-gamma_dot^2 R^2 / 5, +-{CROSS_TERM_REL_ERR:.0%} of it in the "
                      "error)")
@@ -680,13 +725,13 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
                 cross_err = np.where(covered, dem_e, np.nan)
                 cross_src = "cross term from the DEM's own spin-resolved kappa2_cross (its error)"
         with np.errstate(invalid="ignore"):
-            rot = res["variance"] - trans_v - cross
-            rot_err = np.sqrt(res["variance_err"]**2 + trans_err**2 + cross_err**2)
+            rot = res.variance - trans_v - cross
+            rot_err = np.sqrt(res.variance_err**2 + trans_err**2 + cross_err**2)
         out["omega_variance"], out["omega_variance_err"] = rot / scale, rot_err / scale
         out["translational_variance"] = trans_v.copy()
         out["translational_variance_err"] = trans_err.copy()
         out["cross_term"] = cross
-        flags["decomposition_failed"] |= np.isfinite(res["variance"]) & covered \
+        flags["decomposition_failed"] |= np.isfinite(res.variance) & covered \
             & ~np.isfinite(out["omega_variance"])
         settings["decomposition"] = (
             "second cumulants: <omega^2> = (k2_total - k2_translational - cross) / (0.4 R^2); "
@@ -700,13 +745,13 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
             out["omega_variance_err"] = ratio["err"] / scale
         out["translational_variance"] = trans_v.copy()
         out["translational_variance_err"] = trans_err.copy()
-        bad = np.isfinite(res["variance"]) & covered & ~np.isfinite(out["omega_variance"])
+        bad = np.isfinite(res.variance) & covered & ~np.isfinite(out["omega_variance"])
         flags["decomposition_failed"] |= bad
         settings["decomposition"] = (f"ratio S_total/S_trans fitted with the {cfg.model} "
                                      "model (rotation: exact Rot, <u^2> = 0)")
     elif isinstance(trans, TranslationalProfile):
         if model != "rotation":
-            w, w_err, rot, rot_err = linear_decomposition(res["variance"], res["variance_err"],
+            w, w_err, rot, rot_err = linear_decomposition(res.variance, res.variance_err,
                                                           trans_v, trans_err, radius)
             out["omega_variance"], out["omega_variance_err"] = w, w_err
             out["translational_variance"] = trans_v.copy()
@@ -723,7 +768,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
             out["translational_variance"] = np.where(np.isfinite(par[:, 2]), 0.0, np.nan)
             out["translational_variance_err"] = out["translational_variance"].copy()
     if covered is not None:
-        lost = ~covered & np.isfinite(res["variance"])
+        lost = ~covered & np.isfinite(res.variance)
         flags["no_translational"] |= lost
         for key in out:
             out[key] = np.where(covered, out[key], np.nan)
@@ -745,13 +790,13 @@ def _ratio_fit(cfg, prep, res, t_prep, t_res) -> dict:
     n_vox = len(prep.s0)
     p, mult = prep.p, prep.mult
     out = {"total": np.full(n_vox, np.nan), "err": np.full(n_vox, np.nan)}
-    both = np.isfinite(res["variance"]) & np.isfinite(t_res["variance"])
+    both = np.isfinite(res.variance) & np.isfinite(t_res.variance)
     idx = np.flatnonzero(both)
     if len(idx) == 0:
         return out
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        c_tot = prep.corrected(res["phase_offset"], res["velocity"])[idx] / prep.s0[idx, None]
-        c_tr = t_prep.corrected(t_res["phase_offset"], t_res["velocity"])[idx] \
+        c_tot = prep.corrected(res.phase_offset, res.velocity)[idx] / prep.s0[idx, None]
+        c_tr = t_prep.corrected(t_res.phase_offset, t_res.velocity)[idx] \
             / t_prep.s0[idx, None]
         r = c_tot / c_tr
         y = r.real if cfg.fit_on == "real" else np.abs(r)
@@ -768,7 +813,7 @@ def _ratio_fit(cfg, prep, res, t_prep, t_res) -> dict:
     fixed = np.zeros((len(idx), 3))
     fixed[:, 0] = 1.0
     fw = _fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed)
-    good = fw["ok"] & np.isfinite(fw["total"])
-    out["total"][idx] = np.where(good, fw["total"], np.nan)
-    out["err"][idx] = np.where(good, fw["err"], np.nan)
+    good = fw.ok & np.isfinite(fw.total)
+    out["total"][idx] = np.where(good, fw.total, np.nan)
+    out["err"][idx] = np.where(good, fw.err, np.nan)
     return out

@@ -43,6 +43,8 @@ class ProcessSettings:
         Point selection and the misfit / relative-shift tolerance.
     n_sigma_cumulant : float
         Truncation test of the cumulant model.
+    truncation_pool : int
+        Neighbourhood half-width (voxels) of the cumulant model's truncation error.
     homogeneous_translation : bool
         The joint fit's stated assumption.
     radius : float or None
@@ -64,6 +66,7 @@ class ProcessSettings:
     min_snr: float = 3.0
     model_tol: float = 1e-3
     n_sigma_cumulant: float = 3.0
+    truncation_pool: int = 4
     homogeneous_translation: bool = False
     radius: float | None = None
     v_mode: str = "free"
@@ -72,7 +75,7 @@ class ProcessSettings:
     @classmethod
     def checked(cls, models, *, model, p_max, fit_on, amplitude, n_sigma, rel_tol, min_points,
                 max_windows, min_snr, model_tol, n_sigma_cumulant,
-                homogeneous_translation) -> ProcessSettings:
+                homogeneous_translation, truncation_pool=4) -> ProcessSettings:
         """Validate the public keyword arguments (one rule each, :mod:`granmri_core._validate`)."""
         choice("model", model, models)
         choice("fit_on", fit_on, FIT_ON)
@@ -83,7 +86,8 @@ class ProcessSettings:
                   for name, value in (("n_sigma", n_sigma), ("rel_tol", rel_tol),
                                       ("min_snr", min_snr), ("model_tol", model_tol),
                                       ("n_sigma_cumulant", n_sigma_cumulant))}
-        for name, value, lo in (("min_points", min_points, 3), ("max_windows", max_windows, 1)):
+        for name, value, lo in (("min_points", min_points, 3), ("max_windows", max_windows, 1),
+                                ("truncation_pool", truncation_pool, 0)):
             values[name] = number(name, value, integer=True, minimum=lo,
                                   expected=f"an integer >= {lo}")
         if not isinstance(homogeneous_translation, bool):

@@ -10,13 +10,16 @@ chosen by :func:`granmri_core.signal.fitting.plateau_index` (automatic) or fixed
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import stats
 
 from ..errors import InputError
 from ..signal import fitting
 
-__all__ = ["CHI2_PVALUE", "BLOCK_ELEMENTS", "scan_grid", "fit_windows", "misfit_pvalue"]
+__all__ = ["CHI2_PVALUE", "BLOCK_ELEMENTS", "WindowFit", "scan_grid", "fit_windows",
+           "misfit_pvalue"]
 
 CHI2_PVALUE = 1e-4      # goodness-of-fit significance for flags and error scaling
 BLOCK_ELEMENTS = 2**20  # curves x points per fitting block (bounds memory)
@@ -46,6 +49,47 @@ def scan_grid(p, cfg, k):
     return grid, int(np.searchsorted(grid, edge))
 
 
+@dataclass(frozen=True)
+class WindowFit:
+    """Chosen-window batch fits of :func:`fit_windows` (arrays over the n curves).
+
+    Attributes
+    ----------
+    params, cov : ndarray, shapes (n, 3), (n, 3, 3)
+        (a, V, W) and their covariance in the chosen window.
+    total, err : ndarray, shape (n,)
+        Apparent total variance V + (2/5) R^2 W, m^2/s^2, and its error (scaled by
+        sqrt(chi2/dof) where the misfit is significant).
+    chi2, dof, pval : ndarray, shape (n,)
+        Misfit, degrees of freedom and its p-value.
+    ok, separated : ndarray of bool, shape (n,)
+        The fit worked; <u^2> and <omega^2> were resolved (joint fits).
+    index, plateau : ndarray of int, shape (n,)
+        Chosen and plateau window.
+    no_plateau : ndarray of bool, shape (n,)
+    scan_total, scan_err : ndarray, shape (n, n_window)
+        Total variance and error of every window.
+    abs_tol : float
+        Variance below which the signal changes by < 1e-6 anywhere sampled, m^2/s^2.
+    """
+
+    params: np.ndarray
+    cov: np.ndarray
+    total: np.ndarray
+    err: np.ndarray
+    chi2: np.ndarray
+    dof: np.ndarray
+    pval: np.ndarray
+    ok: np.ndarray
+    separated: np.ndarray
+    index: np.ndarray
+    plateau: np.ndarray
+    no_plateau: np.ndarray
+    scan_total: np.ndarray
+    scan_err: np.ndarray
+    abs_tol: float
+
+
 def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean=None,
                 prior_sd=None, model=None):
     """Fit every window of ``grid`` for every curve; choose the window per curve.
@@ -63,12 +107,7 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
 
     Returns
     -------
-    dict
-        Chosen-window ``params``, ``cov`` (a, V, W), ``total`` (apparent total
-        variance) and ``err`` (scaled by sqrt(chi2/dof) where the misfit is
-        significant), ``chi2``, ``dof``, ``pval``, ``ok``, ``separated``,
-        ``index``, ``plateau``, ``no_plateau``; the scan ``scan_total`` and
-        ``scan_err`` (n, n_window); ``abs_tol``.
+    WindowFit
     """
     model = model or cfg.model
     n, n_u = y.shape
@@ -132,15 +171,14 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
                                                 rel_tol=cfg.rel_tol, abs_tol=abs_tol)
     index = plateau if fixed_index is None else np.full(n, fixed_index)
     rows = np.arange(n)
-    return {
-        "separated": sep[rows, index],
-        "params": par[rows, index], "cov": cov[rows, index], "total": total[rows, index],
-        "err": (err * infl)[rows, index], "chi2": chi2[rows, index], "dof": dof[rows, index],
-        "pval": pval[rows, index], "ok": ok[rows, index], "index": index, "plateau": plateau,
-        "no_plateau": (n_w > 1) & (plateau == 0) & ~consistent[:, min(1, n_w - 1)]
+    return WindowFit(
+        separated=sep[rows, index],
+        params=par[rows, index], cov=cov[rows, index], total=total[rows, index],
+        err=(err * infl)[rows, index], chi2=chi2[rows, index], dof=dof[rows, index],
+        pval=pval[rows, index], ok=ok[rows, index], index=index, plateau=plateau,
+        no_plateau=(n_w > 1) & (plateau == 0) & ~consistent[:, min(1, n_w - 1)]
         & np.isfinite(total[:, min(1, n_w - 1)]),
-        "scan_total": total, "scan_err": err * infl, "abs_tol": abs_tol,
-    }
+        scan_total=total, scan_err=err * infl, abs_tol=abs_tol)
 
 
 def misfit_pvalue(chi2, dof, noise_dof):

@@ -45,11 +45,14 @@ def low_p_cumulants(sig, p_max=60.0):
 
 
 # --------------------------------------------------------------------------- heterogeneous
-@pytest.mark.parametrize("log_sd,omega_var", [(0.5, 1000.0), (1.0, 0.0), (1.0, 1000.0)])
-def test_cumulant_is_far_less_biased_than_gaussian_on_heterogeneous_agitation(log_sd, omega_var):
-    """Measured (SNR 300, 200 realisations): cumulant bias -2 ... -6 %, z-sd 1.4 ... 2.0;
-    Gaussian -7 ... -13 % at |mean z| ~ 10. Bounds: bias below 0.6 of the Gaussian's and 8 %,
-    |mean z| < 2.5 (the issue's 2 % and z-sd <= 1.3 are not reached at log-sd 1)."""
+@pytest.mark.parametrize("log_sd,omega_var,max_bias",
+                         [(0.5, 1000.0, 0.02), (1.0, 0.0, 0.025), (1.0, 1000.0, 0.04),
+                          (1.2, 1000.0, 0.06)])
+def test_cumulant_is_far_less_biased_than_gaussian_on_heterogeneous_agitation(log_sd, omega_var,
+                                                                               max_bias):
+    """Measured (SNR 300, 200 realisations): cumulant bias +0.2 / -1.3 / -2.8 / -4.5 %, mean z
+    0.0 ... -0.7, z-sd 1.14 ... 1.19; Gaussian -7 ... -17 % at |mean z| ~ 10 (before the
+    neighbourhood truncation error and the geometric tail: -2 ... -6 %, z-sd 1.4 ... 2.0)."""
     u2, radius = 40e-6, 0.3e-3
     truth = u2 + 0.4 * radius**2 * omega_var
     sig = noisy(heterogeneous_signal(P, 0.03, u2, radius, omega_var, log_sd), 300, 200, rng=1)
@@ -58,9 +61,9 @@ def test_cumulant_is_far_less_biased_than_gaussian_on_heterogeneous_agitation(lo
     bias_c = np.median(cum.variance / truth - 1)
     bias_g = np.median(gau.variance / truth - 1)
     z = (cum.variance - truth) / cum.variance_err
-    assert abs(bias_c) < 0.6 * abs(bias_g)
-    assert abs(bias_c) < 0.08
-    assert abs(np.mean(z)) < 2.5 and np.std(z) < 2.2
+    assert abs(bias_c) < 0.35 * abs(bias_g)
+    assert abs(bias_c) < max_bias
+    assert abs(np.mean(z)) < 1.0 and np.std(z) < 1.35
     zg = (gau.variance - truth) / gau.variance_err
     assert abs(np.mean(zg)) > 3 * abs(np.mean(z))          # the old default's error bars lie
     # the excess kurtosis is reported and positive (heterogeneity)
@@ -85,12 +88,18 @@ def test_kurtosis_of_heterogeneous_translation_comes_back():
 
 def test_gaussian_voxels_are_fitted_as_gaussians_with_little_precision_lost():
     """Homogeneous Gaussian data: the rule picks order 1 in most voxels; error bars within
-    35 % of the Gaussian model's (measured +29 % at SNR 100, +33 % at 1000)."""
+    20 % of the Gaussian model's (measured +11 % at SNR 300; +29 ... +33 % with each voxel's
+    own shift, truncation_pool=0) and a robust scatter within 30 % (measured +17 %)."""
     sig = noisy(signal(P, 0.02, 40e-6), 300, 200, rng=3)
     cum = process(sig)
     gau = process(sig, model="gaussian")
-    assert np.mean(cum.cumulant_order == 1) > 0.6
-    assert np.median(cum.variance_err) < 1.35 * np.median(gau.variance_err)
+    assert np.mean(cum.cumulant_order == 1) > 0.9
+    assert np.median(cum.variance_err) < 1.2 * np.median(gau.variance_err)
+
+    def mad(a):
+        return np.median(np.abs(a - np.median(a)))
+
+    assert mad(cum.variance) < 1.3 * mad(gau.variance)
     z = (cum.variance - 40e-6) / cum.variance_err
     assert abs(z.mean()) < 0.25 and 0.8 < z.std() < 1.3
 

@@ -190,6 +190,8 @@ def test_nan_and_inf_input_rejected():
     (dict(fit_on="phase"), "fit_on"), (dict(model="rotation"), "radius"),
     (dict(joint=True), "joint"), (dict(noise_sigma=-1.0), "noise_sigma"),
     (dict(amplitude="loose"), "amplitude"), (dict(translational=3), "translational"),
+    (dict(truncation_pool=-1), "truncation_pool.*integer >= 0"),
+    (dict(truncation_pool=1.5), "truncation_pool"),
 ])
 def test_bad_arguments(kwargs, match):
     with pytest.raises(InputError, match=match):
