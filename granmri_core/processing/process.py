@@ -210,6 +210,11 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
 
         res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
+        kappa = dwdu = None
+        if v_mode == "prior":
+            # the model-free second cumulant of the same signal: the check of the Rot shape
+            kappa = _analyse(prep, dataclasses.replace(cfg, model="cumulant", v_mode="free"))
+            dwdu = _omega_sensitivity(prep, cfg, res, trans_v, trans_err)
         flags = res.flags
         s0 = prep.s0.copy()
         if prep.s0_method.startswith("parabola"):
@@ -221,8 +226,9 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             res.amplitude = np.where(good, 1.0, a)
             settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
                                       "extrapolation to p = 0)")
-        extra = _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res,
-                           flags, settings)
+        tin = _Translational(source=trans, variance=trans_v, err=trans_err, covered=covered,
+                             prep=t_prep, res=t_res, kappa=kappa, dwdu=dwdu)
+        extra = _decompose(cfg, prep, res, tin, flags, settings)
         settings.pop("_position")
     return Profile(
         position=sig.position.copy(), velocity=res.velocity, velocity_err=res.velocity_err,
@@ -445,8 +451,10 @@ def _analyse(prep, cfg, prior=None) -> VoxelFit:
         prior_mean = np.zeros((n_vox, 3))
         prior_sd = np.full((n_vox, 3), np.inf)
         prior_mean[:, 1] = np.where(known, tv, 0.0)
-        # an exact translational value is a prior far narrower than any fit error
-        prior_sd[:, 1] = np.where(known, np.maximum(te, 1e-9 * np.abs(tv) + 1e-16), np.inf)
+        # the translational value is data with its own error, not a prior the p^4 structure of
+        # this signal may override (audit: posterior 3.96 against DEM 4.99 +- 0.14): <u^2> is
+        # held at it, and its error is propagated into <omega^2> by the decomposition
+        prior_sd[:, 1] = np.where(known, 1e-9 * np.abs(tv) + 1e-16, np.inf)
 
     out = VoxelFit.empty(n_vox, n_u, grid, flags, k)
     idx = np.flatnonzero(valid)
@@ -674,9 +682,34 @@ def _join_flags(flags: dict) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- decomposition
-def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res, flags,
-               settings) -> dict:
-    """Rotational decomposition fields of the profile (empty dict if none asked for)."""
+@dataclass(frozen=True)
+class _Translational:
+    """The translational input of a decomposition, as resolved by :func:`process`.
+
+    ``source`` is the TranslationalProfile or translational PFGSignal (None: none given);
+    ``variance``, ``err``, ``covered`` its values on the signal's voxels; ``prep``/``res``
+    the analysed translational signal; ``kappa`` the cumulant analysis of the total signal
+    and ``dwdu`` d<omega^2>/d<u^2> of the Rot fit (rotation model with a translational
+    profile: the check of the Rot shape and the propagation of the profile's error).
+    """
+
+    source: object = None
+    variance: np.ndarray | None = None
+    err: np.ndarray | None = None
+    covered: np.ndarray | None = None
+    prep: object = None
+    res: VoxelFit | None = None
+    kappa: VoxelFit | None = None
+    dwdu: np.ndarray | None = None
+
+
+def _decompose(cfg, prep, res: VoxelFit, tin: _Translational, flags, settings) -> dict:
+    """Rotational decomposition fields of the profile (empty dict if none asked for).
+
+    Sets decomposition flags in ``flags`` and records the route in ``settings``.
+    """
+    trans, trans_v, trans_err, covered = tin.source, tin.variance, tin.err, tin.covered
+    t_prep, t_res = tin.prep, tin.res
     model, v_mode, radius = cfg.model, cfg.v_mode, cfg.radius
     if model != "rotation" and trans is None:
         return {}
@@ -759,8 +792,7 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
             settings["decomposition"] = ("linear: <omega^2> = (V_total - <u^2>) / (0.4 R^2), "
                                          "errors added in quadrature")
         else:
-            settings["decomposition"] = ("exact rotation model with the translational variance "
-                                         "as a Gaussian prior (its error propagated)")
+            _prior_route(out, res, tin, flags, cfg, scale, settings)
     else:
         settings["decomposition"] = ("joint fit of <u^2> and <omega^2>" if v_mode == "joint"
                                      else "rotation-only signal (<u^2> = 0)")
@@ -779,6 +811,63 @@ def _decompose(cfg, prep, res, trans, trans_v, trans_err, covered, t_prep, t_res
     for key in out:
         out[key] = np.asarray(out[key], dtype=np.float64).reshape(n_vox)
     return out
+
+
+def _omega_sensitivity(prep, cfg, res, trans_v, trans_err) -> np.ndarray:
+    """d<omega^2>/d<u^2> per voxel of the Rot fit with <u^2> held, by a forward difference.
+
+    The Rot shape's p^4 term makes it differ from the second-cumulant -1 / (0.4 R^2) (by
+    ~20 % on homogeneous scenes). Where the difference is not finite or implausible (outside
+    0.2 ... 5 times the second-cumulant value, e.g. the shifted fit chose another window)
+    that value stands in.
+    """
+    scale = 0.4 * cfg.radius**2
+    with np.errstate(invalid="ignore"):
+        h = np.where(np.isfinite(trans_v), np.maximum(1e-3 * np.abs(trans_v), 1e-13), 0.0)
+    shifted = _analyse(prep, cfg, prior=(trans_v + h, trans_err))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = (shifted.params[:, 2] - res.params[:, 2]) / h
+        plausible = np.isfinite(d) & (-d * scale > 0.2) & (-d * scale < 5.0)
+    return np.where(plausible, d, -1.0 / scale)
+
+
+def _prior_route(out, res, tin, flags, cfg, scale, settings) -> None:
+    """Rotation model with <u^2> held at a translational profile's value (issue: data, not prior).
+
+    <omega^2> from the exact Rot shape with <u^2> fixed; the profile's error enters through
+    d<omega^2>/d<u^2> of the fit (:func:`_omega_sensitivity`); the model-free
+    second-cumulant decomposition of the same signal, (kappa2 - <u^2> - cross) / (0.4 R^2),
+    checks the Rot shape: their squared difference beyond its noise is added as the model
+    error, and a difference beyond 3 standard errors flags ``shape_mismatch``. The total
+    variance's error in ``res`` gets the profile's error too.
+    """
+    kap = tin.kappa
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w_fit = out["omega_variance"]
+        e_fit = out["omega_variance_err"]
+        e_prop = np.abs(tin.dwdu) * tin.err
+        cross, cross_err = rolling_cross_term(prep_position(settings), kap.velocity, cfg.radius)
+        w_k = (kap.variance - tin.variance - cross) / scale
+        e_k = np.sqrt(kap.variance_err**2 + cross_err**2) / scale
+        d = w_fit - w_k
+        var_d = e_k**2 + e_fit**2
+        model_e2 = np.where(np.isfinite(d), np.maximum(d**2 - var_d, 0.0), 0.0)
+        out["omega_variance_err"] = np.sqrt(e_fit**2 + e_prop**2 + model_e2)
+        # the total <u^2> + (2/5) R^2 <omega^2> moves by (1 + 0.4 R^2 dwdu) per unit <u^2>
+        res.variance_err = np.sqrt(res.variance_err**2
+                                   + ((1.0 + scale * tin.dwdu) * tin.err) ** 2)
+        out["translational_variance"] = tin.variance.copy()
+        out["translational_variance_err"] = tin.err.copy()
+        out["u_omega_correlation"] = np.where(out["omega_variance_err"] > 0,
+                                              -e_prop / out["omega_variance_err"], np.nan)
+        mismatch = np.isfinite(d) & (np.abs(d) > 3.0 * np.sqrt(e_fit**2 + e_k**2))
+    flags["shape_mismatch"] |= mismatch & np.isfinite(w_fit)
+    settings["decomposition"] = (
+        "exact rotation model with <u^2> held at the translational profile's value (data, "
+        "not a prior: its error propagated through d<omega^2>/d<u^2> of the fit); checked "
+        "against the model-free decomposition (kappa2 - <u^2> - cross)/(0.4 R^2) of the same "
+        "signal (cross term: measured shear rate, rolling at half the vorticity): the squared "
+        "difference beyond its noise added to the error, beyond 3 sd flagged shape_mismatch")
 
 
 def prep_position(settings) -> np.ndarray:

@@ -226,6 +226,48 @@ def test_exact_rotation_with_translational_prior_is_calibrated():
     assert np.all(np.abs(prof.u_omega_correlation) <= 1)
 
 
+def test_translational_profile_is_data_not_a_prior_the_signal_overrides():
+    """Audit: the DEM's standard error was the prior width, so the signal's p^4 structure moved
+    <u^2> (posterior 3.96 against DEM 4.99 +- 0.14). Now <u^2> is held at the profile's value,
+    its error propagated into <omega^2> through the fit's own sensitivity (measured
+    d<omega^2>/d<u^2> ~ -1.4 / (0.4 R^2) here, not the second-cumulant -1 / (0.4 R^2))."""
+    rng = np.random.default_rng(11)
+    n, w, u2 = 200, 1000.0, 5e-6
+    sig = make(P64, 0.02, u2, radius=R, w=w, s0=100.0)
+    sig = PFGSignal(signal=np.repeat(sig.signal, n, axis=0)
+                    + (rng.standard_normal((n, 64)) + 1j * rng.standard_normal((n, 64))),
+                    p=sig.p, position=np.arange(n) * 1e-4, attrs=sig.attrs)
+    err_u = 0.14e-6
+    dem = u2 + rng.normal(0.0, err_u, n)
+    prof = process(sig, model="rotation", radius=R,
+                   translational=TranslationalProfile(sig.position, dem, np.full(n, err_u)))
+    np.testing.assert_array_equal(prof.translational_variance, dem)
+    np.testing.assert_array_equal(prof.translational_variance_err, np.full(n, err_u))
+    z = (prof.omega_variance - w) / prof.omega_variance_err
+    assert abs(z.mean()) < 0.25 and 0.8 < z.std() < 1.15
+    assert np.all(prof.u_omega_correlation < 0)
+    assert "data, not a prior" in prof.settings["decomposition"]
+
+
+def test_rot_shape_against_heterogeneous_agitation_is_flagged():
+    """Correlated agitation (log-sd 1): the exact Rot shape reads <omega^2> ~ -20 % low; the
+    model-free decomposition of the same signal disagrees, so some voxels are flagged
+    shape_mismatch and the difference is in the error (mean z -1.7, was ~ -10 for Rot)."""
+    from granmri_core.signal.models import heterogeneous_signal
+
+    n, u2, w = 200, 20e-6, 1000.0
+    clean = heterogeneous_signal(P64, 0.0, u2, R, w, 1.0)
+    gen = np.random.default_rng(4)
+    s = 100.0 * clean[None, :] + (gen.standard_normal((n, 64)) + 1j * gen.standard_normal((n, 64)))
+    sig = PFGSignal(signal=s / 3.0, p=P64, position=np.arange(n) * 1e-4,
+                    attrs={"particle_radius_m": R})
+    prof = process(sig, model="rotation", radius=R, translational=TranslationalProfile(
+        sig.position, np.full(n, u2), np.full(n, 0.3e-6)))
+    z = (prof.omega_variance - w) / prof.omega_variance_err
+    assert np.mean(prof.flagged("shape_mismatch")) > 0.1
+    assert abs(np.mean(z)) < 2.5
+
+
 def test_translational_signal_ratio_isolates_rotation():
     w = np.array([500.0, 1500.0])
     var = np.array([2e-5, 1e-5])
