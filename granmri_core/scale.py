@@ -20,6 +20,12 @@ in-memory :func:`~granmri_core.simulate` / :func:`~granmri_core.average`
 to rounding (the sums are only reordered); satellite points are drawn from one stream per
 particle-sample, so they do not depend on the chunking either.
 
+Settings travel as frozen records: :class:`~granmri_core.simulation.settings.SimulationOptions`
+or :class:`~granmri_core.dem.settings.AverageOptions` (what to compute) and :class:`ChunkOptions`
+(how to split and run it), validated once before the file is opened; :func:`run_simulation` and
+:func:`run_average` do the work, and :func:`simulate_file` / :func:`average_file` are their thin
+keyword wrappers.
+
 Schedulers (``scheduler=``): ``None`` runs the chunks one after the other in this process;
 ``"threads"``, ``"processes"`` and ``"synchronous"`` use Dask's local schedulers; any other
 string is the address of a ``distributed`` scheduler (``tcp://host:port``); or pass a
@@ -34,26 +40,28 @@ import functools
 import os
 import uuid
 from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from ._validate import number
-from .dem.average import average_partial, needs_z_span, plan_average
+from .dem.average import AverageOptions, average_partial, needs_z_span, plan_average
 from .dem.average import finalise as finalise_average
 from .dem.average import merge as merge_average
 from .errors import InputError
 from .formats.hdf5 import read_trajectories, trajectory_info
 from .geometry.roi import DEFAULT_VOXEL_SIZE, QUADRATURE_TOL, ROI
+from .simulation.settings import SimulationOptions
 from .simulation.simulate import DEFAULT_SATELLITES, plan_simulation, simulate_partial
 from .simulation.simulate import finalise as finalise_simulation
 from .simulation.simulate import merge as merge_simulation
 from .simulation.sphere import DEFAULT_QUAD_TOL
 from .units import MIB
 
-__all__ = ["DEFAULT_CHUNK_BYTES", "DEFAULT_CONNECT_TIMEOUT", "LOCAL_SCHEDULERS", "chunk_grid",
-           "simulate_file", "average_file"]
+__all__ = ["DEFAULT_CHUNK_BYTES", "DEFAULT_CONNECT_TIMEOUT", "LOCAL_SCHEDULERS", "ChunkOptions",
+           "chunk_grid", "simulate_file", "average_file", "run_simulation", "run_average"]
 
 #: Default budget of one chunk's trajectory arrays (position, omega and velocity if stored).
 DEFAULT_CHUNK_BYTES = 64 * MIB
@@ -88,11 +96,20 @@ def chunk_grid(info: dict[str, Any], chunk_samples: int | None = None,
     list of (slice, slice)
         Sample and particle slices, sample-major; they partition the file.
     """
-    chunk_samples, chunk_particles, chunk_bytes = (
-        number(name, value, positive=True, integer=True, allow_none=True,
-               expected="a positive integer")
-        for name, value in (("chunk_samples", chunk_samples),
-                            ("chunk_particles", chunk_particles), ("chunk_bytes", chunk_bytes)))
+    return _grid(info, *_check_chunks(chunk_samples, chunk_particles, chunk_bytes))
+
+
+def _check_chunks(chunk_samples, chunk_particles, chunk_bytes) -> tuple:
+    return tuple(number(name, value, positive=True, integer=True, allow_none=True,
+                        expected="a positive integer")
+                 for name, value in (("chunk_samples", chunk_samples),
+                                     ("chunk_particles", chunk_particles),
+                                     ("chunk_bytes", chunk_bytes)))
+
+
+def _grid(info: dict[str, Any], chunk_samples: int | None, chunk_particles: int | None,
+          chunk_bytes: int) -> list[tuple[slice, slice]]:
+    """:func:`chunk_grid` of checked chunk sizes."""
     n_s, n_f, n_p = info["n_sample"], info["n_frame"], info["n_particle"]
     per_particle_sample = n_f * 3 * 8 * (3 if info["has_velocity"] else 2)
     if chunk_particles is None:
@@ -311,6 +328,166 @@ def _task_path(path: str) -> str:
     return os.path.abspath(path)
 
 
+# --------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class ChunkOptions:
+    """How a file is split into chunks and where they run (see :func:`simulate_file`).
+
+    Building a record does not validate it; :meth:`checked` does (once: a checked record
+    remembers it). Derive variants with :func:`dataclasses.replace`.
+
+    Attributes
+    ----------
+    chunk_samples, chunk_particles : int or None
+        Chunk extent (:func:`chunk_grid`).
+    chunk_bytes : int
+        Budget of one chunk's trajectory arrays, bytes.
+    scheduler : {None, "threads", "processes", "synchronous"} or str
+        None: serial in this process; a Dask local scheduler; or a scheduler address.
+    client : distributed.Client, optional
+        Run on this client instead (not closed).
+    n_workers : int or None
+        Workers of the local ``threads``/``processes`` schedulers.
+    progress : bool or None
+        tqdm progress over chunks (default: only on a terminal).
+    connect_timeout : float
+        Seconds to wait for a scheduler address to answer.
+    """
+
+    chunk_samples: int | None = None
+    chunk_particles: int | None = None
+    chunk_bytes: int = DEFAULT_CHUNK_BYTES
+    scheduler: str | None = None
+    client: Any = None
+    n_workers: int | None = None
+    progress: bool | None = None
+    connect_timeout: float = DEFAULT_CONNECT_TIMEOUT
+    # set by checked(): the record is immutable, so it stays valid
+    _valid: bool = field(default=False, init=False, repr=False, compare=False)
+
+    def checked(self) -> ChunkOptions:
+        """This record validated, chunk sizes as ``int`` (scheduler and Dask availability too).
+
+        Raises
+        ------
+        InputError
+            Bad chunk size, scheduler, client or timeout; Dask missing for a scheduler.
+        """
+        if self._valid:
+            return self
+        _check_scheduler(self.scheduler, self.client, self.n_workers, self.connect_timeout)
+        samples, particles, size = _check_chunks(self.chunk_samples, self.chunk_particles,
+                                                 self.chunk_bytes)
+        out = replace(self, chunk_samples=samples, chunk_particles=particles, chunk_bytes=size)
+        object.__setattr__(out, "_valid", True)
+        return out
+
+    def grid(self, info: dict[str, Any]) -> list[tuple[slice, slice]]:
+        """:func:`chunk_grid` of a file's ``info`` with these chunk sizes."""
+        c = self.checked()
+        return _grid(info, c.chunk_samples, c.chunk_particles, c.chunk_bytes)
+
+
+def _record(name: str, value, kind: type):
+    if value is None:
+        return kind()
+    if not isinstance(value, kind):
+        raise InputError(name, type(value).__name__, f"a {kind.__name__} or None")
+    return value
+
+
+# --------------------------------------------------------------------------- record API
+def run_simulation(path: str | os.PathLike, options: SimulationOptions | None = None,
+                   chunking: ChunkOptions | None = None, rng=None):
+    """:func:`simulate_file` of settings records (the work; :func:`simulate_file` wraps it).
+
+    Parameters
+    ----------
+    path : str or path
+        Trajectory file; with Dask, every worker must be able to open it.
+    options : SimulationOptions, optional
+        What to simulate (default ``SimulationOptions()``).
+    chunking : ChunkOptions, optional
+        How to split and run it (default ``ChunkOptions()``: serial, 64 MB chunks).
+    rng : numpy.random.Generator or int or None
+        Satellite streams and noise, as in :func:`~granmri_core.simulation.simulate.simulate`.
+
+    Returns
+    -------
+    PFGSignal or dict of str to PFGSignal
+        As :func:`simulate_file`.
+
+    Raises
+    ------
+    InputError, FileFormatError
+        As :func:`simulate_file`. Every argument is checked (once) before the file is opened,
+        the ROI against the file's geometry before any chunk is read.
+    """
+    src = _source(path)
+    chunking = _record("chunking", chunking, ChunkOptions).checked()
+    options = _record("options", options, SimulationOptions).checked()
+    info = trajectory_info(src)
+    grid = chunking.grid(info)
+    options.region(info["geometry"], (0.0, 0.0))  # stand-in z extent: the ROI is built later
+    with _session(chunking.scheduler, chunking.client, chunking.connect_timeout) as (on, cl):
+        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
+                                n_workers=chunking.n_workers, progress=chunking.progress)
+        scan = _scan(grid, not isinstance(options.roi, ROI), run)
+        gen = np.random.default_rng(rng)
+        plan = plan_simulation(info["geometry"], scan["radius"], info["n_sample"], options, gen,
+                               z_range=scan["z"])
+        total = run(_simulate_task, grid, plan, merge_simulation, "simulate")
+    result = finalise_simulation(total, plan, gen)
+    for sig in (result.values() if isinstance(result, dict) else (result,)):
+        sig.attrs["trajectory_file"] = src
+        sig.attrs["computation"] = _describe(grid, chunking.scheduler, chunking.client)
+    return result
+
+
+def run_average(path: str | os.PathLike, options: AverageOptions | None = None,
+                chunking: ChunkOptions | None = None):
+    """:func:`average_file` of settings records (the work; :func:`average_file` wraps it).
+
+    Parameters
+    ----------
+    path : str or path
+        Trajectory file; with Dask, every worker must be able to open it.
+    options : AverageOptions, optional
+        What to average (default ``AverageOptions()``).
+    chunking : ChunkOptions, optional
+        How to split and run it (default ``ChunkOptions()``).
+
+    Returns
+    -------
+    DEMProfile
+        As :func:`average_file`.
+
+    Raises
+    ------
+    InputError, FileFormatError
+        As :func:`average_file`. Every argument is checked (once) before the file is opened,
+        the ROI against the file's geometry before any chunk is read.
+    """
+    src = _source(path)
+    chunking = _record("chunking", chunking, ChunkOptions).checked()
+    options = _record("options", options, AverageOptions).checked()
+    info = trajectory_info(src)
+    grid = chunking.grid(info)
+    options.region(info["geometry"], (0.0, 0.0))  # stand-in z extent: the ROI is built later
+    with _session(chunking.scheduler, chunking.client, chunking.connect_timeout) as (on, cl):
+        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
+                                n_workers=chunking.n_workers, progress=chunking.progress)
+        # the default paper-bar centre: all samples and frames, as simulate_file
+        scan = _scan(grid, needs_z_span(info["geometry"], options.roi, options.z_center), run)
+        plan = plan_average(info["geometry"], scan["radius"], scan["z_end0"], options,
+                            fixed=scan["fixed"], attrs=info["attrs"], source=src,
+                            z_span=scan["z"])
+        sums = run(_average_task, grid, plan, merge_average, "average")
+    profile = finalise_average(sums, plan)
+    profile.settings["computation"] = _describe(grid, chunking.scheduler, chunking.client)
+    return profile
+
+
 # --------------------------------------------------------------------------- public API
 def simulate_file(path: str | os.PathLike, sequence=None, case: str = "both",
                   method: str = "exact", n_satellites: int = DEFAULT_SATELLITES,
@@ -360,30 +537,16 @@ omega_model, time_model, faces, weights, store_samples
     FileFormatError
         The file or one of its chunks is not a valid trajectory file.
     """
-    src = _source(path)
-    _check_scheduler(scheduler, client, n_workers, connect_timeout)
-    info = trajectory_info(src)
-    grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
-    settings = dict(sequence=sequence, case=case, method=method, n_satellites=n_satellites,
-                    voxel_size=voxel_size, roi=roi, snr=snr, quad_nodes=quad_nodes,
-                    quad_tol=quad_tol, omega_model=omega_model, time_model=time_model,
-                    faces=faces, weights=weights, store_samples=store_samples)
-    # validate every setting before reading any chunk (stand-in radii and z extent)
-    plan_simulation(info["geometry"], np.ones(1), info["n_sample"], rng=0, z_range=(0.0, 0.0),
-                    **settings)
-    with _session(scheduler, client, connect_timeout) as (on, cl):
-        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
-                                n_workers=n_workers, progress=progress)
-        scan = _scan(grid, not isinstance(roi, ROI), run)
-        gen = np.random.default_rng(rng)
-        plan = plan_simulation(info["geometry"], scan["radius"], info["n_sample"], rng=gen,
-                               z_range=scan["z"], **settings)
-        total = run(_simulate_task, grid, plan, merge_simulation, "simulate")
-    result = finalise_simulation(total, plan, gen)
-    for sig in (result.values() if isinstance(result, dict) else (result,)):
-        sig.attrs["trajectory_file"] = src
-        sig.attrs["computation"] = _describe(grid, scheduler, client)
-    return result
+    options = SimulationOptions(
+        sequence=sequence, case=case, method=method, n_satellites=n_satellites,
+        voxel_size=voxel_size, roi=roi, snr=snr, quad_nodes=quad_nodes, quad_tol=quad_tol,
+        omega_model=omega_model, time_model=time_model, faces=faces, weights=weights,
+        store_samples=store_samples)
+    chunking = ChunkOptions(chunk_samples=chunk_samples, chunk_particles=chunk_particles,
+                            chunk_bytes=chunk_bytes, scheduler=scheduler, client=client,
+                            n_workers=n_workers, progress=progress,
+                            connect_timeout=connect_timeout)
+    return run_simulation(path, options, chunking, rng)
 
 
 def average_file(path: str | os.PathLike, roi: str | ROI | None = None,
@@ -418,25 +581,14 @@ connect_timeout
     FileFormatError
         The file or one of its chunks is not a valid trajectory file.
     """
-    src = _source(path)
-    _check_scheduler(scheduler, client, n_workers, connect_timeout)
-    info = trajectory_info(src)
-    grid = chunk_grid(info, chunk_samples, chunk_particles, chunk_bytes)
-    settings = dict(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
-                    z_center=z_center, height=height, tol=tol, attrs=info["attrs"], source=src,
-                    sequence=sequence, omega_model=omega_model, spin_weights=spin_weights)
-    plan_average(info["geometry"], np.ones(1), (0.0, 0.0), **settings)  # validate first
-    with _session(scheduler, client, connect_timeout) as (on, cl):
-        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
-                                n_workers=n_workers, progress=progress)
-        # the default paper-bar centre: all samples and frames, as simulate_file
-        scan = _scan(grid, needs_z_span(info["geometry"], roi, z_center), run)
-        plan = plan_average(info["geometry"], scan["radius"], scan["z_end0"],
-                            fixed=scan["fixed"], z_span=scan["z"], **settings)
-        sums = run(_average_task, grid, plan, merge_average, "average")
-    profile = finalise_average(sums, plan)
-    profile.settings["computation"] = _describe(grid, scheduler, client)
-    return profile
+    options = AverageOptions(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
+                             z_center=z_center, height=height, tol=tol, sequence=sequence,
+                             omega_model=omega_model, spin_weights=spin_weights)
+    chunking = ChunkOptions(chunk_samples=chunk_samples, chunk_particles=chunk_particles,
+                            chunk_bytes=chunk_bytes, scheduler=scheduler, client=client,
+                            n_workers=n_workers, progress=progress,
+                            connect_timeout=connect_timeout)
+    return run_average(path, options, chunking)
 
 
 def _run(path, task, grid, extra, merge, desc, *, scheduler, client, n_workers, progress):

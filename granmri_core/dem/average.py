@@ -46,7 +46,8 @@ The work is chunked over samples: each chunk gives mergeable per-voxel partial s
 (:func:`_partial_sums`: weights, squared weights, and per quantity a weighted mean and sum of
 squared deviations, combined exactly by :func:`_merge`), so memory is bounded and chunks
 could be processed anywhere; :func:`_finalise` turns the sums into a :class:`DEMProfile`.
-The public seam: :func:`plan_average` (ROI, height, settings), :func:`average_partial` per
+The public seam: :func:`plan_average` (ROI, height, settings from one :class:`AverageOptions`
+record, :mod:`~granmri_core.dem.settings`), :func:`average_partial` per
 chunk of samples and particles, :func:`merge`, :func:`finalise`; :func:`average` runs it in
 one process, :mod:`granmri_core.scale` chunk-wise from a file, serially or on Dask.
 """
@@ -73,18 +74,16 @@ from ..geometry.roi import (
     QUADRATURE_TOL,
     ROI,
     frame_angles,
-    make_roi,
     particle_z_range,
     roi_overlaps,
     rotate_about_z,
     voxel_volumes,
 )
-from ..simulation.rotation import OMEGA_MODELS
 from ..simulation.sequence import Sequence
 from ..units import MM, MM2_PER_S2, MM_PER_S
+from .settings import AverageOptions
 from .spin import (
     SPIN_STATISTICS,
-    SPIN_WEIGHTS,
     covers,
     merge_spin,
     spin_partial,
@@ -92,8 +91,8 @@ from .spin import (
     window_ends,
 )
 
-__all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AveragePlan", "plan_average",
-           "average_partial", "merge", "finalise", "read_dem_profile",
+__all__ = ["DEMProfile", "average", "CSV_COLUMNS", "FLAGS", "AverageOptions", "AveragePlan",
+           "plan_average", "average_partial", "merge", "finalise", "read_dem_profile",
            "needs_z_span"]
 
 #: Voxel flags (joined with ";", :data:`~granmri_core.formats.tables.FLAG_SEPARATOR`).
@@ -553,7 +552,9 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
         chunk_samples = _chunk_size(info["n_frame"], info["n_particle"],
                                     3 if info["has_velocity"] else 2)
     chunk_samples = number("chunk_samples", chunk_samples, positive=True, integer=True)
-    _check_tol(tol)
+    options = AverageOptions(roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
+                             z_center=z_center, height=height, tol=tol, sequence=sequence,
+                             omega_model=omega_model, spin_weights=spin_weights).checked()
     n_s = info["n_sample"]
     first = load(slice(0, min(chunk_samples, n_s)))
     z_end = first.position[0, -1, :, 2]
@@ -568,10 +569,8 @@ def average(trajectories: Trajectories | str | os.PathLike, roi: str | ROI | Non
                     load(slice(start, min(start + chunk_samples, n_s))).position))
             z_span = (min(a for a, _ in spans), max(b for _, b in spans))
     plan = plan_average(info["geometry"], first.radius, (float(z_end.min()), float(z_end.max())),
-                        roi=roi, voxel_size=voxel_size, include_fixed=include_fixed,
-                        z_center=z_center, height=height, tol=tol, fixed=first.fixed,
-                        attrs=info["attrs"], source=source, z_span=z_span, sequence=sequence,
-                        omega_model=omega_model, spin_weights=spin_weights)
+                        options, fixed=first.fixed, attrs=info["attrs"], source=source,
+                        z_span=z_span)
     sums = None
     bar = tqdm(total=n_s, desc="average", unit="sample",
                disable=None if progress is None else not progress)
@@ -635,20 +634,10 @@ def needs_z_span(geometry: Geometry, roi, z_center) -> bool:
     return kind == "paper"
 
 
-def _check_tol(tol) -> None:
-    expected = "a quadrature tolerance in (0, 0.01)"
-    if number("tol", tol, positive=True, expected=expected) >= 1e-2:
-        raise InputError("tol", tol, expected)
-
-
-def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, float], *,
-                 roi: str | ROI | None = None, voxel_size: float = DEFAULT_VOXEL_SIZE,
-                 include_fixed: bool = False, z_center: float | None = None,
-                 height: float | None = None, tol: float = QUADRATURE_TOL,
-                 fixed: np.ndarray | None = None, attrs: dict[str, Any] | None = None,
-                 source: str = "in-memory Trajectories", z_span: tuple[float, float] | None = None,
-                 sequence: Sequence | None = None, omega_model: str = "mean",
-                 spin_weights: str = "volume") -> AveragePlan:
+def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, float],
+                 options: AverageOptions | None = None, *, fixed: np.ndarray | None = None,
+                 attrs: dict[str, Any] | None = None, source: str = "in-memory Trajectories",
+                 z_span: tuple[float, float] | None = None) -> AveragePlan:
     """Validate the settings of an average and fix its ROI and bed height.
 
     Parameters
@@ -659,6 +648,9 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
     z_range : (float, float)
         Extent along z of the particle centres in the first sample's end frame, m: its middle
         is the default paper-bar centre, its extent + one mean diameter the default height.
+    options : AverageOptions, optional
+        The settings (the keywords of :func:`average`); default ``AverageOptions()``. Checked
+        here (:meth:`AverageOptions.checked`) unless already checked.
     fixed : ndarray of bool, shape (n_particle,), optional
         Wall-glued particles (counted in the settings).
     attrs : dict, optional
@@ -669,8 +661,6 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
         Extent along z of the particle centres over all samples and frames
         (:func:`~granmri_core.geometry.roi.particle_z_range`): its middle is the default
         paper-bar centre, the same as simulate's. Without it, ``z_range`` is used.
-    roi, voxel_size, include_fixed, z_center, height, tol, sequence, omega_model, spin_weights
-        As in :func:`average`.
 
     Returns
     -------
@@ -681,30 +671,25 @@ def plan_average(geometry: Geometry, radius: np.ndarray, z_range: tuple[float, f
     InputError
         Bad arguments (ROI kind, voxel size, tolerance), geometry/ROI mismatch.
     """
-    _check_tol(tol)
-    if sequence is not None and not isinstance(sequence, Sequence):
-        raise InputError("sequence", type(sequence).__name__, "a granmri_core Sequence or None")
-    if omega_model not in OMEGA_MODELS:
-        raise InputError("omega_model", omega_model, f"one of {OMEGA_MODELS}")
-    if spin_weights not in SPIN_WEIGHTS:
-        raise InputError("spin_weights", spin_weights, f"one of {SPIN_WEIGHTS}")
-    seq = Sequence.bipolar() if sequence is None else sequence
+    if options is None:
+        options = AverageOptions()
+    elif not isinstance(options, AverageOptions):
+        raise InputError("options", type(options).__name__, "an AverageOptions or None")
+    o = options.checked()
+    sequence, height, include_fixed = o.sequence, o.height, o.include_fixed
+    tol, omega_model, spin_weights = o.tol, o.omega_model, o.spin_weights
+    seq = o.resolved_sequence
     attrs = {} if attrs is None else attrs
     radius = np.asarray(radius, dtype=np.float64)
-    z_source = "argument"
-    if isinstance(roi, ROI):
-        if roi.geometry != geometry:
-            raise InputError("roi", roi.geometry,
-                             f"an ROI of the trajectories' geometry {geometry}")
-        region = roi
+    region = o.region(geometry, z_range if z_span is None else z_span)
+    if isinstance(o.roi, ROI):
         z_source = "ROI"
+    elif o.z_center is None:
+        z_source = ("middle of the particle centres' z range over all samples and frames "
+                    "(roi.particle_z_range, as simulate)" if z_span is not None else
+                    "middle of the first sample's particle z range")
     else:
-        if z_center is None:
-            z_source = ("middle of the particle centres' z range over all samples and frames "
-                        "(roi.particle_z_range, as simulate)" if z_span is not None else
-                        "middle of the first sample's particle z range")
-        region = make_roi(geometry, roi, voxel_size, z_center=z_center,
-                          z_range=z_range if z_span is None else z_span)
+        z_source = "argument"
     height_source = "not used"
     if region.kind == "annulus":
         if height is not None:

@@ -28,7 +28,8 @@ position (time ``sequence.end``). The signal at -A is the conjugate of the
 signal at +A, so only |A| is simulated.
 
 Signals are sums over particle-samples, so the work is a map-reduce:
-:func:`plan_simulation` validates the settings and fixes what every chunk shares (ROI,
+:func:`plan_simulation` validates the settings (one :class:`SimulationOptions` record,
+:mod:`~granmri_core.simulation.settings`) and fixes what every chunk shares (ROI,
 amplitudes, satellite key), :func:`simulate_partial` turns one chunk of samples and
 particles into mergeable sums, :func:`merge` adds two, and :func:`finalise` makes the
 signal files (noise added once, after the reduction). :func:`simulate` is the in-memory
@@ -64,7 +65,7 @@ import numpy as np
 from scipy import sparse
 from tqdm.auto import tqdm
 
-from .._validate import choice, is_number, number
+from .._validate import number
 from .._validate import rng as check_rng
 from ..errors import InputError
 from ..formats.hdf5 import CASES, Geometry, PFGSignal, Trajectories
@@ -72,7 +73,6 @@ from ..geometry.roi import (
     DEFAULT_VOXEL_SIZE,
     ROI,
     frame_angles,
-    make_roi,
     particle_z_range,
     profile_coordinate,
     rotate_about_z,
@@ -84,6 +84,14 @@ from .bar_faces import face_correction, face_volume_correction
 from .rotation import OMEGA_MODELS, RotationPlan, _rotation_moment, _satellite_rotation
 from .satellites import satellite_chunk, uniform_ball
 from .sequence import Sequence
+from .settings import (
+    DEFAULT_SATELLITES,
+    FACE_MODELS,
+    METHODS,
+    TIME_MODELS,
+    WEIGHT_MODELS,
+    SimulationOptions,
+)
 from .sphere import DEFAULT_QUAD_TOL, _slab_pieces, ball_factor, nodes_for, phasors
 
 __all__ = [
@@ -95,6 +103,7 @@ __all__ = [
     "OMEGA_MODELS",
     "DEFAULT_SATELLITES",
     "simulate",
+    "SimulationOptions",
     "SimulationPlan",
     "SimulationPartial",
     "plan_simulation",
@@ -102,14 +111,6 @@ __all__ = [
     "merge",
     "finalise",
 ]
-
-METHODS = ("exact", "satellites")
-TIME_MODELS = ("continuous", "paper")
-FACE_MODELS = ("exact", "volume")
-#: Weight of a sphere's signal: each sphere once (the paper's satellites), or by its volume.
-WEIGHT_MODELS = ("sphere", "volume")
-#: The paper's satellite count per sphere.
-DEFAULT_SATELLITES = 3500
 
 # Particle-samples per chunk of the exact method, and complex values per chunk
 # of the satellite method: bounds memory to a few tens of MB.
@@ -222,11 +223,13 @@ def simulate(trajectories: Trajectories, sequence: Sequence | None = None, case:
     def z_range() -> tuple[float, float]:
         return particle_z_range(traj.position)
 
-    plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, sequence, case, method,
-                           n_satellites, voxel_size, roi, snr, gen, z_range=z_range,
-                           quad_nodes=quad_nodes, quad_tol=quad_tol, omega_model=omega_model,
-                           time_model=time_model, faces=faces, weights=weights,
-                           store_samples=store_samples)
+    options = SimulationOptions(
+        sequence=sequence, case=case, method=method, n_satellites=n_satellites,
+        voxel_size=voxel_size, roi=roi, snr=snr, quad_nodes=quad_nodes, quad_tol=quad_tol,
+        omega_model=omega_model, time_model=time_model, faces=faces, weights=weights,
+        store_samples=store_samples)
+    plan = plan_simulation(traj.geometry, traj.radius, traj.n_sample, options, gen,
+                           z_range=z_range)
     return finalise(simulate_partial(traj, plan, progress=progress), plan, gen)
 
 
@@ -295,14 +298,8 @@ class SimulationPartial:
 
 
 def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
-                    sequence: Sequence | None = None, case: str = "both", method: str = "exact",
-                    n_satellites: int = DEFAULT_SATELLITES,
-                    voxel_size: float = DEFAULT_VOXEL_SIZE, roi: ROI | str | None = None,
-                    snr: float | None = None, rng=None, *, z_range=None,
-                    quad_nodes: int | None = None, quad_tol: float = DEFAULT_QUAD_TOL,
-                    omega_model: str = "mean", time_model: str = "continuous",
-                    faces: str = "exact", weights: str = "sphere",
-                    store_samples: bool = False) -> SimulationPlan:
+                    options: SimulationOptions | None = None, rng=None, *,
+                    z_range=None) -> SimulationPlan:
     """Validate the settings of a simulation and fix what all its chunks share.
 
     Parameters
@@ -313,16 +310,16 @@ def plan_simulation(geometry: Geometry, radius: np.ndarray, n_sample: int,
         Radii of all particles, m.
     n_sample : int
         Samples in the whole data set (recorded in the output).
+    options : SimulationOptions, optional
+        The settings (the keywords of :func:`simulate`); default ``SimulationOptions()``.
+        Checked here (:meth:`SimulationOptions.checked`) unless already checked.
+    rng : numpy.random.Generator or int or None
+        ``method="satellites"``: one 128-bit key for the satellite streams is drawn from it.
+        Pass the same Generator to :func:`finalise` for the noise (:func:`simulate` does).
     z_range : (float, float) or callable returning one
         Extent of the particle centres along z over all samples and frames, m (the default
         paper-bar centre is its middle). Evaluated only when ``roi`` is not an ROI, where it
         is required.
-    rng : numpy.random.Generator or int or None
-        ``method="satellites"``: one 128-bit key for the satellite streams is drawn from it.
-        Pass the same Generator to :func:`finalise` for the noise (:func:`simulate` does).
-    sequence, case, method, n_satellites, voxel_size, roi, snr, quad_nodes, quad_tol, \
-omega_model, time_model, faces, weights, store_samples
-        As in :func:`simulate`.
 
     Returns
     -------
@@ -339,46 +336,28 @@ omega_model, time_model, faces, weights, store_samples
     if radius.ndim != 1 or radius.size == 0 or not np.all(np.isfinite(radius) & (radius > 0)):
         raise InputError("radius", f"shape {radius.shape}", "positive finite radii (m), 1-D")
     number("n_sample", n_sample, positive=True, integer=True)
-    seq = Sequence.bipolar() if sequence is None else sequence
-    if not isinstance(seq, Sequence):
-        raise InputError("sequence", type(seq).__name__, "a granmri_core.Sequence")
-    cases = _check_case(case)
-    choice("method", method, METHODS)
-    choice("omega_model", omega_model, OMEGA_MODELS)
-    choice("time_model", time_model, TIME_MODELS)
-    choice("faces", faces, FACE_MODELS)
-    if method == "satellites":
-        number("n_satellites", n_satellites, positive=True, integer=True)
-    even = "an even positive integer (None: automatic)"
-    nodes = number("quad_nodes", quad_nodes, positive=True, integer=True, allow_none=True,
-                   expected=even)
-    if nodes is not None and nodes % 2:
-        raise InputError("quad_nodes", quad_nodes, even)
-    number("snr", snr, positive=True, allow_none=True,
-           expected="a finite positive signal-to-noise ratio")
-    choice("weights", weights, WEIGHT_MODELS)
-    if not isinstance(store_samples, (bool, np.bool_)):
-        raise InputError("store_samples", store_samples, "True or False")
-    if weights == "volume" and method != "exact":
-        raise InputError("weights", weights, "'sphere' with method='satellites' ('volume' needs "
-                         "the exact method)")
-    nodes_for(0.0, quad_tol)  # validates quad_tol
-    roi_ = _resolve_roi(geometry, roi, voxel_size, z_range)
-    mags, inverse, negative = _amplitude_map(seq.amplitudes)
-    discrete = method == "satellites" or time_model == "paper"
-    ctx = _Context(seq, roi_, mags, cases, quad_nodes, quad_tol, omega_model,
-                   int(n_satellites) if method == "satellites" else 0, discrete, faces,
-                   weights, float(np.mean(radius)))
+    if options is None:
+        options = SimulationOptions()
+    elif not isinstance(options, SimulationOptions):
+        raise InputError("options", type(options).__name__, "a SimulationOptions or None")
+    o = options.checked()
+    method = o.method
+    roi_ = o.region(geometry, z_range)
+    mags, inverse, negative = _amplitude_map(o.resolved_sequence.amplitudes)
+    discrete = method == "satellites" or o.time_model == "paper"
+    ctx = _Context(o.resolved_sequence, roi_, mags, o.cases, o.quad_nodes, o.quad_tol,
+                   o.omega_model, int(o.n_satellites) if method == "satellites" else 0, discrete,
+                   o.faces, o.weights, float(np.mean(radius)))
     key = None
     if method == "satellites":
         key = np.random.default_rng(rng).integers(0, np.iinfo(np.uint64).max, size=2,
                                                   dtype=np.uint64, endpoint=True)
-    return SimulationPlan(ctx=ctx, case=case, method=method,
-                          snr=None if snr is None else float(snr), pad=_pad(radius, roi_),
+    return SimulationPlan(ctx=ctx, case=o.case, method=method,
+                          snr=None if o.snr is None else float(o.snr), pad=_pad(radius, roi_),
                           max_radius=float(radius.max()), inverse=inverse, negative=negative,
                           n_sample=int(n_sample), n_particle=int(radius.size),
                           mean_radius=float(np.mean(radius)), satellite_key=key,
-                          store_samples=bool(store_samples))
+                          store_samples=bool(o.store_samples))
 
 
 def simulate_partial(trajectories: Trajectories, plan: SimulationPlan, *, sample_offset: int = 0,
@@ -584,25 +563,6 @@ def _check_trajectories(traj) -> Trajectories:
         raise InputError("trajectories", type(traj).__name__, "a granmri_core.Trajectories")
     traj.validate()
     return traj
-
-
-def _check_case(case: str) -> tuple[str, ...]:
-    return CASES if choice("case", case, CASES + ("all",)) == "all" else (case,)
-
-
-def _resolve_roi(geometry: Geometry, roi, voxel_size: float, z_range) -> ROI:
-    if isinstance(roi, ROI):
-        if roi.geometry != geometry:
-            raise InputError("roi", roi.kind, "an ROI built for the trajectories' geometry")
-        return roi
-    if roi is not None and not isinstance(roi, str):
-        raise InputError("roi", roi, "an ROI, 'paper', 'annulus', 'box' or None")
-    number("voxel_size", voxel_size, expected="a positive voxel size in m")
-    z_range = z_range() if callable(z_range) else z_range
-    if z_range is None or len(z_range) != 2 or not all(map(is_number, z_range)):
-        raise InputError("z_range", z_range, "the particles' (min, max) z in m (or an ROI)")
-    return make_roi(geometry, roi, float(voxel_size),
-                    z_range=(float(z_range[0]), float(z_range[1])))
 
 
 def _amplitude_map(amplitudes: np.ndarray):

@@ -179,14 +179,20 @@ def test_jackknife_error_matches_the_sampling_variance_of_a_gaussian_ensemble():
 
 
 def test_chunked_and_particle_split_sums_merge_exactly():
-    from granmri_core.dem.average import average_partial, finalise, merge, plan_average
+    from granmri_core.dem.average import (
+        AverageOptions,
+        average_partial,
+        finalise,
+        merge,
+        plan_average,
+    )
 
     rng = np.random.default_rng(6)
     traj = _gaussian_bed(rng, 120, 5, 0.01)
     traj.omega[...] = rng.normal(0, 30.0, traj.omega.shape)
     region = make_roi(BOX, "box", 0.5e-3)
     whole = average(traj, region, progress=False)
-    plan = plan_average(BOX, traj.radius, (0.0, 4e-3), roi=region)
+    plan = plan_average(BOX, traj.radius, (0.0, 4e-3), AverageOptions(roi=region))
     parts = []
     for s in range(0, 5, 2):  # samples in chunks, each split into two particle chunks
         for lo, hi in ((0, 70), (70, 120)):
