@@ -46,7 +46,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..scale import average_file
+    from ..dem.settings import AverageOptions
+    from ..scale import ChunkOptions, run_average
 
     check_output(args.output, [args.trajectories], sidecar=True)
     sequence = None
@@ -55,12 +56,13 @@ def run(args) -> int:
 
         sequence = Sequence.bipolar(delta=1e-3 if args.delta_ms is None else args.delta_ms * MM,
                                     Delta=3.5e-3 if args.Delta_ms is None else args.Delta_ms * MM)
-    profile = average_file(args.trajectories, roi=args.roi, voxel_size=args.voxel_mm * MM,
-                           include_fixed=args.include_fixed,
-                           z_center=None if args.z_center_mm is None else args.z_center_mm * MM,
-                           height=None if args.height_mm is None else args.height_mm * MM,
-                           sequence=sequence, omega_model=args.omega_model,
-                           spin_weights=args.spin_weights, **scale_options(args))
+    options = AverageOptions(roi=args.roi, voxel_size=args.voxel_mm * MM,
+                             include_fixed=args.include_fixed,
+                             z_center=None if args.z_center_mm is None else args.z_center_mm * MM,
+                             height=None if args.height_mm is None else args.height_mm * MM,
+                             sequence=sequence, omega_model=args.omega_model,
+                             spin_weights=args.spin_weights)
+    profile = run_average(args.trajectories, options, ChunkOptions(**scale_options(args)))
     path = profile.to_csv(args.output, finite_only=args.finite_only)
     n_ok = int(sum(f == "ok" for f in profile.flag))
     print(f"wrote {path} (+ .json): {profile.n_voxel} voxels ({n_ok} ok), "
