@@ -9,6 +9,7 @@ the direct average (sphere-box overlaps) against the simulated s0 (ball-slab-bar
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import socket
@@ -23,6 +24,7 @@ import pytest
 
 from granmri_core.cli import main
 from granmri_core.dem.average import average
+from granmri_core.dem.settings import AverageOptions
 from granmri_core.errors import InputError
 from granmri_core.formats.hdf5 import (
     Geometry,
@@ -33,8 +35,16 @@ from granmri_core.formats.hdf5 import (
     write_trajectories,
 )
 from granmri_core.geometry.roi import make_roi, voxel_volumes
-from granmri_core.scale import average_file, chunk_grid, simulate_file
+from granmri_core.scale import (
+    ChunkOptions,
+    average_file,
+    chunk_grid,
+    run_average,
+    run_simulation,
+    simulate_file,
+)
 from granmri_core.simulation.sequence import Sequence
+from granmri_core.simulation.settings import SimulationOptions
 from granmri_core.simulation.simulate import simulate
 
 COUETTE = Geometry("couette", inner_radius=0.016, outer_radius=0.02365)
@@ -299,6 +309,65 @@ def test_average_file_bad_arguments(scene):
     np.testing.assert_array_equal(part.position, whole.position[1:2, :, 10:20])
     np.testing.assert_array_equal(part.radius, whole.radius[10:20])
     np.testing.assert_array_equal(part.fixed, whole.fixed[10:20])
+
+
+def test_chunk_options_is_a_frozen_record_checked_once():
+    c = ChunkOptions(chunk_samples=3.0, chunk_bytes=2**20)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        c.chunk_samples = 4
+    checked = c.checked()
+    assert checked.chunk_samples == 3 and type(checked.chunk_samples) is int
+    assert checked.checked() is checked and c.chunk_samples == 3.0  # c itself is unchanged
+    assert checked == ChunkOptions(chunk_samples=3, chunk_bytes=2**20)
+    info = {"n_sample": 10, "n_frame": 46, "n_particle": 1000, "has_velocity": False}
+    assert c.grid(info) == chunk_grid(info, chunk_samples=3, chunk_bytes=2**20)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"chunk_samples": 0}, "chunk_samples"), ({"chunk_particles": 2.5}, "chunk_particles"),
+    ({"chunk_bytes": -1}, "chunk_bytes"), ({"scheduler": "bogus"}, "scheduler"),
+    ({"scheduler": " "}, "scheduler"), ({"scheduler": "threads", "client": object()}, "scheduler"),
+    ({"n_workers": 0}, "n_workers"), ({"connect_timeout": 0.0}, "connect_timeout"),
+])
+def test_chunk_options_checked_refuses(kwargs, match):
+    with pytest.raises(InputError, match=match):
+        ChunkOptions(**kwargs).checked()
+
+
+def test_records_are_checked_before_the_file_is_opened(tmp_path, scene):
+    missing = tmp_path / "missing.h5"
+    with pytest.raises(InputError, match="method"):
+        run_simulation(missing, SimulationOptions(method="magic"))
+    with pytest.raises(InputError, match="chunk_samples"):
+        run_average(missing, None, ChunkOptions(chunk_samples=0))
+    with pytest.raises(InputError, match="tol"):
+        run_average(missing, AverageOptions(tol=1.0))
+    with pytest.raises(InputError, match="options"):
+        run_simulation(scene, {"case": "all"})
+    with pytest.raises(InputError, match="chunking"):
+        run_average(scene, None, {"chunk_samples": 1})
+    with pytest.raises(InputError, match="roi"):  # against the file's geometry, before chunks
+        run_average(scene, AverageOptions(roi="box"))
+
+
+def test_the_record_path_equals_the_keywords(scene):
+    chunking = ChunkOptions(chunk_samples=1, chunk_particles=64, progress=False)
+    got = run_simulation(scene, SimulationOptions(case="all", snr=20.0, faces="volume"),
+                         chunking, rng=3)
+    want = simulate_file(scene, case="all", snr=20.0, faces="volume", rng=3, chunk_samples=1,
+                         chunk_particles=64, progress=False)
+    assert got.keys() == want.keys()
+    for case, sig in want.items():
+        np.testing.assert_array_equal(got[case].signal, sig.signal)
+        np.testing.assert_array_equal(got[case].s0, sig.s0)
+        np.testing.assert_equal(got[case].attrs, sig.attrs)
+    got = run_average(scene, AverageOptions(roi="annulus", include_fixed=True),
+                      ChunkOptions(chunk_particles=60, progress=False))
+    want = average_file(scene, roi="annulus", include_fixed=True, chunk_particles=60,
+                        progress=False)
+    _same_profiles(got, want)
+    np.testing.assert_array_equal(got.kappa2, want.kappa2)
+    np.testing.assert_equal(got.settings, want.settings)
 
 
 def test_without_dask_the_core_imports_and_a_scheduler_is_refused(scene, monkeypatch):
