@@ -362,9 +362,9 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
                                [fits_exact[o + 1].k2_err for o in ORDERS], np.nan)
             own = np.maximum(shift2 - OWN_SHIFT_SIGMA**2 * np.maximum(nxt_e1**2 - stat_e**2, 0.0),
                              0.0)
-            pool = np.select([order == o for o in ORDERS],
-                             [pooled_t2[o][rows, index] for o in ORDERS], np.nan)
-            shift2 = np.fmax(pool, own)
+            pool_t2 = np.select([order == o for o in ORDERS],
+                                [pooled_t2[o][rows, index] for o in ORDERS], np.nan)
+            shift2 = np.fmax(pool_t2, own)
         trunc_e = np.where(nxt_ok, np.sqrt(shift2), 0.0)
     k2, stat_e, trunc_e, tail = _aitken(fits_exact, order, k2, stat_e, trunc_e, n_sigma)
     tot_e = np.sqrt(stat_e**2 + trunc_e**2)
@@ -383,6 +383,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     kurt, kurt_e = excess_kurtosis(kf.k2, kf.k2_err, kf.k4, kf.k4_err, kf.cov24)
     with np.errstate(invalid="ignore", divide="ignore"):
         kurt_e = np.sqrt(kurt_e**2 + np.where(np.isfinite(shift4), shift4, 0.0) ** 2 / kf.k2**4)
+    kurt, kurt_e = _kurtosis_higher_order(p, y[rows, kwin], masks[kwin] * weight, fits, kurt,
+                                          kurt_e, kwin, rows, s, order, pool)
     # first cumulant: the line unless the cubic term moves it beyond its noise; weights from
     # the fitted attenuation (a measured |S| as weight would favour upward noise)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -485,3 +487,32 @@ def _pooled(d, var, half):
         var_mean = (c_v[hi] - c_v[lo]) / cnt**2
     mean = np.where(cnt > 0, mean, np.nan)
     return mean, np.where(cnt > 0, var_mean, np.nan)
+
+
+def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, pool=4):
+    """Excess kurtosis from the order-4 fit (k6, k8 as nuisance) where k2 needed k4.
+
+    k4 converges over orders far more slowly than k2 (measured on lognormal agitation, log-sd
+    1, noise-free: k4/k2^2 = 3.2 / 4.5 / 4.9 at orders 2 / 3 / 4 against the exact 5.15), and
+    a window where order 3 does not move k4 beyond its noise still leaves the order-2 value
+    low by several of its standard errors (z -3 ... -6 at log-sd >= 1). Where the k2 rule
+    chose order >= 2 (the voxel shows kurtosis), the order-2 value is corrected by the mean
+    shift to the order-4 fit (k6, k8 as nuisance) over the ``pool`` neighbouring voxels, the
+    noise of that mean added to its error (``pool=0``: the voxel's own order-4 value and
+    error, honest but ~2x wider); where it chose order 1 (no kurtosis seen), the order-2 value
+    and its error stand (then calibrated, z sd 0.8-1.0).
+    """
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        start3 = fits[3]["theta"][rows, kwin]
+        start = np.pad(np.where(np.isfinite(start3), start3, 0.0), ((0, 0), (0, 1)))
+        kf4 = fit_even(p, y, w, 4, start=start, scale=s, iterations=6)
+        k4_, k4_e = excess_kurtosis(kf4.k2, kf4.k2_err, kf4.k4, kf4.k4_err, kf4.cov24)
+    hi = (order >= 2) & kf4.ok & (kf4.dof >= 1) & np.isfinite(k4_) & np.isfinite(k4_e)
+    if not pool:
+        return np.where(hi, k4_, kurt), np.where(hi, k4_e, kurt_e)
+    with np.errstate(invalid="ignore"):
+        shift = np.where(hi, k4_ - kurt, np.nan)
+        shift_bar, var_bar = _pooled(shift, np.maximum(k4_e**2 - kurt_e**2, 0.0), pool)
+        use = hi & np.isfinite(shift_bar) & np.isfinite(var_bar)
+        return (np.where(use, kurt + shift_bar, kurt),
+                np.where(use, np.sqrt(kurt_e**2 + var_bar), kurt_e))
