@@ -496,11 +496,13 @@ def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, po
     1, noise-free: k4/k2^2 = 3.2 / 4.5 / 4.9 at orders 2 / 3 / 4 against the exact 5.15), and
     a window where order 3 does not move k4 beyond its noise still leaves the order-2 value
     low by several of its standard errors (z -3 ... -6 at log-sd >= 1). Where the k2 rule
-    chose order >= 2 (the voxel shows kurtosis), the order-2 value is corrected by the mean
-    shift to the order-4 fit (k6, k8 as nuisance) over the ``pool`` neighbouring voxels, the
-    noise of that mean added to its error (``pool=0``: the voxel's own order-4 value and
-    error, honest but ~2x wider); where it chose order 1 (no kurtosis seen), the order-2 value
-    and its error stand (then calibrated, z sd 0.8-1.0).
+    chose order >= 2 (the voxel shows kurtosis), the mean shift from the order-2 to the
+    order-4 fit (k6, k8 as nuisance) over the ``pool`` neighbouring voxels corrects the
+    order-2 value where it exceeds 2 of its standard errors (the noise of that mean added to
+    the error), and is added to the error as the truncation part where it does not
+    (``pool=0``: the voxel's own order-4 value and error, honest but ~2x wider); where it
+    chose order 1 (no kurtosis seen), the order-2 value and its error stand (then
+    calibrated, z sd 0.8-1.0).
     """
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         start3 = fits[3]["theta"][rows, kwin]
@@ -514,5 +516,10 @@ def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, po
         shift = np.where(hi, k4_ - kurt, np.nan)
         shift_bar, var_bar = _pooled(shift, np.maximum(k4_e**2 - kurt_e**2, 0.0), pool)
         use = hi & np.isfinite(shift_bar) & np.isfinite(var_bar)
-        return (np.where(use, kurt + shift_bar, kurt),
-                np.where(use, np.sqrt(kurt_e**2 + var_bar), kurt_e))
+        significant = use & (np.abs(shift_bar) > 2.0 * np.sqrt(var_bar))
+        # a significant mean shift corrects the value (its noise in the error); one within
+        # the noise is the size of the truncation error of the order-2 value
+        value = np.where(significant, kurt + shift_bar, kurt)
+        err = np.where(significant, np.sqrt(kurt_e**2 + var_bar),
+                       np.where(use, np.sqrt(kurt_e**2 + shift_bar**2), kurt_e))
+        return value, err
