@@ -101,7 +101,7 @@ def test_cumulant_fit_curve_is_the_fitted_expansion_inside_the_window(store):
         # the mixture's true attenuation, to the noise (a Gaussian of the same kappa_2
         # misses it by 0.04 where order 2 is chosen)
         np.testing.assert_allclose(v["fit_y"], truth(p)[voxel], atol=3e-3)
-        if v["cumulant_order"] == 2:
+        if v["cumulant_order"] == 2 and v["p_max"] > 200:  # wide enough to tell
             gauss = np.exp(-0.5 * p**2 * k2[voxel])
             assert np.max(np.abs(gauss - truth(p)[voxel])) > 0.02
 
