@@ -100,8 +100,10 @@ def test_cumulant_fit_curve_is_the_fitted_expansion_inside_the_window(store):
         assert p.min() == pytest.approx(-v["p_max"]) and p.max() == pytest.approx(v["p_max"])
         # the mixture's true attenuation, to the noise (a Gaussian of the same kappa_2
         # misses it by 0.04 where order 2 is chosen)
-        np.testing.assert_allclose(v["fit_y"], truth(p)[voxel], atol=3e-3)
-        if v["cumulant_order"] == 2 and v["p_max"] > 200:  # wide enough to tell
+        # (4e-3: order 3 draws k2 with the geometric tail and the kurtosis with the
+        # neighbourhood's higher-order correction, not the order-2 fit's own k4)
+        np.testing.assert_allclose(v["fit_y"], truth(p)[voxel], atol=4e-3)
+        if v["cumulant_order"] == 2 and truth(p)[voxel].min() < 0.6:  # attenuated enough
             gauss = np.exp(-0.5 * p**2 * k2[voxel])
             assert np.max(np.abs(gauss - truth(p)[voxel])) > 0.02
 
