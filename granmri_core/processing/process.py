@@ -196,25 +196,15 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         settings = _settings(sig, cfg, prep, radius_source, trans)
         settings["_position"] = sig.position
 
-        trans_v = trans_err = covered = t_res = t_prep = None
-        if isinstance(trans, PFGSignal):
-            _check_same_grid(sig, trans, _source_of(translational))
-            t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
-                                    s0_points=s0_points)
-            t_cfg = dataclasses.replace(cfg, model="gaussian" if model == "rotation" else model,
-                                        v_mode="free", noise_dof=t_prep.noise_dof)
-            t_res = _analyse(t_prep, t_cfg)
-            trans_v, trans_err = t_res.variance, t_res.variance_err
-            covered = np.isfinite(trans_v)
-        elif isinstance(trans, TranslationalProfile):
-            trans_v, trans_err, covered = interpolate_translational(trans, sig.position)
-
-        res = _analyse(prep, cfg, prior=(trans_v, trans_err) if v_mode == "prior" else None)
-        kappa = dwdu = None
+        tin = _translational_input(sig, trans, _source_of(translational), cfg, min_snr,
+                                   s0_points)
+        res = _analyse(prep, cfg, prior=(tin.variance, tin.err) if v_mode == "prior" else None)
         if v_mode == "prior":
             # the model-free second cumulant of the same signal: the check of the Rot shape
-            kappa = _analyse(prep, dataclasses.replace(cfg, model="cumulant", v_mode="free"))
-            dwdu = _omega_sensitivity(prep, cfg, res, trans_v, trans_err)
+            tin = dataclasses.replace(
+                tin, kappa=_analyse(prep, dataclasses.replace(cfg, model="cumulant",
+                                                              v_mode="free")),
+                dwdu=_omega_sensitivity(prep, cfg, res, tin.variance, tin.err))
         flags = res.flags
         s0 = prep.s0.copy()
         if prep.s0_method.startswith("parabola"):
@@ -226,8 +216,6 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             res.amplitude = np.where(good, 1.0, a)
             settings["s0_method"] += ("; then multiplied by the fitted amplitude (the model's "
                                       "extrapolation to p = 0)")
-        tin = _Translational(source=trans, variance=trans_v, err=trans_err, covered=covered,
-                             prep=t_prep, res=t_res, kappa=kappa, dwdu=dwdu)
         extra = _decompose(cfg, prep, res, tin, flags, settings)
         settings.pop("_position")
     return Profile(
@@ -701,6 +689,23 @@ class _Translational:
     res: VoxelFit | None = None
     kappa: VoxelFit | None = None
     dwdu: np.ndarray | None = None
+
+
+def _translational_input(sig, trans, source, cfg, min_snr, s0_points) -> _Translational:
+    """The translational reference on the signal's voxels: analysed signal or interpolated CSV."""
+    if isinstance(trans, PFGSignal):
+        _check_same_grid(sig, trans, source)
+        t_prep = prepare_signal(trans.p, trans.signal, s0=trans.s0, min_snr=min_snr,
+                                s0_points=s0_points)
+        t_cfg = dataclasses.replace(cfg, model="gaussian" if cfg.model == "rotation"
+                                    else cfg.model, v_mode="free", noise_dof=t_prep.noise_dof)
+        t_res = _analyse(t_prep, t_cfg)
+        return _Translational(source=trans, variance=t_res.variance, err=t_res.variance_err,
+                              covered=np.isfinite(t_res.variance), prep=t_prep, res=t_res)
+    if isinstance(trans, TranslationalProfile):
+        value, err, covered = interpolate_translational(trans, sig.position)
+        return _Translational(source=trans, variance=value, err=err, covered=covered)
+    return _Translational()
 
 
 def _decompose(cfg, prep, res: VoxelFit, tin: _Translational, flags, settings) -> dict:
