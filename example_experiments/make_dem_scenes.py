@@ -57,7 +57,14 @@ for _d in (0.44e-3, 0.60e-3):
         for _mu in (0.1, 0.5):
             _name = f"d{round(_d * 1e5):03d}_U{round(_u * 1e3)}_mu{int(round(_mu * 10)):02d}"
             SCENES[_name] = {"d": _d, "vwall": _u, "mu": _mu, **_FRICTION[_mu], **_DIAMETER[_d]}
+# Rolling-friction grid (the paper's Fig. 13: mu_R = 0 / 0.05 / 0.5) on the d060 scene; mu_R = 0 is
+# d060_U41_mu05 itself. Suffix _murNNN = mu_R x 100.
+ROLLING = {"kroll": 100.0, "groll": 1e-3}
+for _base in ("d060_U41_mu05",):
+    for _mur in (0.05, 0.5):
+        SCENES[f"{_base}_mur{round(_mur * 100):03d}"] = {**SCENES[_base], "mur": _mur, **ROLLING}
 REQUIRED = ("d060_U41_mu05", "d044_U17_mu01")
+ROLLING_GRID = ("d060_U41_mu05_mur005", "d060_U41_mu05_mur050")
 
 # Parameters common to all scenes (names are the LAMMPS -var names of couette_scene.in).
 COMMON = {
@@ -86,6 +93,9 @@ PARAM_DOC = {
     "wevery": "window repeat interval (s)", "wlen": "window length (s)",
     "dout": "frame interval inside a window (s)", "seed": "random seed",
     "thevery": "thermo output interval (s)",
+    "mur": "rolling friction coefficient mu_R (pair granular 'rolling sds'); absent = 0",
+    "kroll": "rolling spring stiffness k_R (N/m), ~ the Mindlin k_t of a 400 Pa contact",
+    "groll": "rolling damping gamma_R (N s/m)",
 }
 
 
@@ -265,7 +275,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", action="append", default=None,
-                    help=f"scene name (repeatable), 'required' or 'all'; "
+                    help="scene name (repeatable), 'required', 'rolling' (the mu_R grid) or "
+                         f"'all'; "
                          f"known: {', '.join(SCENES)}")
     ap.add_argument("--out", default="/work/dem_runs", help="output root (outside the repository)")
     ap.add_argument("--np", type=int, default=2, help="MPI ranks")
@@ -287,7 +298,8 @@ def main(argv=None) -> int:
     names = args.scene or ["required"]
     todo = []
     for n in names:
-        todo += list(REQUIRED) if n == "required" else list(SCENES) if n == "all" else [n]
+        todo += (list(REQUIRED) if n == "required" else list(ROLLING_GRID) if n == "rolling"
+                 else list(SCENES) if n == "all" else [n])
     for n in todo:
         if n not in SCENES:
             ap.error(f"unknown scene {n!r}")

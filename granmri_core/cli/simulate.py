@@ -73,6 +73,11 @@ def register(subparsers) -> None:
     parser.add_argument("--quad-nodes", metavar="M", default=None,
                         help="exact method: fixed even Gauss-Legendre node count of the "
                         "ball-slab integrals (default: automatic per sphere, error < 1e-10)")
+    parser.add_argument("--like", metavar="EXPERIMENT.h5", default=None,
+                        help="simulate on this signal file's acquisition: its p values, "
+                        "waveform (delta, Delta), voxel positions and size and ROI (replaces "
+                        "--delta-ms, --Delta-ms, --g-max, --steps, --voxel-mm; --roi only for "
+                        "a file that records none); recorded in the output attrs")
     add_scale_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -139,10 +144,17 @@ def run(args) -> int:
                            Delta=_number("--Delta-ms", args.Delta_ms) * MS,
                            g_max=_number("--g-max", args.g_max),
                            n_steps=_number("--steps", args.steps, integer=True))
+    roi = args.roi
+    if args.like is not None:
+        from ..simulation.like import acquisition_like_files
+
+        for path in targets.values():
+            check_output(path, [args.like])
+        seq, roi = acquisition_like_files(args.like, args.trajectories, roi=args.roi)
     store = not args.no_samples and trajectory_info(args.trajectories)["n_sample"] >= 2
     # chunk by chunk from the file (serially or on Dask): it never has to fit in memory
     result = simulate_file(args.trajectories, seq, case=args.case, method=args.method,
-                           n_satellites=n_sat, voxel_size=voxel_mm * MM, roi=args.roi,
+                           n_satellites=n_sat, voxel_size=voxel_mm * MM, roi=roi,
                            snr=snr, rng=seed, quad_nodes=quad, omega_model=args.omega_model,
                            time_model=args.time_model, faces=args.faces, weights=args.weights,
                            store_samples=store, **scale_options(args))
@@ -151,6 +163,10 @@ def run(args) -> int:
         sig.attrs["trajectory_file"] = str(args.trajectories)
         if seed is not None:
             sig.attrs["seed"] = seed
+        if args.like is not None:
+            from ..simulation.like import like_attrs
+
+            sig.attrs.update(like_attrs(args.like, roi))
     # --case all: the three files are one set, all replaced or none (like CSV + sidecar)
     with atomic_paths(*targets.values()) as temps:
         for case, tmp in zip(targets, temps, strict=True):
