@@ -5,6 +5,7 @@ processing of measured signals, simulated acquisition from DEM trajectories
 and direct averaging of DEM data.
 """
 
+from .compare import Comparison, compare
 from .dem.average import DEMProfile, average
 from .dem.dump import import_dump, read_dump
 from .errors import FileFormatError, GranmriError, InputError
@@ -35,6 +36,8 @@ from .simulation.simulate import simulate
 from .simulation.synth import idealised_scene
 
 __all__ = [
+    "compare",
+    "Comparison",
     "process",
     "Profile",
     "read_profile_csv",

@@ -32,6 +32,7 @@ _COMMAND_MODULES = (
     "simulate",
     "synth",
     "average",
+    "compare",
     "import_dump",
     "import_signal",
     "serve",

@@ -48,7 +48,7 @@ __all__ = [
 FLAG_SEPARATOR = ";"
 # Separators of files written before there was one: read, never written.
 _LEGACY_SEPARATORS = ("|",)
-_KINDS = ("float", "int", "flag")
+_KINDS = ("float", "int", "flag", "text")
 
 
 @dataclass(frozen=True)
@@ -68,9 +68,9 @@ class Column:
         The CSV unit in words (``""`` for dimensionless, counts and flags).
     description : str
         What the column holds (recorded in sidecars that describe their columns).
-    kind : {"float", "int", "flag"}
+    kind : {"float", "int", "flag", "text"}
         ``int`` columns are written as integers; ``flag`` columns hold flag names joined by
-        :data:`FLAG_SEPARATOR`.
+        :data:`FLAG_SEPARATOR`; ``text`` columns hold free text (names), read back as str.
     optional : bool
         Left out when the attribute is ``None``; readers do not require it.
     """
@@ -318,6 +318,8 @@ def read_table(path: str | os.PathLike, columns: Sequence[Column], *,
             continue
         if col.kind == "flag":
             table[col.name] = [FLAG_SEPARATOR.join(split_flags(f)) for f in table[col.name]]
+        elif col.kind == "text":
+            table[col.name] = [str(v) for v in table[col.name]]
         else:
             table[col.name] = column_values(table, col.name, src, kind=col.kind)
     return table, read_sidecar(path)
