@@ -276,7 +276,7 @@ class Comparison:
 
         qs = [q for q in QUANTITIES if any(q in s.scores for s in self.scenes)]
         fig, axes = plt.subplots(2, len(qs), figsize=(4.6 * len(qs), 7.2), squeeze=False,
-                                 sharex=True, constrained_layout=True)
+                                 sharex=True)
         x = self.position / MM
         for j, q in enumerate(qs):
             _, _, factor, unit, meaning = QUANTITIES[q]
@@ -316,7 +316,8 @@ class Comparison:
             bottom.set_ylim(-min(ymax, 50) * 1.1, min(ymax, 50) * 1.1)
         fig.suptitle(f"{Path(self.experiment_file).name}: like-with-like simulations of "
                      f"{len(self.scenes)} scene(s); grey band ±{OUTLIER_SIGMA:g}σ")
-        fig.savefig(path, dpi=100, format="png")
+        fig.tight_layout(rect=(0, 0, 1, 0.96))
+        fig.savefig(path, dpi=90, format="png")
         plt.close(fig)
         return Path(path)
 
