@@ -12,4 +12,5 @@ from __future__ import annotations
 __all__ = ["TOPICS"]
 
 #: Benchmark topics in report order; a topic runs only if its module exists.
-TOPICS = ("models", "processing", "accuracy", "simulate", "average", "io", "app", "scale")
+TOPICS = ("models", "processing", "accuracy", "simulate", "average", "io", "app", "scale",
+          "compare")

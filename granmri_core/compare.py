@@ -145,8 +145,8 @@ class SceneComparison:
     experiment : Profile
         The experiment processed with the same settings (and, for <omega^2>, this scene's
         translational part unless an independent one was given).
-    dem : DEMProfile
-        The scene's direct averages on the same ROI and sequence.
+    dem : DEMProfile or None
+        The scene's direct averages on the same ROI and sequence (None: ``decompose=False``).
     timings_s : mapping of str to float
         ``simulate``, ``average``, ``process`` wall times.
     """
@@ -538,7 +538,8 @@ def compare(experiment: PFGSignal | str | os.PathLike, scenes: Sequence[str | os
     translational : TranslationalProfile, PFGSignal or path, optional
         An independent translational measurement for the experiment; <omega^2> is then ranked.
     decompose : bool
-        Score <omega^2> (needs the scenes' spin-resolved averages).
+        Average each scene directly and score <omega^2> (needs the spin-resolved averages);
+        ``False`` skips the averages.
     process_options : mapping, optional
         Keyword arguments of :func:`granmri_core.process`, used for both sides (not
         ``translational``).
@@ -652,8 +653,9 @@ def _one_scene(exp: PFGSignal, src: str, name: str, path: Path, roi_kind, transl
     sim.attrs.update(like_attrs(None if src == "in memory" else src, roi))
     timings["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    # the direct average serves the decomposition (the scene's translational part) only
     dem = average_file(path, roi=roi, sequence=seq, spin_weights=weights,
-                       chunk_samples=chunk_samples, progress=False)
+                       chunk_samples=chunk_samples, progress=False) if decompose else None
     timings["average"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     scene_trans = translational_from_dem(dem) if decompose else None
