@@ -91,10 +91,10 @@ def _trim(traj: Trajectories, n_sample: int) -> Trajectories:
                         fixed=None if traj.fixed is None else traj.fixed[keep], attrs=attrs)
 
 
-def _write_trimmed(traj: Trajectories, path: Path) -> int:
+def _write_trimmed(traj: Trajectories, path: Path, budget: int = TRIM_BUDGET_BYTES) -> int:
     for n_sample in range(traj.n_sample, 0, -1):
         write_trajectories(path, _trim(traj, n_sample))
-        if path.stat().st_size <= TRIM_BUDGET_BYTES:
+        if path.stat().st_size <= budget:
             return n_sample
     raise RuntimeError("cannot trim the trajectory file below the size budget")
 
@@ -103,7 +103,8 @@ def _experiment_sequence() -> Sequence:
     return Sequence.bipolar(delta=1 * MS, Delta=3 * MS, g_max=0.34, n_steps=64)
 
 
-def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
+def build_scene(runs: Path, scene: str, out_root: Path, seed: int,
+                trim_budget: int = TRIM_BUDGET_BYTES) -> dict:
     scene_dir = runs / scene
     dem_prov = json.loads((scene_dir / "provenance.json").read_text())
     out = out_root / scene
@@ -143,7 +144,7 @@ def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
     exp.attrs.pop("case", None)
     write_signal(out / "experiment.h5", exp)
 
-    n_trim = _write_trimmed(traj, out / "trajectories_trimmed.h5")
+    n_trim = _write_trimmed(traj, out / "trajectories_trimmed.h5", trim_budget)
 
     t0 = time.perf_counter()
     fits = {"experiment": process(exp)}
@@ -159,8 +160,11 @@ def build_scene(runs: Path, scene: str, out_root: Path, seed: int) -> dict:
         "scene": scene,
         "made_by": "example_experiments/build_examples.py",
         "dem": {k: dem_prov[k] for k in ("engine", "lammps_version", "parameters", "atoms",
-                                         "runtime_s", "started_utc", "finished_utc", "rotation")
+                                         "runtime_s", "started_utc", "finished_utc", "rotation",
+                                         "command")
                 if k in dem_prov},
+        "rolling_friction": float(dem_prov["parameters"].get("mur", 0.0)),
+        "trim_budget_bytes": trim_budget,
         "dem_input_script": "example_experiments/dem/couette_scene.in",
         "windows": len(dem_prov.get("windows", [])),
         "window_repeat_s": dem_prov["parameters"].get("wevery"),
@@ -274,6 +278,42 @@ def _plot(scene: str, path: Path, fits: dict, dem, radius: float) -> dict:
     return bands
 
 
+#: Shear-band bands of the <omega^2> table, mm from the inner wall.
+OMEGA_BANDS = ((0.5, 1.5), (1.5, 3.0))
+
+
+def omega_table(scene_dirs: list[Path]) -> str:
+    """Markdown table of <omega^2> in the shear band: DEM direct average and simulated MRI.
+
+    DEM: Eq. 22 isotropic <omega^2> of the free grains (``dem_profile.csv``), mean over the
+    voxels of the band with n_eff > 10. Simulated MRI: the case-2 (rotation only) signal's fitted
+    kappa2 = (2/5) R^2 <omega^2> (Eq. 14) over (2/5) R^2, median over the band's voxels; both on the
+    annulus ROI of the whole scene.
+    """
+    from granmri_core.processing.process import read_profile_csv
+
+    rows = ["| scene | μ_R | " + " | ".join(
+        f"DEM ⟨ω²⟩ {lo}–{hi} mm | MRI ⟨ω²⟩ {lo}–{hi} mm" for lo, hi in OMEGA_BANDS) + " |",
+        "|---|---|" + "---|---|" * len(OMEGA_BANDS)]
+    for d in scene_dirs:
+        prov = json.loads((d / "provenance.json").read_text())
+        radius = float(prov["particle_radius_mean_m"])
+        mur = float(prov.get("rolling_friction", prov["dem"]["parameters"].get("mur", 0.0)))
+        dem = read_dem_profile(d / "dem_profile.csv")
+        rot, _ = read_profile_csv(d / "profile_rotation.csv")
+        cells = []
+        for lo, hi in OMEGA_BANDS:
+            x = dem.position / MM
+            sel = (x >= lo) & (x < hi) & (dem.n_eff > 10) & np.isfinite(dem.omega_variance)
+            xr = rot["position_mm"].to_numpy()
+            var = rot["variance_mm2_per_s2"].to_numpy() * MM2_PER_S2
+            selr = (xr >= lo) & (xr < hi) & np.isfinite(var)
+            mri = var[selr] / (0.4 * radius**2)
+            cells += [f"{np.mean(dem.omega_variance[sel]):.0f}", f"{np.median(mri):.0f}"]
+        rows.append(f"| `{d.name}` | {mur:g} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", type=Path, default=Path("/work/dem_runs"))
@@ -282,14 +322,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=20191)
     parser.add_argument("--refit", action="store_true",
                         help="only refit the bundled signals (step 6) and update the hashes")
+    parser.add_argument("--trim-mb", type=float, default=TRIM_BUDGET_BYTES / MIB,
+                        help="size budget of trajectories_trimmed.h5, MiB (default 10)")
+    parser.add_argument("--omega-table", action="store_true",
+                        help="print the <omega^2> shear-band table of the bundled --scene "
+                        "folders (rad^2/s^2) and exit")
     args = parser.parse_args(argv)
+    if args.omega_table:
+        print(omega_table([args.out / s for s in args.scene]))
+        return 0
     for scene in args.scene:
         if args.refit:
             prov = refit_scene(args.out / scene)
             print(f"{scene}: refitted; rotation share {prov['rotation_fraction']}")
             continue
         t0 = time.perf_counter()
-        prov = build_scene(args.runs, scene, args.out, args.seed)
+        prov = build_scene(args.runs, scene, args.out, args.seed,
+                           trim_budget=int(args.trim_mb * MIB))
         print(f"{scene}: {time.perf_counter() - t0:.1f} s; "
               f"rotation share {prov['rotation_fraction']}")
     return 0
