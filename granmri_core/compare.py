@@ -248,10 +248,10 @@ class Comparison:
 
     def write(self, csv: str | os.PathLike, json_path: str | os.PathLike | None = None,
               png: str | os.PathLike | None = None) -> dict[str, Path]:
-        """Write the CSV (+ sidecar), the residual JSON and the PNG; each atomically.
+        """Write the CSV (+ sidecar), the residual JSON and the PNG, each atomically.
 
-        The JSON and PNG are renamed into place only after the CSV was written, so an error
-        leaves none of the three replaced... except a CSV already renamed.
+        The JSON and PNG are made first and renamed into place only after the CSV (and its
+        sidecar) was written, so a failure while making any of them replaces none.
         """
         csv = Path(csv)
         outs = {"csv": csv}

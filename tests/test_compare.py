@@ -177,3 +177,21 @@ def test_scene_resolution(tmp_path):
         find_scene(tmp_path / "missing")
     with pytest.raises(InputError, match="one or more"):
         compare_api(D060 / "experiment.h5", [], progress=False)
+
+
+def test_independent_translational_input_ranks_omega2(experiment, tmp_path):
+    """With a translational measurement of the experiment, <omega^2> enters the ranking."""
+    traj = read_trajectories(D060 / "trajectories_trimmed.h5")
+    from granmri_core.formats.hdf5 import read_signal
+
+    exp = read_signal(experiment)
+    from granmri_core.simulation.like import acquisition_like
+
+    seq, roi = acquisition_like(exp, traj.geometry, particle_z_range(traj.position))
+    trans = simulate(traj, seq, case="translation", roi=roi, snr=150.0, rng=8)
+    trans.attrs["source"] = "experiment"
+    res = compare_api(experiment, [D060], translational=trans, rng=1, progress=False)
+    sc = res.best.scores["omega2"]
+    assert sc.ranked and sc.dof >= 12
+    assert "omega2" in res.settings["ranked_quantities"]
+    assert res.best.total_chi2_dof < 1.0
