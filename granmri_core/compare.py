@@ -56,7 +56,7 @@ from .formats.hdf5 import PFGSignal, read_signal, trajectory_info
 from .processing.decompose import TranslationalProfile
 from .processing.process import Profile, process
 from .scale import average_file, simulate_file
-from .simulation.like import acquisition_like, file_z_range, like_attrs
+from .simulation.like import acquisition_like, check_trimmed, file_z_range, like_attrs
 from .units import MM, MM2_PER_S2, MM_PER_S
 
 __all__ = [
@@ -643,6 +643,7 @@ def _one_scene(exp: PFGSignal, src: str, name: str, path: Path, roi_kind, transl
                ) -> SceneComparison:
     info = trajectory_info(path)
     kind = exp.attrs.get("roi", roi_kind)
+    check_trimmed(info["attrs"], kind, str(path))
     z_range = file_z_range(path, info["n_sample"]) if kind == "paper" else None
     seq, roi = acquisition_like(exp, info["geometry"], z_range, roi=roi_kind, source=src)
     timings = {}

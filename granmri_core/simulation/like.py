@@ -37,7 +37,8 @@ from ..geometry.roi import ROI, ROI_KINDS, make_roi, particle_z_range
 from ..units import GAMMA_PROTON, MM
 from .sequence import Sequence
 
-__all__ = ["acquisition_like", "acquisition_like_files", "like_attrs", "GEOMETRY_TOL"]
+__all__ = ["acquisition_like", "acquisition_like_files", "check_trimmed", "file_z_range",
+           "like_attrs", "GEOMETRY_TOL"]
 
 #: Largest difference of a recorded radius from the scene's that still counts as equal, m.
 GEOMETRY_TOL = 1e-6
@@ -100,8 +101,22 @@ def acquisition_like_files(experiment: str | os.PathLike, trajectories: str | os
     signal = read_signal(experiment)
     info = trajectory_info(trajectories)
     kind = signal.attrs.get("roi", roi)
+    check_trimmed(info["attrs"], kind, str(trajectories))
     z_range = file_z_range(trajectories, info["n_sample"]) if kind == "paper" else None
     return acquisition_like(signal, info["geometry"], z_range, roi=roi, source=src)
+
+
+def check_trimmed(traj_attrs: dict, kind: str | None, source: str | None = None) -> None:
+    """Refuse a trajectory file trimmed to the paper bars for any other ROI.
+
+    ``build_examples.py`` keeps only the spheres near the paper ROI's bars
+    (``attrs["trimmed"]``); simulated through an annulus they would be a silent subsample.
+    """
+    trimmed = str(traj_attrs.get("trimmed", ""))
+    if "paper ROI" in trimmed and kind not in (None, "paper"):
+        raise InputError("roi", kind, "'paper': the trajectory file is trimmed to the spheres "
+                         f"near the paper ROI bars ({trimmed[:60]}...); use the full "
+                         "trajectories for this ROI", source)
 
 
 def file_z_range(path: str | os.PathLike, n_sample: int) -> tuple[float, float]:

@@ -138,15 +138,17 @@ def test_cli_simulate_like(small_scene, tmp_path, capsys):
     path, _ = small_scene
     exp = read_signal(EXAMPLES / "d060_U41_mu05" / "experiment.h5")
     exp_path = tmp_path / "exp.h5"
+    # the trimmed trajectories hold the spheres near the paper bars: a paper-ROI acquisition
     crop = PFGSignal(signal=exp.signal[2:10], p=exp.p, position=exp.position[2:10],
-                     attrs=exp.attrs)
+                     attrs={**exp.attrs, "roi": "paper", "bar_width_m": 1e-3,
+                            "bar_height_m": 1e-3})
     write_signal(exp_path, crop)
     out = tmp_path / "sim.h5"
     assert main(["simulate", str(path), "--like", str(exp_path), "-o", str(out)]) == 0
     sim = read_signal(out)
     assert np.allclose(sim.p, exp.p, rtol=0, atol=1e-9)
     assert np.allclose(sim.position, exp.position[2:10], rtol=0, atol=1e-12)
-    assert sim.attrs["Delta_s"] == 3e-3 and sim.attrs["roi"] == "annulus"
+    assert sim.attrs["Delta_s"] == 3e-3 and sim.attrs["roi"] == "paper"
     assert sim.attrs["acquisition_like"] == str(exp_path)
     assert sim.attrs["inner_radius_m"] == 0.016
     capsys.readouterr()
@@ -160,3 +162,11 @@ def test_cli_simulate_like(small_scene, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "different geometry" in err
     assert not out2.exists()
+
+
+def test_trimmed_trajectories_need_the_paper_roi(small_scene, tmp_path):
+    path, _ = small_scene
+    # the bundled experiment is an annulus acquisition; the trimmed file only holds the
+    # spheres near the paper bars
+    with pytest.raises(InputError, match="trimmed to the spheres near the paper ROI"):
+        acquisition_like_files(EXAMPLES / "d060_U41_mu05" / "experiment.h5", path)
