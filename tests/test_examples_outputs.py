@@ -104,7 +104,11 @@ def test_average_matches_committed_format(scene, tmp_path, capsys):
     assert isinstance(profile, DEMProfile)
     again = profile.to_csv(tmp_path / "again.csv")
     written = _read(again)
-    # a profile without spin-resolved sums writes those columns as NaN (never invented)
+    # a profile without spin-resolved sums writes those columns as NaN (never invented);
+    # one made with them (the rolling-friction scenes) writes back exactly its own columns
     extra = [c for c in written.columns if c not in expected.columns]
-    assert extra and written[extra].isna().all().all()
+    if "kappa2_mm2_per_s2" in expected.columns:
+        assert not extra
+    else:
+        assert extra and written[extra].isna().all().all()
     _compare(written[list(expected.columns)], expected, f"{scene.name}/dem_profile.csv round trip")
