@@ -86,7 +86,16 @@ def test_sidecar_and_missing_file_errors(tmp_path):
         tables.write_table(tmp_path / "no" / "t.csv", SPEC, _data(), {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["t.csv", "t.csv.json"]
     with pytest.raises(InputError, match="kind"):
-        Column("x", "x", kind="text")
+        Column("x", "x", kind="string")
+
+
+def test_text_columns_round_trip_as_str(tmp_path):
+    spec = (Column("name", "name", kind="text"), Column("x_mm", "x", 1e3, "mm"))
+    data = {"name": np.array(["d060_U41_mu05", "12", "a b"]), "x": np.array([1e-3, 2e-3, 3e-3])}
+    path = tables.write_table(tmp_path / "t.csv", spec, data, {})
+    table, _ = tables.read_table(path, spec)
+    assert list(table["name"]) == ["d060_U41_mu05", "12", "a b"]
+    assert all(isinstance(v, str) for v in table["name"])
 
 
 def test_profile_and_dem_tables_share_the_format(tmp_path):
