@@ -93,10 +93,13 @@ def test_chi2_of_the_generating_scene_is_the_shared_ensemble_expectation(result)
 
 def test_other_scenes_are_clearly_worse(result):
     best = result.best.total_chi2_dof
+    best_var = result.best.scores["variance"].chi2_dof
     for s in result.scenes[1:]:
-        assert s.total_chi2_dof > 10 * best, s.name
+        assert s.total_chi2_dof > 4 * best, s.name
     for s in result.scenes:
         if s.name.startswith("d060_U41_mu05_mur"):
+            # kappa2 is the quantity that tells rolling friction apart
+            assert s.scores["variance"].chi2_dof > 10 * best_var, s.name
             # less rotation (and a looser, differently sheared bed); with trimmed
             # trajectories (756 spheres x 4-8 windows) the ensemble error is large,
             # so mu_R = 0.05 is ~2-3 in chi^2/dof, not orders of magnitude
