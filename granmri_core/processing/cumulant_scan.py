@@ -400,10 +400,22 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
         shift = np.abs(k1b - k1a)
         cubic = (fin[2]["dof"][:, 0] >= 1) & np.isfinite(k1b) \
             & (shift > n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k1a))
-    # a line the cubic does not move is taken at its own precision (no truncation part: a
-    # shift within the noise of the cubic says nothing about a systematic one)
+    # a line the cubic does not move beyond its noise keeps, as its truncation error, the
+    # neighbourhood's mean shift to the cubic (a skewed mixture's k3 varies smoothly across
+    # the gap; one voxel's shift is mostly noise) or its own shift beyond 2 sd
+    with np.errstate(invalid="ignore"):
+        d1 = np.where(np.isfinite(k1b) & (fin[2]["dof"][:, 0] >= 1), k1b - k1a, np.nan)
+        own = np.maximum(d1**2 - OWN_SHIFT_SIGMA**2 * var_d, 0.0)
+        if pool:
+            # (the mean's own noise removed: nothing is chosen on it)
+            d_bar, var_bar = _pooled(d1, var_d, pool)
+            t1 = np.fmax(np.where(np.isfinite(d_bar), np.maximum(d_bar**2 - var_bar, 0.0), 0.0),
+                         own)
+        else:
+            t1 = d1**2
+        t1 = np.where(np.isfinite(t1), t1, 0.0)
     k1 = np.where(cubic, k1b, k1a)
-    k1_err = np.where(cubic, e1b, e1a)
+    k1_err = np.where(cubic, e1b, np.sqrt(e1a**2 + t1))
     offset = np.where(cubic, fin[2]["offset"][:, 0], fin[1]["offset"][:, 0])
     k3 = fin[2]["k3"][:, 0]
     scan_k2 = np.select([order[:, None] == o for o in ORDERS], [fits[o]["k2"] for o in ORDERS],

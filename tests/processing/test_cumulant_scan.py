@@ -261,3 +261,24 @@ def test_every_route_gives_the_dem_omega_variance(route):
         | (np.abs(prof.omega_variance / ref - 1) <= 0.10)
     assert np.mean(agree[good]) >= 0.9
     assert "second cumulants" in prof.settings["decomposition"]
+
+
+def test_velocity_errors_cover_a_skewed_mixture_at_experiment_snr():
+    """The bundled d060 case 3 with noise at the experiment's S0/sigma = 150 (8 realisations):
+    the velocity is the first cumulant within its error (z sd measured 1.20; 2.31 when a line
+    the cubic does not move significantly was taken at its own precision, audit item 3)."""
+    sig = read_signal(EXAMPLES / "d060_U41_mu05" / "simulated_both.h5")
+    k1, _ = low_p_cumulants(sig)
+    band = sig.s0 > 0.3 * sig.s0.max()
+    sigma = sig.s0.max() / 150
+    gen = np.random.default_rng(5)
+    z = []
+    for _ in range(8):
+        noise = gen.standard_normal(sig.signal.shape) + 1j * gen.standard_normal(sig.signal.shape)
+        prof = process(PFGSignal(signal=sig.signal + sigma * noise, p=sig.p,
+                                 position=sig.position, s0=sig.s0,
+                                 attrs={**sig.attrs, "noise_sigma": sigma}),
+                       ensemble_errors=False)
+        z.append(((prof.velocity - k1) / prof.velocity_err)[band])
+    z = np.concatenate(z)
+    assert abs(np.mean(z)) < 0.3 and 0.8 < np.std(z) < 1.45
