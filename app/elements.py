@@ -17,6 +17,7 @@ import numpy as np
 
 from . import plotdata
 from .plotdata import error_bars, plottable
+from .state import LOG_COLUMNS
 from .store import DataStore
 
 __all__ = [
@@ -185,13 +186,13 @@ def scan_element(s: dict | None) -> hv.Overlay:
 
 
 def profile_data(table, names: list[str], column: str, err: str | None,
-                 shown: str | None = None) -> dict:
+                 shown: str | None = None, log_y: bool = False) -> dict:
     """One profile panel's data (:func:`app.plotdata.profile_panel`) and its ``title``.
 
     The <omega^2> panel's title names the route that produced the shown data
     set's values (:func:`app.plotdata.omega_title`).
     """
-    out = plotdata.profile_panel(table, names, column, err)
+    out = plotdata.profile_panel(table, names, column, err, log_y and column in LOG_COLUMNS)
     titles = {c: t for c, _, t in PROFILE_PANELS}
     out["title"] = (plotdata.omega_title(table, shown) if column == PROFILE_PANELS[OMEGA_PANEL][0]
                     else titles.get(column, column))
@@ -237,6 +238,8 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
     opts = dict(_PLOT, width=600 if layers_in else 420)
     if data.get("y_range") is not None:
         opts["ylim"] = tuple(data["y_range"])
+    if data.get("log_y"):
+        opts["logy"] = True
     return hv.Overlay(layers).opts(
         title=data.get("title", ""), legend_position="right",
         legend_opts={"click_policy": "mute"}, **opts)
@@ -305,7 +308,8 @@ def static_figure(store: DataStore) -> hv.Layout:
              if (k != KURTOSIS_PANEL or fit.model == "cumulant")
              and (k != WINDOW_PANEL or fit.auto_window)]
     profiles = [profile_element(profile_data(table, names, PROFILE_PANELS[k][0],
-                                             PROFILE_PANELS[k][1], store.state.dataset),
+                                             PROFILE_PANELS[k][1], store.state.dataset,
+                                             store.state.log_y),
                                 roles, k) for k in shown]
     panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
               voxel_phase_element(v), scan_element(store.scan_data()), *profiles]

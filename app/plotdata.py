@@ -22,6 +22,8 @@ __all__ = [
     "error_bars",
     "plottable",
     "trusted",
+    "panel_flags",
+    "PANEL_FLAGS",
     "TABLE_EXTRA_COLUMNS",
     "heatmap_data",
     "voxel_data",
@@ -304,7 +306,7 @@ def window_text(prof, auto_window: bool) -> str:
 
 
 def profile_panel(table: pd.DataFrame, names: list[str], column: str,
-                  err: str | None) -> dict[str, Any]:
+                  err: str | None, log_y: bool = False) -> dict[str, Any]:
     """What one profile panel draws: per data set its finite rows, trust marks, the range.
 
     Parameters
@@ -315,6 +317,9 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
         Data sets in drawing order.
     column, err : str
         Value column and its error column (``None``: no error bars).
+    log_y : bool
+        Logarithmic y axis: rows whose value is not positive are left out (they
+        cannot be drawn), and the range is padded by a factor.
 
     Returns
     -------
@@ -322,15 +327,15 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
         ``layers``: per data set ``{"name", "x", "y", "err", "flag", "ok", "p_max"}``
         (finite rows only; ``p_max`` the voxel's fit window, s/m, NaN for direct
         averages; ``ok`` False for a voxel whose flags concern this panel, see
-        :func:`trusted`),
-        and ``y_range``: (low, high) of the unflagged values, padded (all values if
-        none is unflagged; ``None`` if nothing is plotted). Error bars are not part
-        of the range, so one wild error bar does not flatten the profile; nor are
-        undetermined values, whose error exceeds both :data:`_WILD_ERROR` times their
-        data set's median error and half the value (say the excess kurtosis where
-        kappa_2 ~ 0: drawn, but not setting the scale). For the excess kurtosis,
-        whose denominator kappa_2^2 makes it explode where the agitation vanishes,
-        values beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
+        :func:`trusted`; ``flag`` the voxel's flags plus the panel's own checks,
+        :func:`panel_flags`), ``y_range``: (low, high) of the trusted values with
+        their error bars, padded (all values if none is trusted; ``None`` if nothing
+        is plotted), and ``log_y``. Wild error bars do not set the range, so one
+        does not flatten the profile: undetermined values, whose error exceeds both
+        :data:`_WILD_ERROR` times their data set's median error and half the value,
+        are drawn but leave the scale to the others. For the excess kurtosis, whose
+        denominator kappa_2^2 makes it explode where the agitation vanishes, values
+        beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
     """
     layers, kept, every = [], [], []
     for name in names:
@@ -342,17 +347,59 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
             else np.full(len(part), np.nan)
         x, y, e, flag, window = plottable(part["position_mm"], part[column], error_bars(e),
                                         flag, np.asarray(window, dtype=np.float64))
+        role = str(part["role"].iloc[0]) if "role" in part.columns and len(part) else ""
+        flag = panel_flags(flag, column, y, e, role)
+        if log_y:
+            pos = y > 0
+            x, y, e, flag, window = x[pos], y[pos], e[pos], flag[pos], window[pos]
         ok = np.array([trusted(f, column) for f in flag], dtype=bool)
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
                        "ok": ok, "p_max": window})
-        kept.append(y[ok & _determined(y, e, ok)])
+        good = ok & _determined(y, e, ok)
+        lo, hi = y[good] - e[good], y[good] + e[good]
+        if log_y:  # a lower error bar through zero cannot be drawn: the value sets the floor
+            lo = np.where(lo > 0, lo, y[good])
+        kept.append(np.concatenate([lo, hi]))
         every.append(y)
     values = np.concatenate(kept) if kept else np.array([])
     if column in _ROBUST_COLUMNS and len(values) >= 8:
         values = values[_within_fences(values)]
     if not len(values):
         values = np.concatenate(every) if every else np.array([])
-    return {"layers": layers, "y_range": _padded(values)}
+    return {"layers": layers, "y_range": _padded(values, log_y), "log_y": bool(log_y)}
+
+
+#: Panel checks of :func:`panel_flags`: a value this many errors below zero is impossible.
+_NEGATIVE_SIGMAS = 2.0
+#: Flags :func:`panel_flags` adds (never written by the core: they are the panel's own).
+PANEL_FLAGS = {"negative": "a variance below zero by more than 2 errors: impossible",
+               "no_rotation_case": "case 1 has no rotation: its ⟨ω²⟩ is not a measurement"}
+
+
+def panel_flags(flag, column: str, y: np.ndarray, err: np.ndarray, role: str = "") -> np.ndarray:
+    """The voxels' flags plus the panel's physical checks (:data:`PANEL_FLAGS`).
+
+    A variance (apparent kappa_2, <omega^2>) is never negative: a value more than
+    :data:`_NEGATIVE_SIGMAS` errors below zero is flagged ``negative``. The
+    translation-only case (case 1) has no rotation to measure, so any <omega^2> of
+    it (say from a joint fit) is flagged ``no_rotation_case``. Flagged values are
+    drawn hollow and grey and set no range (:func:`trusted` refuses unknown flags).
+    """
+    out = np.array([str(f) for f in np.asarray(flag, dtype=object)], dtype=object)
+    added: list[list[str]] = [[] for _ in out]
+    if column.startswith(("variance_", "omega_variance_")):
+        with np.errstate(invalid="ignore"):
+            e = np.where(np.isfinite(err), err, 0.0)
+            for i in np.flatnonzero(y + _NEGATIVE_SIGMAS * e < 0):
+                added[i].append("negative")
+    if column.startswith("omega_") and role == CASE_ROLES["translation"]:
+        for names in added:
+            names.append("no_rotation_case")
+    for i, names in enumerate(added):
+        if names:
+            own = [f for f in out[i].split(";") if f and f not in ("ok", "nan")]
+            out[i] = ";".join(own + names)
+    return out
 
 
 def _has_flag(flag: str, name: str) -> bool:
@@ -388,9 +435,15 @@ def _within_fences(values: np.ndarray, k: float = 3.0) -> np.ndarray:
     return (values >= q1 - k * iqr) & (values <= q3 + k * iqr)
 
 
-def _padded(values: np.ndarray) -> tuple[float, float] | None:
+def _padded(values: np.ndarray, log_y: bool = False) -> tuple[float, float] | None:
+    if log_y:
+        values = values[values > 0]
     if not len(values):
         return None
+    if log_y:
+        lo, hi = float(np.min(values)), float(np.max(values))
+        factor = (hi / lo) ** _PAD if hi > lo else 1.2
+        return lo / factor, hi * factor
     lo, hi = float(np.min(values)), float(np.max(values))
     span = hi - lo
     pad = _PAD * span if span > 0 else max(abs(hi) * _PAD, 1e-12)

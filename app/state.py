@@ -27,6 +27,7 @@ __all__ = [
     "FIT_ON",
     "NO_REFERENCE",
     "FIT_PARAMETERS",
+    "LOG_COLUMNS",
     "SHARED_FIT_PARAMETERS",
     "FitSettings",
     "SessionState",
@@ -38,6 +39,8 @@ EXAMPLE_DIR = bundled_examples()
 MODELS = ("cumulant", "gaussian", "parabola", "rotation")
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"
+#: Profile columns whose panel follows :attr:`SessionState.log_y`.
+LOG_COLUMNS = ("variance_mm2_per_s2", "omega_variance_rad2_per_s2")
 #: The parameters of :class:`FitSettings` that change a fit.
 FIT_PARAMETERS = ("auto_window", "p_max", "model", "fit_on", "radius_mm", "translational")
 #: What "apply to all signals" copies: the analysis choices, not the sample's radius
@@ -117,6 +120,9 @@ class SessionState(param.Parameterized):
                               doc="Fit settings of the data set shown (an entry of fits).")
     fits = param.Dict(default={}, doc="Signal data set name -> its FitSettings.")
     voxel = param.Integer(default=0, bounds=(0, 1), label="Voxel")
+    log_y = param.Boolean(default=False, label="Log y axis (κ₂ and ⟨ω²⟩ profiles)",
+                          doc="Variances span decades across the gap; non-positive values "
+                              "are then not drawn.")
 
     message = param.String(default="", doc="Last information message.")
     error = param.String(default="", doc="Last error message (empty: none).")

@@ -114,7 +114,7 @@ class Plots(pn.viewable.Viewer):
         self.last_profiles_s = self.last_render_s = 0.0
         # fit_on changes re-fit, hence a new revision
         self.store.param.watch(self._schedule, ["revision"])
-        self.store.state.param.watch(self._schedule, ["dataset", "voxel"])
+        self.store.state.param.watch(self._schedule, ["dataset", "voxel", "log_y"])
         self.update()
 
     def _schedule(self, *events) -> None:
@@ -161,21 +161,24 @@ class Plots(pn.viewable.Viewer):
         s = self.store
         inventory = tuple((n, d.role) for n, d in s.datasets.items()
                           if (d.kind == "signal" and n in s.results) or d.kind == "profile")
+        # a Bokeh axis cannot change its scale in place: a log switch makes new maps
+        key = (inventory, s.state.log_y)
         table = s.profile_table()
         names = [n for n, _ in inventory]
-        data = [profile_data(table, names, col, err, s.state.dataset)
+        log_y = s.state.log_y
+        data = [profile_data(table, names, col, err, s.state.dataset, log_y)
                 for col, err, _ in PROFILE_PANELS]
         # panels that apply only to some settings of the data set shown
         fit = s.fit_of()
         self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
         self.profiles[WINDOW_PANEL].visible = fit.auto_window
-        if inventory == self._inventory:
+        if key == self._inventory:
             for live, panel_data in zip(self._profile_live, data, strict=True):
                 live.push(panel_data)
         else:
             # New layers: new DynamicMaps, born with their data so that the first
             # render already has the final structure (legend included).
-            self._inventory = inventory
+            self._inventory = key
             roles = dict(inventory)
             cache: dict = {}
             self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
@@ -367,6 +370,7 @@ class FitControls(pn.viewable.Viewer):
         wide = dict(sizing_mode="stretch_width")
         self.dataset = pn.widgets.Select.from_param(st.param.dataset, **wide)
         self.voxel = pn.widgets.IntSlider.from_param(st.param.voxel, **wide)
+        self.log_y = pn.widgets.Checkbox.from_param(st.param.log_y, **wide)
         self.apply_all = pn.widgets.Button(label="Apply window & model to all signals", **wide)
         self.apply_all.on_click(lambda e: self.store.apply_to_all())
         self.settings = pn.Column(**wide)
@@ -408,7 +412,7 @@ class FitControls(pn.viewable.Viewer):
 
     def __panel__(self):
         return pn.Column(pn.pane.Markdown("### Fit"), self.dataset, self.settings,
-                         self.apply_all, self.voxel, sizing_mode="stretch_width")
+                         self.apply_all, self.voxel, self.log_y, sizing_mode="stretch_width")
 
 
 class ExportControls(pn.viewable.Viewer):
