@@ -34,6 +34,7 @@ __all__ = [
     "DEFAULT_MAX_UPLOAD_BYTES",
     "CASE_ROLES",
     "ROLES",
+    "DEM_TRANSLATIONAL",
     "PROFILE_COLUMNS",
     "FileCatalog",
     "DataSet",
@@ -51,7 +52,11 @@ DEFAULT_MAX_UPLOAD_BYTES = 200 * MIB
 #: Simulated case -> legend role (the paper's cases 1-3).
 CASE_ROLES = {"translation": "case 1 (translation)", "rotation": "case 2 (rotation)",
               "both": "case 3 (both)"}
-ROLES = ("experiment", *CASE_ROLES.values(), "simulation", "DEM average", "profile")
+#: The translational part <u^2> of a DEM average, drawn beside its apparent kappa_2 in the
+#: variance panel (not a data set of its own: :func:`app.plotdata.profile_table` adds it).
+DEM_TRANSLATIONAL = "DEM translational ⟨u²⟩"
+ROLES = ("experiment", *CASE_ROLES.values(), "simulation", "DEM average", "profile",
+         DEM_TRANSLATIONAL)
 #: Profile columns the dashboard plots (display units, as in the CSVs).
 PROFILE_COLUMNS = ("position_mm", "velocity_mm_per_s", "velocity_err_mm_per_s",
                    "variance_mm2_per_s2", "variance_err_mm2_per_s2",

@@ -9,14 +9,14 @@ values are dropped before plotting (HoloViews warns on all-NaN ranges).
 from __future__ import annotations
 
 import hashlib
-import itertools
 import math
 
 import holoviews as hv
 import numpy as np
 
 from . import plotdata
-from .plotdata import error_bars, plottable
+from .data import DEM_TRANSLATIONAL
+from .plotdata import ROLE_COLORS, dataset_colors, error_bars, plottable
 from .state import LOG_COLUMNS
 from .store import DataStore
 
@@ -36,6 +36,8 @@ __all__ = [
     "scan_element",
     "profile_data",
     "profile_element",
+    "layer_label",
+    "LINE_ROLES",
     "static_figure",
     "signature",
 ]
@@ -65,10 +67,8 @@ DIMS = {
     "flag": hv.Dimension("flag", label="flag"),
     "route": hv.Dimension("route", label="⟨ω²⟩ route"),
 }
-ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
-               "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
-               "simulation": "#7f7f7f", "DEM average": "#d62728", "profile": "#9467bd"}
-_EXTRA_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#1f77b4", "#ff7f0e")
+#: Roles drawn as lines (tables), and their dash.
+LINE_ROLES = {"DEM average": "dashed", "profile": "solid", DEM_TRANSLATIONAL: "dotted"}
 _PLOT = dict(width=420, height=300, tools=["hover"], show_grid=True, toolbar="right",
              fontscale=0.9)
 #: (value column, error column or None, title) of each profile panel, in layout order.
@@ -166,7 +166,7 @@ def scan_element(s: dict | None) -> hv.Overlay:
     if s is None:
         s = {"p_max_grid": np.array([]), "variance_mm2_per_s2": np.array([]),
              "variance_err_mm2_per_s2": np.array([]), "p_max": 0.0,
-             "reference_mm2_per_s2": math.nan}
+             "reference_mm2_per_s2": math.nan, "reference_kappa2_mm2_per_s2": math.nan}
     grid, var, err = plottable(s["p_max_grid"], s["variance_mm2_per_s2"],
                              error_bars(s["variance_err_mm2_per_s2"]))
     vdim = DIMS["variance_mm2_per_s2"]
@@ -176,12 +176,18 @@ def scan_element(s: dict | None) -> hv.Overlay:
                         [vdim, DIMS["variance_err_mm2_per_s2"]]).opts(color="#1f77b4")
     chosen = hv.VLine(s["p_max"] if np.isfinite(s["p_max"]) else 0.0).opts(
         color="#d62728", line_dash="dashed")
-    ref = s["reference_mm2_per_s2"]
     lo, hi = (grid.min(), grid.max()) if len(grid) else (0.0, 1.0)
-    dem = hv.Curve(plottable([lo, hi], [ref, ref]), DIMS["p_max"], vdim,
-                   label="DEM average").opts(color="#d62728", line_width=1.5)
-    return _framewise(points * bars * chosen * dem).opts(
-        title="Variance against fit window (Figs. 7, 9)", legend_position="top_left",
+    # like with like: the fitted kappa_2 against the DEM's apparent kappa_2, and the
+    # translational part beside it (always both layers: a DynamicMap keeps its structure)
+    k2, trans = s.get("reference_kappa2_mm2_per_s2", math.nan), s["reference_mm2_per_s2"]
+    dem = hv.Curve(plottable([lo, hi], [k2, k2]), DIMS["p_max"], vdim,
+                   label="DEM apparent κ₂").opts(color=ROLE_COLORS["DEM average"],
+                                                 line_width=1.5, line_dash="dashed")
+    dem_trans = hv.Curve(plottable([lo, hi], [trans, trans]), DIMS["p_max"], vdim,
+                         label="DEM translational ⟨u²⟩").opts(
+        color=ROLE_COLORS[DEM_TRANSLATIONAL], line_width=1.5, line_dash="dotted")
+    return _framewise(points * bars * chosen * dem * dem_trans).opts(
+        title="Apparent variance κ₂ against fit window (Figs. 7, 9)", legend_position="top_left",
         xlabel="fit window p_max (s/m)", ylabel="apparent variance κ₂ (mm²/s²)", **_PLOT)
 
 
@@ -220,7 +226,9 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
     col, err, _ = PROFILE_PANELS[panel]
     data = data or {"layers": [], "y_range": None, "title": PROFILE_PANELS[panel][2]}
     layers_in = data["layers"]
-    colors = _colors([d["name"] for d in layers_in], roles)
+    # one colour per data set for the whole dashboard (every panel, every export)
+    colors = dataset_colors(list(dict.fromkeys([*roles, *(d["name"] for d in layers_in)])),
+                            roles)
     ydim = DIMS[col]
     layers = []
     for d in layers_in:
@@ -248,7 +256,7 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
 def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list:
     """Main glyph and error bars of one data set in a profile panel (see profile_element)."""
     name, x, y, e, ok = d["name"], d["x"], d["y"], d["err"], d["ok"]
-    label = name if not role or role in name else f"{name} — {role}"
+    label = layer_label(name, role, d.get("definition", ""))
     n = len(x)
     tag = np.full(n, name, dtype=object)  # the data set, for hover and tests
     text = np.array([_pm(a, b) if has_err else f"{a:.4g}" for a, b in zip(y, e, strict=True)],
@@ -268,9 +276,9 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
              hv.Dimension("window_s_per_m", label="fit window p_max", unit="s/m"),
              "marker_line", "marker_fill"]
     table = (x, y, tag, text, flag, route, window, line, fill)
-    if role in ("DEM average", "profile"):
+    if role in LINE_ROLES:
         main = hv.Curve(table, DIMS["position_mm"], vdims, label=label).opts(
-            line_width=2, line_dash="dashed" if role == "DEM average" else "solid",
+            line_width=2, line_dash=LINE_ROLES[role],
             tools=["hover"], hover_tooltips=hover, framewise=True, color=color,
             muted_alpha=0.05)
     else:
@@ -283,7 +291,7 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
                        [DIMS["position_mm"], ydim, "position_end_mm", "value_end"],
                        ["bar_color"], label=label).opts(
         alpha=0.6, framewise=True, color="bar_color", muted_alpha=0.05)
-    if role not in ("DEM average", "profile"):
+    if role not in LINE_ROLES:
         return [main, bars]
     # a line cannot be hollow point by point: flagged rows of a table get hollow markers
     # (always a layer, possibly empty, so the panel keeps its structure)
@@ -296,11 +304,18 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
     return [main, bars, marks]
 
 
+def layer_label(name: str, role: str, definition: str = "") -> str:
+    """Legend entry of a data set: ``name — role`` (or ``name — definition`` where the
+    panel says what the values are, e.g. the DEM's apparent kappa_2)."""
+    what = definition or role
+    return name if not what or what in name else f"{name} — {what}"
+
+
 def static_figure(store: DataStore) -> hv.Layout:
     """All panels for the data set shown, as plain elements (HTML export)."""
     table = store.profile_table()
     names = list(dict.fromkeys(table["dataset"]))
-    roles = {n: store.datasets[n].role for n in names}
+    roles = dict(zip(table["dataset"], table["role"], strict=True))
     v = store.voxel_data()
     heat = heatmap_element(store.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
     fit = store.fit_of()
@@ -330,17 +345,6 @@ def _pm(value, err) -> str:
     if err is None or not np.isfinite(err) or err == 0:
         return f"{value:.4g}"
     return f"{value:.4g} ± {err:.2g}"
-
-
-def _colors(names, roles) -> dict[str, str]:
-    used, extra, out = set(), itertools.cycle(_EXTRA_COLORS), {}
-    for name in names:
-        color = ROLE_COLORS.get(roles.get(name), "#7f7f7f")
-        if color in used:
-            color = next(extra)
-        used.add(color)
-        out[name] = color
-    return out
 
 
 def _empty_voxel() -> dict:

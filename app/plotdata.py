@@ -8,6 +8,7 @@ them. Units: mm, mm/s, mm^2/s^2, rad^2/s^2, s/m, rad.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -15,10 +16,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .data import CASE_ROLES, PROFILE_COLUMNS, DataSet
+from .data import CASE_ROLES, DEM_TRANSLATIONAL, PROFILE_COLUMNS, DataSet
 
 __all__ = [
     "DECOMPOSITION_FLAGS",
+    "ROLE_COLORS",
+    "dataset_colors",
     "error_bars",
     "plottable",
     "trusted",
@@ -29,6 +32,8 @@ __all__ = [
     "voxel_data",
     "scan_data",
     "profile_table",
+    "dem_kappa2",
+    "dem_translational",
     "profile_panel",
     "route_label",
     "omega_title",
@@ -67,6 +72,30 @@ _WILD_ERROR = 10.0
 _ROBUST_COLUMNS = ("kurtosis",)
 #: Padding of an autoscaled range, fraction of its span.
 _PAD = 0.06
+
+
+#: Colour of each legend role, shared by every panel and export.
+ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
+               "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
+               "simulation": "#7f7f7f", "DEM average": "#d62728", "profile": "#9467bd",
+               DEM_TRANSLATIONAL: "#e377c2"}
+#: Colours of further data sets of a role already coloured, in turn.
+EXTRA_COLORS = ("#8c564b", "#bcbd22", "#17becf", "#7f7f7f", "#1f77b4", "#ff7f0e")
+
+
+def dataset_colors(names, roles: Mapping[str, str]) -> dict[str, str]:
+    """One colour per data set: its role's (:data:`ROLE_COLORS`), then
+    :data:`EXTRA_COLORS` for a second data set of a role, in the order of ``names``."""
+    used, extra, out = set(), itertools.cycle(EXTRA_COLORS), {}
+    for name in names:
+        color = ROLE_COLORS.get(roles.get(name), "#7f7f7f")
+        for _ in range(len(EXTRA_COLORS)):  # an extra colour no other data set has
+            if color not in used:
+                break
+            color = next(extra)
+        used.add(color)
+        out[name] = color
+    return out
 
 
 def heatmap_data(ds: DataSet, prof=None) -> dict[str, np.ndarray]:
@@ -165,15 +194,20 @@ def scan_data(ds: DataSet, prof, voxel: int,
     -------
     dict
         ``p_max_grid`` (s/m), ``variance_mm2_per_s2`` and its error on that grid,
-        the chosen ``p_max``, and ``reference_mm2_per_s2``: the reference's
-        variance at the voxel (NaN without a reference or outside it).
+        the chosen ``p_max``, ``reference_kappa2_mm2_per_s2``: the reference's
+        apparent kappa_2 at the voxel (:func:`dem_kappa2`, like with like) and
+        ``reference_mm2_per_s2``: its translational part (:func:`dem_translational`;
+        NaN without a reference, outside it, or where the file lacks the quantity).
     """
     i = min(voxel, ds.signal.n_voxel - 1)
     return {"p_max_grid": np.asarray(prof.scan_p_max, dtype=np.float64),
             "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * 1e6,
             "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * 1e6,
             "p_max": float(prof.p_max[i]),
-            "reference_mm2_per_s2": _variance_at(reference, ds.signal.position[i])}
+            "reference_mm2_per_s2": _variance_at(reference, ds.signal.position[i],
+                                                 dem_translational),
+            "reference_kappa2_mm2_per_s2": _variance_at(reference, ds.signal.position[i],
+                                                        dem_kappa2)}
 
 
 def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
@@ -226,17 +260,107 @@ def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
                 "DEM direct average" if ds.role == "DEM average" else "imported profile")
         else:
             route = route_label(settings.get("decomposition"), flags)
+        definition = ""
+        if ds.kind == "profile" and ds.role == "DEM average":
+            # like with like: the signals' variance is the apparent kappa_2 (translation,
+            # rotation and their cross term), so is the DEM's; its <u^2> is drawn beside it
+            k2, k2_err, definition = dem_kappa2(frame)
+            part["variance_mm2_per_s2"], part["variance_err_mm2_per_s2"] = k2, k2_err
         part.insert(0, "role", ds.role)
         part.insert(0, "dataset", name)
         part["flag"] = flags
         part["route"] = route
+        part["definition"] = definition
         parts.append(part)
+        if ds.kind == "profile" and ds.role == "DEM average":
+            trans, trans_err, what = dem_translational(frame)
+            extra = pd.DataFrame({c: np.full(len(frame), np.nan)
+                                  for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
+            extra["position_mm"] = part["position_mm"].to_numpy()
+            extra["variance_mm2_per_s2"], extra["variance_err_mm2_per_s2"] = trans, trans_err
+            extra.insert(0, "role", DEM_TRANSLATIONAL)
+            extra.insert(0, "dataset", f"{name} translational")
+            extra["flag"], extra["route"], extra["definition"] = flags, "", what
+            parts.append(extra)
     if not parts:
-        return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role", "flag",
-                                                                "route") else np.float64)
+        return pd.DataFrame({c: pd.Series(dtype=object if c in _TEXT_COLUMNS else np.float64)
                              for c in ("dataset", "role", *PROFILE_COLUMNS,
-                                       *TABLE_EXTRA_COLUMNS, "flag", "route")})
+                                       *TABLE_EXTRA_COLUMNS, "flag", "route", "definition")})
     return pd.concat(parts, ignore_index=True)
+
+
+_TEXT_COLUMNS = ("dataset", "role", "flag", "route", "definition")
+#: What a DEM average's variance columns are (:func:`dem_kappa2`, :func:`dem_translational`).
+DEM_DEFINITIONS = {
+    "kappa2": "DEM apparent κ₂ (spin-resolved, MRI-consistent)",
+    "sum": "DEM apparent κ₂ ≈ ⟨u²⟩ + (2/5)R²⟨ω²⟩ (file has no spin-resolved κ₂)",
+    "kappa2_translational": "DEM translational part of κ₂ (spin-resolved)",
+    "variance": "DEM translational ⟨u²⟩ (free-grain)",
+}
+
+
+def _column(frame: pd.DataFrame, name: str) -> np.ndarray | None:
+    """A numeric column (NaN where not a number), or None if absent or empty."""
+    if name not in frame.columns:
+        return None
+    values = pd.to_numeric(frame[name], errors="coerce").to_numpy(dtype=np.float64)
+    return values if np.isfinite(values).any() else None
+
+
+def dem_kappa2(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
+    """A DEM average's apparent variance kappa_2 (what an MRI measurement fits), mm^2/s^2.
+
+    The spin-resolved ``kappa2_mm2_per_s2`` of ``granmri average`` where the file has
+    it; otherwise ⟨u²⟩ + (2/5) R² ⟨ω²⟩ (Eq. 14) from ``variance_mm2_per_s2`` and
+    ``rotational_variance_mm2_per_s2`` (or ``radius_rms_mm`` and
+    ``omega_variance_rad2_per_s2``), without the cross term, and said so.
+
+    Returns
+    -------
+    values, errors : ndarray, shape (n,)
+        NaN where unknown (all NaN if the file has no rotational information).
+    definition : str
+        One of :data:`DEM_DEFINITIONS` ("" if unknown).
+    """
+    n = len(frame)
+    k2 = _column(frame, "kappa2_mm2_per_s2")
+    if k2 is not None:
+        err = _column(frame, "kappa2_err_mm2_per_s2")
+        return k2, np.full(n, np.nan) if err is None else err, DEM_DEFINITIONS["kappa2"]
+    var = _column(frame, "variance_mm2_per_s2")
+    var_err = _column(frame, "variance_err_mm2_per_s2")
+    rot = _column(frame, "rotational_variance_mm2_per_s2")
+    rot_err = _column(frame, "rotational_variance_err_mm2_per_s2")
+    if rot is None:
+        radius = _column(frame, "radius_rms_mm")
+        omega = _column(frame, "omega_variance_rad2_per_s2")
+        if radius is not None and omega is not None:
+            rot = 0.4 * radius**2 * omega
+            omega_err = _column(frame, "omega_variance_err_rad2_per_s2")
+            rot_err = None if omega_err is None else 0.4 * radius**2 * omega_err
+    if var is None or rot is None:
+        return np.full(n, np.nan), np.full(n, np.nan), ""
+    zero = np.zeros(n)
+    err = np.hypot(zero if var_err is None else var_err, zero if rot_err is None else rot_err)
+    return var + rot, err, DEM_DEFINITIONS["sum"]
+
+
+def dem_translational(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
+    """A DEM average's translational variance, mm^2/s^2: the one ``granmri process`` uses.
+
+    ``kappa2_translational_mm2_per_s2`` (spin-resolved) where the file has it, else
+    ``variance_mm2_per_s2`` (the preference of
+    :func:`granmri_core.processing.decompose.read_translational_profile`).
+    """
+    n = len(frame)
+    for name, key in (("kappa2_translational_mm2_per_s2", "kappa2_translational"),
+                      ("variance_mm2_per_s2", "variance")):
+        values = _column(frame, name)
+        if values is not None:
+            err = _column(frame, name.replace("_mm2_per_s2", "_err_mm2_per_s2") if
+                          name.startswith("kappa2") else "variance_err_mm2_per_s2")
+            return values, np.full(n, np.nan) if err is None else err, DEM_DEFINITIONS[key]
+    return np.full(n, np.nan), np.full(n, np.nan), ""
 
 
 def route_label(decomposition: str | None, flags=()) -> str:
@@ -340,6 +464,9 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
     layers, kept, every = [], [], []
     for name in names:
         part = table[table["dataset"] == name]
+        role = str(part["role"].iloc[0]) if "role" in part.columns and len(part) else ""
+        if role == DEM_TRANSLATIONAL and column != "variance_mm2_per_s2":
+            continue
         e = part[err] if err is not None and err in part.columns else np.zeros(len(part))
         flag = part["flag"].to_numpy(dtype=object) if "flag" in part.columns \
             else np.full(len(part), "ok", dtype=object)
@@ -347,14 +474,16 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
             else np.full(len(part), np.nan)
         x, y, e, flag, window = plottable(part["position_mm"], part[column], error_bars(e),
                                         flag, np.asarray(window, dtype=np.float64))
-        role = str(part["role"].iloc[0]) if "role" in part.columns and len(part) else ""
         flag = panel_flags(flag, column, y, e, role)
         if log_y:
             pos = y > 0
             x, y, e, flag, window = x[pos], y[pos], e[pos], flag[pos], window[pos]
         ok = np.array([trusted(f, column) for f in flag], dtype=bool)
+        definition = ""
+        if column == "variance_mm2_per_s2" and "definition" in part.columns and len(part):
+            definition = str(part["definition"].iloc[0])
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
-                       "ok": ok, "p_max": window})
+                       "ok": ok, "p_max": window, "definition": definition})
         good = ok & _determined(y, e, ok)
         lo, hi = y[good] - e[good], y[good] + e[good]
         if log_y:  # a lower error bar through zero cannot be drawn: the value sets the floor
@@ -490,14 +619,17 @@ def _window_grid(p: np.ndarray, p_max: float) -> np.ndarray:
     return np.linspace(lo, hi, _FINE_POINTS) if hi > lo else np.array([np.nan])
 
 
-def _variance_at(frame: pd.DataFrame | None, position_m: float) -> float:
-    """A profile table's variance at a position, mm^2/s^2 (NaN: none, or outside it)."""
-    if frame is None or "variance_mm2_per_s2" not in frame.columns:
+def _variance_at(frame: pd.DataFrame | None, position_m: float, quantity) -> float:
+    """A DEM table's ``quantity(frame)`` at a position, mm^2/s^2 (NaN: none, or outside it)."""
+    if frame is None or "position_mm" not in frame.columns:
         return math.nan
-    f = frame.dropna(subset=["variance_mm2_per_s2"]).sort_values("position_mm")
-    if not len(f):
+    values = quantity(frame)[0]
+    pos = pd.to_numeric(frame["position_mm"], errors="coerce").to_numpy(dtype=np.float64)
+    keep = np.isfinite(values) & np.isfinite(pos)
+    if not keep.any():
         return math.nan
-    return float(np.interp(position_m * 1e3, f["position_mm"], f["variance_mm2_per_s2"],
+    order = np.argsort(pos[keep], kind="stable")
+    return float(np.interp(position_m * 1e3, pos[keep][order], values[keep][order],
                            left=np.nan, right=np.nan))
 
 

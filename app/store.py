@@ -349,15 +349,31 @@ class DataStore(param.Parameterized):
             return None
         if ref.kind == "signal":
             return ref.signal
-        from granmri_core.processing.decompose import TranslationalProfile
+        return self._translational_profile(ref)
 
-        frame = ref.frame.dropna(subset=["position_mm", "variance_mm2_per_s2"])
-        err = frame.get("variance_err_mm2_per_s2")
-        return TranslationalProfile(
-            position=frame["position_mm"].to_numpy() * 1e-3,
-            variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
-            variance_err=None if err is None else err.fillna(0.0).to_numpy() * 1e-6,
-            source=ref.name)
+    def _translational_profile(self, ref: DataSet):
+        """A profile data set as the core's translational input, as ``granmri process
+        --translational FILE`` reads it (:func:`~granmri_core.processing.decompose.
+        read_translational_profile`): the spin-resolved ``kappa2_translational`` and the
+        DEM's own cross term ``kappa2_cross`` where the file has them, else its
+        ``variance_mm2_per_s2``. A table computed here (no file) is written out first."""
+        from granmri_core.processing.decompose import read_translational_profile
+
+        key = ("translational", ref.name, ref.version)
+        with self._lock:
+            if key in self._cache:
+                return self._cache[key]
+        if ref.path is not None and ref.path.suffix.lower() == ".csv" and ref.path.is_file():
+            prof = read_translational_profile(ref.path)
+        else:
+            with tempfile.TemporaryDirectory(prefix="granmri-reference-") as tmp:
+                path = Path(tmp) / f"{safe_name(ref.name)}.csv"
+                ref.frame.to_csv(path, index=False)
+                prof = read_translational_profile(path)
+        prof.source = ref.name  # recorded in the settings: the data set, not a server path
+        with self._lock:
+            self._cache[key] = prof
+        return prof
 
     def _reference_dataset(self, name: str) -> DataSet | None:
         fit = self.state.fits.get(name)

@@ -159,11 +159,11 @@ class Plots(pn.viewable.Viewer):
 
     def _update_profiles(self) -> None:
         s = self.store
-        inventory = tuple((n, d.role) for n, d in s.datasets.items()
-                          if (d.kind == "signal" and n in s.results) or d.kind == "profile")
+        table = s.profile_table()
+        # every drawn layer: fitted signals, tables, the DEM's translational parts
+        inventory = tuple(dict(zip(table["dataset"], table["role"], strict=True)).items())
         # a Bokeh axis cannot change its scale in place: a log switch makes new maps
         key = (inventory, s.state.log_y)
-        table = s.profile_table()
         names = [n for n, _ in inventory]
         log_y = s.state.log_y
         data = [profile_data(table, names, col, err, s.state.dataset, log_y)

@@ -189,8 +189,9 @@ def test_load_example_plots_core_profile(app_page, served):
                    want["velocity_mm_per_s"].to_numpy())
     load(app_page, f"{served['data'].name}/dem.csv")
     dem = pd.read_csv(served["data"] / "dem.csv")
-    wait_for_curve(app_page, "dem", "variance_mm2_per_s2", dem["position_mm"].to_numpy(),
-                   dem["variance_mm2_per_s2"].to_numpy())
+    # its translational variance (the file has no rotational columns for its apparent kappa_2)
+    wait_for_curve(app_page, "dem translational", "variance_mm2_per_s2",
+                   dem["position_mm"].to_numpy(), dem["variance_mm2_per_s2"].to_numpy())
     app_page.screenshot(path=app_page.shots / "loaded.png", full_page=True)
 
 

@@ -174,9 +174,11 @@ def test_translational_reference_gives_omega_profile(store, tmp_path):
     table = store.profile_table()
     exp_rows = table[table["dataset"] == "exp"]
     np.testing.assert_array_equal(exp_rows["omega_variance_rad2_per_s2"], want.omega_variance)
-    # the DEM rows overlay as loaded
-    dem_rows = table[table["dataset"] == "dem"]
+    # the DEM's translational variance overlays as loaded, as its translational part (its
+    # apparent kappa_2 needs a radius the table lacks: not drawn)
+    dem_rows = table[table["dataset"] == "dem translational"]
     np.testing.assert_array_equal(dem_rows["variance_mm2_per_s2"], frame["variance_mm2_per_s2"])
+    assert table.loc[table["dataset"] == "dem", "variance_mm2_per_s2"].isna().all()
 
 
 def test_export_csv_is_the_core_csv(store, tmp_path):
@@ -464,7 +466,8 @@ def test_dashboard_builds_and_exports(tmp_path):
         pn.panel(app).get_root(Document())  # the whole layout renders to Bokeh models
         st.state.fit.p_max = 150.0
         plots = app.plots
-        assert plots._inventory == (("exp", "experiment"), ("dem", "DEM average"))
+        assert plots._inventory == ((("exp", "experiment"), ("dem", "DEM average"),
+                                     ("dem translational", "DEM translational ⟨u²⟩")), False)
         assert "v = " in plots.summary.object and "150" in plots.summary.object
         csv = app.export._csv().getvalue()
         assert csv == st.export_csv()

@@ -133,3 +133,94 @@ def test_log_y_switch_for_the_variance_panels(tmp_path):
         assert live.data["log_y"] and (live.data["layers"][0]["y"] > 0).all()
     finally:
         app.close()
+
+
+# --------------------------------------------------------------------------- item 8
+def spin_dem_csv(path, sig) -> pd.DataFrame:
+    """A ``granmri average``-style CSV with the spin-resolved kappa2 columns."""
+    y = sig.position * 1e3
+    trans = 40.0 * np.exp(-y / 2.0) + 1.0
+    cross = -0.05 * trans
+    rot = 0.2 * trans
+    frame = pd.DataFrame({
+        "position_mm": y, "velocity_mm_per_s": 10 * np.exp(-y),
+        "variance_mm2_per_s2": 0.9 * trans, "variance_err_mm2_per_s2": 0.01 * trans,
+        "kappa2_mm2_per_s2": trans + rot + cross, "kappa2_err_mm2_per_s2": 0.02 * trans,
+        "kappa2_translational_mm2_per_s2": trans,
+        "kappa2_translational_err_mm2_per_s2": 0.01 * trans,
+        "kappa2_rotational_mm2_per_s2": rot, "kappa2_rotational_err_mm2_per_s2": 0.01 * rot,
+        "kappa2_cross_mm2_per_s2": cross, "kappa2_cross_err_mm2_per_s2": 0.1 * np.abs(cross),
+        "flag": "ok"})
+    frame.to_csv(path, index=False)
+    return frame
+
+
+def test_dem_reference_is_read_as_the_cli_reads_it_with_its_cross_term(tmp_path, store):
+    from granmri_core.formats.hdf5 import write_signal
+    from granmri_core.processing.process import process
+
+    sig = scene_signal(n_voxel=12, rng=21, radius=0.3e-3)
+    write_signal(tmp_path / "exp.h5", sig)
+    frame = spin_dem_csv(tmp_path / "dem.csv", sig)
+    for name in ("exp.h5", "dem.csv"):
+        assert store.load_file(f"{tmp_path.name}/{name}") is not None, store.state.error
+    store.state.fit.translational = "dem"
+    got = store.results["exp"]
+    # what `granmri process exp.h5 --translational dem.csv` computes
+    want = process(sig, radius=0.3e-3, translational=tmp_path / "dem.csv")
+    np.testing.assert_array_equal(got.omega_variance, want.omega_variance)
+    assert "DEM's own spin-resolved kappa2_cross" in got.settings["decomposition"]
+    assert str(tmp_path) not in str(got.settings)  # the data set's name, not a server path
+    # the variance panel compares kappa_2 with kappa_2, and shows the translational part
+    table = store.profile_table()
+    dem = table[table["dataset"] == "dem"]
+    np.testing.assert_array_equal(dem["variance_mm2_per_s2"], frame["kappa2_mm2_per_s2"])
+    part = table[table["dataset"] == "dem translational"]
+    np.testing.assert_array_equal(part["variance_mm2_per_s2"],
+                                  frame["kappa2_translational_mm2_per_s2"])
+    assert part["velocity_mm_per_s"].isna().all()
+    panel = plotdata.profile_panel(table, list(dict.fromkeys(table["dataset"])),
+                                   "variance_mm2_per_s2", "variance_err_mm2_per_s2")
+    defs = {la["name"]: la["definition"] for la in panel["layers"]}
+    assert defs["dem"] == "DEM apparent κ₂ (spin-resolved, MRI-consistent)"
+    assert defs["dem translational"] == "DEM translational part of κ₂ (spin-resolved)"
+    velocity = plotdata.profile_panel(table, list(dict.fromkeys(table["dataset"])),
+                                      "velocity_mm_per_s", "velocity_err_mm_per_s")
+    assert "dem translational" not in [la["name"] for la in velocity["layers"]]
+    s = store.scan_data()
+    y = sig.position[store.state.voxel] * 1e3
+    assert s["reference_kappa2_mm2_per_s2"] == pytest.approx(
+        np.interp(y, frame["position_mm"], frame["kappa2_mm2_per_s2"]), rel=1e-12)
+    assert s["reference_mm2_per_s2"] == pytest.approx(
+        np.interp(y, frame["position_mm"], frame["kappa2_translational_mm2_per_s2"]), rel=1e-12)
+
+
+def test_bundled_dem_profile_falls_back_to_the_sum_and_says_so(scene):
+    frame = pd.read_csv(D060 / "dem_profile.csv", comment="#")
+    assert "kappa2_mm2_per_s2" not in frame.columns  # the bundled file predates them
+    table = scene.profile_table()
+    dem = table[table["dataset"] == "dem_profile"]
+    want = frame["variance_mm2_per_s2"] + frame["rotational_variance_mm2_per_s2"]
+    np.testing.assert_allclose(dem["variance_mm2_per_s2"], want, rtol=1e-12, equal_nan=True)
+    assert dem["definition"].iloc[0].startswith("DEM apparent κ₂ ≈ ⟨u²⟩ + (2/5)R²⟨ω²⟩")
+    part = table[table["dataset"] == "dem_profile translational"]
+    np.testing.assert_array_equal(part["variance_mm2_per_s2"], frame["variance_mm2_per_s2"])
+    assert part["definition"].iloc[0] == "DEM translational ⟨u²⟩ (free-grain)"
+
+
+def test_variance_is_labelled_apparent_kappa2_everywhere():
+    pytest.importorskip("holoviews")
+    import holoviews.plotting.bokeh  # noqa: F401
+
+    from granmri_app.elements import DIMS, layer_label, scan_element
+
+    assert DIMS["variance_mm2_per_s2"].label == "apparent variance κ₂"
+    overlay = scan_element({"p_max_grid": np.array([50.0, 100.0]),
+                            "variance_mm2_per_s2": np.array([10.0, 11.0]),
+                            "variance_err_mm2_per_s2": np.array([1.0, 1.0]), "p_max": 100.0,
+                            "reference_mm2_per_s2": 6.0, "reference_kappa2_mm2_per_s2": 10.5})
+    labels = [el.label for el in overlay if el.label]
+    assert "DEM apparent κ₂" in labels and "DEM translational ⟨u²⟩" in labels
+    assert "DEM average" not in labels
+    assert "⟨u²⟩" not in overlay.opts.get("plot").kwargs.get("ylabel", "")
+    assert layer_label("dem", "DEM average", "DEM apparent κ₂ (x)") == "dem — DEM apparent κ₂ (x)"
