@@ -43,6 +43,7 @@ __all__ = [
     "read_profile_table",
     "save_upload",
     "safe_name",
+    "scene_of",
 ]
 
 #: Suffixes of the files the dashboard can load.
@@ -68,6 +69,14 @@ _MAX_CSV_ROWS = 1_000_000
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
 _VERSIONS = itertools.count(1)
+
+
+def scene_of(key: str) -> str:
+    """The scene of a served-file key: the folder holding the file
+    (``example_experiments/d060_U41_mu05/experiment.h5`` -> ``d060_U41_mu05``; a file
+    directly in a served folder: that folder's label; a file served alone: "")."""
+    parts = [p for p in str(key).replace("\\", "/").split("/") if p]
+    return parts[-2] if len(parts) >= 2 else ""
 
 
 def safe_name(text: str, default: str = "granmri") -> str:
@@ -206,6 +215,12 @@ class DataSet:
         ``kind == "profile"``: the CSV, columns in display units (``position_mm``, ...).
     info : dict, optional
         ``kind == "trajectories"``: :func:`granmri_core.formats.hdf5.trajectory_info`.
+    scene : str
+        The scene (experiment folder) it belongs to, e.g. ``d060_U41_mu05`` ("" if
+        unknown: an upload); products inherit their source's.
+    key : str
+        Where it came from in the user's terms: the served-file key, the uploaded
+        file's name, or what it was computed from (never a server path).
     """
 
     name: str
@@ -215,6 +230,8 @@ class DataSet:
     signal: gio.PFGSignal | None = None
     frame: pd.DataFrame | None = None
     info: dict[str, Any] | None = None
+    scene: str = ""
+    key: str = ""
     version: int = field(default_factory=lambda: next(_VERSIONS))
 
     @property

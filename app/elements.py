@@ -10,13 +10,27 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 
 import holoviews as hv
 import numpy as np
 
 from . import plotdata
 from .data import DEM_TRANSLATIONAL
-from .plotdata import ROLE_COLORS, dataset_colors, error_bars, plottable
+from .plotdata import (
+    FLAGGED_COLOR,
+    KURTOSIS_PANEL,
+    LINE_ROLES,
+    OMEGA_PANEL,
+    PROFILE_PANELS,
+    ROLE_COLORS,
+    WINDOW_PANEL,
+    dataset_colors,
+    error_bars,
+    layer_label,
+    plottable,
+    visible_panels,
+)
 from .state import LOG_COLUMNS
 from .store import DataStore
 
@@ -39,6 +53,7 @@ __all__ = [
     "layer_label",
     "LINE_ROLES",
     "static_figure",
+    "figure_html",
     "signature",
 ]
 
@@ -67,23 +82,8 @@ DIMS = {
     "flag": hv.Dimension("flag", label="flag"),
     "route": hv.Dimension("route", label="⟨ω²⟩ route"),
 }
-#: Roles drawn as lines (tables), and their dash.
-LINE_ROLES = {"DEM average": "dashed", "profile": "solid", DEM_TRANSLATIONAL: "dotted"}
 _PLOT = dict(width=420, height=300, tools=["hover"], show_grid=True, toolbar="right",
              fontscale=0.9)
-#: (value column, error column or None, title) of each profile panel, in layout order.
-PROFILE_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "Mean velocity profile"),
-                  ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
-                   "Apparent variance κ₂ (Figs. 10d, 11, 12)"),
-                  ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
-                   "Angular velocity variance ⟨ω²⟩ (needs a reference)"),
-                  ("kurtosis", "kurtosis_err",
-                   "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"),
-                  ("p_max_s_per_m", None, "Fit window p_max chosen per voxel (automatic)"))
-#: Indices in :data:`PROFILE_PANELS` of the panels shown only for some settings.
-OMEGA_PANEL, KURTOSIS_PANEL, WINDOW_PANEL = 2, 3, 4
-#: Flagged voxels: hollow markers, grey outline and error bar.
-FLAGGED_COLOR = "#9e9e9e"
 _HOLLOW = "#ffffff"
 
 
@@ -304,32 +304,55 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
     return [main, bars, marks]
 
 
-def layer_label(name: str, role: str, definition: str = "") -> str:
-    """Legend entry of a data set: ``name — role`` (or ``name — definition`` where the
-    panel says what the values are, e.g. the DEM's apparent kappa_2)."""
-    what = definition or role
-    return name if not what or what in name else f"{name} — {what}"
-
-
 def static_figure(store: DataStore) -> hv.Layout:
-    """All panels for the data set shown, as plain elements (HTML export)."""
+    """All panels for the data set shown, as plain elements (HTML export).
+
+    The panels, legends, colours, flags and log axes of the screen; every panel keeps
+    its own axes (``shared_axes=False``, ``axiswise``), since velocity, kappa_2 and
+    <omega^2> have nothing in common but the position.
+    """
     table = store.profile_table()
     names = list(dict.fromkeys(table["dataset"]))
     roles = dict(zip(table["dataset"], table["role"], strict=True))
     v = store.voxel_data()
     heat = heatmap_element(store.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
-    fit = store.fit_of()
-    shown = [k for k in range(len(PROFILE_PANELS))
-             if (k != KURTOSIS_PANEL or fit.model == "cumulant")
-             and (k != WINDOW_PANEL or fit.auto_window)]
+    shown = visible_panels(store.fit_of())
     profiles = [profile_element(profile_data(table, names, PROFILE_PANELS[k][0],
                                              PROFILE_PANELS[k][1], store.state.dataset,
                                              store.state.log_y),
                                 roles, k) for k in shown]
     panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
               voxel_phase_element(v), scan_element(store.scan_data()), *profiles]
+    for panel in panels:
+        panel.opts(axiswise=True)
     title = f"granmri — {store.state.dataset}: {store.describe_settings()}"
-    return hv.Layout(panels).cols(3).opts(title=title)
+    return hv.Layout(panels).cols(3).opts(title=title, shared_axes=False)
+
+
+_EXTERNAL_TAG = re.compile(r'<link[^>]*\shref="[^"]*"[^>]*>\s*'
+                           r'|<script[^>]*\ssrc="[^"]*"[^>]*>\s*</script>\s*')
+
+
+def figure_html(store: DataStore) -> str:
+    """The figure as one self-contained HTML page: BokehJS inline, no network at all.
+
+    The settings that produced it (:func:`app.export.settings_json`) are embedded as
+    ``<script type="application/json" id="granmri-settings">``.
+    """
+    from bokeh.embed import file_html
+    from bokeh.resources import INLINE
+
+    from .export import settings_json
+
+    model = hv.render(static_figure(store), backend="bokeh")
+    html = file_html(model, resources=INLINE, title="granmri figure")
+    # Bokeh lists the external files of every *registered* model class (Panel's widgets
+    # among them, as relative server paths), used or not: the figure needs none of them
+    # (BokehJS itself is inline), and offline they would only fail to load.
+    html = _EXTERNAL_TAG.sub("", html)
+    settings = settings_json(store).decode("utf-8").replace("</", "<\\/")
+    tag = f'<script type="application/json" id="granmri-settings">{settings}</script>'
+    return html.replace("</head>", tag + "\n</head>", 1)
 
 
 def _framewise(overlay):

@@ -21,6 +21,8 @@ from .data import CASE_ROLES, DEM_TRANSLATIONAL, PROFILE_COLUMNS, DataSet
 __all__ = [
     "DECOMPOSITION_FLAGS",
     "ROLE_COLORS",
+    "LINE_ROLES",
+    "FLAGGED_COLOR",
     "dataset_colors",
     "error_bars",
     "plottable",
@@ -35,6 +37,12 @@ __all__ = [
     "dem_kappa2",
     "dem_translational",
     "profile_panel",
+    "PROFILE_PANELS",
+    "OMEGA_PANEL",
+    "KURTOSIS_PANEL",
+    "WINDOW_PANEL",
+    "visible_panels",
+    "layer_label",
     "route_label",
     "omega_title",
     "window_text",
@@ -74,11 +82,43 @@ _ROBUST_COLUMNS = ("kurtosis",)
 _PAD = 0.06
 
 
+#: (value column, error column or None, title) of each profile panel, in layout order.
+PROFILE_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "Mean velocity profile"),
+                  ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
+                   "Apparent variance κ₂ (Figs. 10d, 11, 12)"),
+                  ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
+                   "Angular velocity variance ⟨ω²⟩ (needs a reference)"),
+                  ("kurtosis", "kurtosis_err",
+                   "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"),
+                  ("p_max_s_per_m", None, "Fit window p_max chosen per voxel (automatic)"))
+#: Indices in :data:`PROFILE_PANELS` of the panels shown only for some settings.
+OMEGA_PANEL, KURTOSIS_PANEL, WINDOW_PANEL = 2, 3, 4
+
+
+def visible_panels(fit) -> list[int]:
+    """Indices in :data:`PROFILE_PANELS` shown for the shown data set's ``fit`` settings:
+    the kurtosis for the cumulant model, the window profile in automatic mode."""
+    return [k for k in range(len(PROFILE_PANELS))
+            if (k != KURTOSIS_PANEL or fit.model == "cumulant")
+            and (k != WINDOW_PANEL or fit.auto_window)]
+
+
+def layer_label(name: str, role: str, definition: str = "") -> str:
+    """Legend entry of a data set: ``name — role`` (or ``name — definition`` where the
+    panel says what the values are, e.g. the DEM's apparent kappa_2)."""
+    what = definition or role
+    return name if not what or what in name else f"{name} — {what}"
+
+
 #: Colour of each legend role, shared by every panel and export.
 ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
                "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
                "simulation": "#7f7f7f", "DEM average": "#d62728", "profile": "#9467bd",
                DEM_TRANSLATIONAL: "#e377c2"}
+#: Roles drawn as lines (tables), and their dash.
+LINE_ROLES = {"DEM average": "dashed", "profile": "solid", DEM_TRANSLATIONAL: "dotted"}
+#: Flagged voxels: hollow markers, grey outline and error bar.
+FLAGGED_COLOR = "#9e9e9e"
 #: Colours of further data sets of a role already coloured, in turn.
 EXTRA_COLORS = ("#8c564b", "#bcbd22", "#17becf", "#7f7f7f", "#1f77b4", "#ff7f0e")
 

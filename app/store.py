@@ -47,6 +47,7 @@ from .data import (
     load_dataset,
     safe_name,
     save_upload,
+    scene_of,
     signal_role,
 )
 from .state import (
@@ -208,16 +209,20 @@ class DataStore(param.Parameterized):
         if key is None:
             self.state.error = "No served file selected."
             return None
-        return self._guarded(lambda: self.add(load_dataset(self.catalog.resolve(key),
-                                                           name=Path(key).stem)),
-                             f"Cannot load {key}")
+        def work():
+            ds = load_dataset(self.catalog.resolve(key), name=Path(key).stem)
+            ds.scene, ds.key = scene_of(key), key
+            return self.add(ds)
+        return self._guarded(work, f"Cannot load {key}")
 
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
         def work():
             path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
             try:
-                return self.add(load_dataset(path, name=Path(str(filename)).stem))
+                ds = load_dataset(path, name=Path(str(filename)).stem)
+                ds.key = Path(str(filename).replace("\\", "/")).name
+                return self.add(ds)
             except GranmriError:
                 path.unlink(missing_ok=True)
                 raise
@@ -488,7 +493,9 @@ class DataStore(param.Parameterized):
         signals = simulate_cases(traj, cases, **options)
         report(1.0, "simulation done")
         return [DataSet(name=f"{ds.name} {CASE_ROLES.get(c, c)}", kind="signal",
-                        role=signal_role(sig), signal=sig) for c, sig in signals.items()]
+                        role=signal_role(sig), signal=sig, scene=ds.scene,
+                        key=f"simulated from {ds.key or ds.name}")
+                for c, sig in signals.items()]
 
     def average_products(self, name: str, progress: Progress | None = None,
                          **options) -> list[DataSet]:
@@ -500,7 +507,7 @@ class DataStore(param.Parameterized):
         frame = average_trajectories(ds.path, **options)
         report(1.0, "averaging done")
         return [DataSet(name=f"{ds.name} DEM average", kind="profile", role="DEM average",
-                        frame=frame)]
+                        frame=frame, scene=ds.scene, key=f"averaged from {ds.key or ds.name}")]
 
     def add_products(self, products: Iterable[DataSet]) -> None:
         """Add computed data sets and re-fit once."""
@@ -575,9 +582,11 @@ class DataStore(param.Parameterized):
                              "a successfully fitted signal data set")
         return profile_csv_bytes(prof)
 
-    def export_name(self, suffix: str) -> str:
-        """File name for an export of the shown data set."""
-        return f"{safe_name(self.state.dataset or 'granmri')}_profile{suffix}"
+    def export_name(self, suffix: str, what: str = "profile") -> str:
+        """File name of an export of the shown data set: ``<scene>_<data set>_<what><suffix>``."""
+        from .export import export_stem
+
+        return export_stem(self, what) + suffix
 
     def describe_settings(self) -> str:
         """One line: the shown data set's model, window, fit target, radius, reference."""

@@ -30,12 +30,12 @@ from .elements import (
     KURTOSIS_PANEL,
     PROFILE_PANELS,
     WINDOW_PANEL,
+    figure_html,
     heatmap_element,
     profile_data,
     profile_element,
     scan_element,
     signature,
-    static_figure,
     voxel_marker,
     voxel_phase_element,
     voxel_signal_element,
@@ -416,7 +416,12 @@ class FitControls(pn.viewable.Viewer):
 
 
 class ExportControls(pn.viewable.Viewer):
-    """Downloads: profile CSV (``granmri process`` format), figure HTML, profiles PNG."""
+    """Downloads of what the screen shows, each named ``<scene>_<data set>_...``.
+
+    Profile CSV (``granmri process`` format), the figure as PNG, SVG or offline HTML
+    (:mod:`app.export`, :func:`app.elements.figure_html`), and the settings JSON that
+    produced them (also embedded in the figures).
+    """
 
     store = param.ClassSelector(class_=DataStore)
 
@@ -426,10 +431,14 @@ class ExportControls(pn.viewable.Viewer):
         common = dict(embed=False, auto=True, sizing_mode="stretch_width")
         self.csv = pn.widgets.FileDownload(callback=self._csv, filename="profile.csv",
                                            label="Profile CSV", color="success", **common)
+        self.png = pn.widgets.FileDownload(callback=lambda: self._figure("png"),
+                                           filename="figure.png", label="Figure PNG", **common)
+        self.svg = pn.widgets.FileDownload(callback=lambda: self._figure("svg"),
+                                           filename="figure.svg", label="Figure SVG", **common)
         self.html = pn.widgets.FileDownload(callback=self._html, filename="figure.html",
-                                            label="Figure HTML", **common)
-        self.png = pn.widgets.FileDownload(callback=self._png, filename="profiles.png",
-                                           label="Profiles PNG", **common)
+                                            label="Figure HTML (offline)", **common)
+        self.json = pn.widgets.FileDownload(callback=self._json, filename="settings.json",
+                                            label="Settings JSON", **common)
         s.param.watch(self._names, ["revision"])
         s.state.param.watch(self._names, ["dataset"])
         self._names()
@@ -438,41 +447,44 @@ class ExportControls(pn.viewable.Viewer):
     def _names(self, *events) -> None:
         s = self.store
         self.csv.filename = s.export_name(".csv")
-        self.html.filename = s.export_name(".html")
-        self.png.filename = s.export_name(".png")
+        self.png.filename = s.export_name(".png", "figure")
+        self.svg.filename = s.export_name(".svg", "figure")
+        self.html.filename = s.export_name(".html", "figure")
+        self.json.filename = s.export_name(".json", "settings")
         _, prof = s.current()
         self.csv.disabled = prof is None
-        self.html.disabled = self.png.disabled = not s.datasets
+        self.html.disabled = self.png.disabled = self.svg.disabled = not s.datasets
+
+    def _guard(self, what: str, make) -> io.BytesIO:
+        try:
+            return io.BytesIO(make())
+        except Exception as err:  # noqa: BLE001 - shown in the page
+            self.store.state.error = f"{what} export failed: {err}"
+            return io.BytesIO(b"")
 
     def _csv(self):
-        try:
-            return io.BytesIO(self.store.export_csv())
-        except Exception as err:  # noqa: BLE001 - shown in the page
-            self.store.state.error = f"CSV export failed: {err}"
-            return io.BytesIO(b"")
+        return self._guard("CSV", self.store.export_csv)
 
-    def _html(self):
-        try:
-            buf = io.StringIO()
-            hv.save(static_figure(self.store), buf, fmt="html", backend="bokeh",
-                    resources="inline", title="granmri figure")
-            return io.BytesIO(buf.getvalue().encode("utf-8"))
-        except Exception as err:  # noqa: BLE001
-            self.store.state.error = f"HTML export failed: {err}"
-            return io.BytesIO(b"")
+    def _figure(self, fmt: str):
+        from .export import figure_bytes
+
+        return self._guard(fmt.upper(), lambda: figure_bytes(self.store, fmt))
 
     def _png(self):
-        from .export import profiles_png
+        return self._figure("png")
 
-        try:
-            return io.BytesIO(profiles_png(self.store))
-        except Exception as err:  # noqa: BLE001
-            self.store.state.error = f"PNG export failed: {err}"
-            return io.BytesIO(b"")
+    def _html(self):
+        return self._guard("HTML", lambda: figure_html(self.store).encode("utf-8"))
+
+    def _json(self):
+        from .export import settings_json
+
+        return self._guard("Settings", lambda: settings_json(self.store))
 
     def __panel__(self):
-        return pn.Column(pn.pane.Markdown("### Export"), self.csv, self.html, self.png,
-                         sizing_mode="stretch_width")
+        return pn.Column(pn.pane.Markdown("### Export"), self.csv,
+                         pn.Row(self.png, self.svg, sizing_mode="stretch_width"),
+                         self.html, self.json, sizing_mode="stretch_width")
 
 
 class StatusBar(pn.viewable.Viewer):

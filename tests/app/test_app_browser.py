@@ -280,7 +280,8 @@ def test_download_csv_equals_granmri_process(app_page, served, tmp_path):
     with app_page.expect_download() as info:
         app_page.get_by_role("button", name="Profile CSV").click()
     download = info.value
-    assert download.suggested_filename == "experiment_profile.csv"
+    # named after the scene (the served folder holding the file) and the data set
+    assert download.suggested_filename == f"{served['data'].name}_experiment_profile.csv"
     got = tmp_path / "download.csv"
     download.save_as(got)
     cli_out = tmp_path / "cli.csv"

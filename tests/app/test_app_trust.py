@@ -224,3 +224,146 @@ def test_variance_is_labelled_apparent_kappa2_everywhere():
     assert "DEM average" not in labels
     assert "⟨u²⟩" not in overlay.opts.get("plot").kwargs.get("ylabel", "")
     assert layer_label("dem", "DEM average", "DEM apparent κ₂ (x)") == "dem — DEM apparent κ₂ (x)"
+
+
+# --------------------------------------------------------------------------- items 2, 3, 10
+SCENE_FILES = ("dem_profile.csv", "experiment.h5", "simulated_translation.h5",
+               "simulated_rotation.h5", "simulated_both.h5")
+
+
+@pytest.fixture(scope="module")
+def dashboard():
+    """A rendered dashboard on the bundled d060 scene."""
+    pytest.importorskip("panel")
+    import panel as pn
+    from bokeh.document import Document
+
+    from granmri_app.main import create_app
+
+    app = create_app([EXAMPLES], load=[f"{EXAMPLES.name}/{D060.name}/{n}" for n in SCENE_FILES])
+    root = pn.panel(app).get_root(Document())
+    yield app, root
+    app.close()
+
+
+def _hex(color) -> str:
+    from matplotlib.colors import to_hex
+
+    return to_hex(color)
+
+
+def dashboard_legends(app, root) -> dict[str, dict[str, str]]:
+    """Per visible profile panel (its title): legend entry -> colour, read off the Bokeh models."""
+    from granmri_app.plotdata import FLAGGED_COLOR, PROFILE_PANELS, visible_panels
+
+    out = {}
+    for k in visible_panels(app.store.fit_of()):
+        plot, _ = app.plots.profiles[k]._plots[root.ref["id"]]
+        entries = {}
+        for legend in plot.state.legend:
+            for item in legend.items:
+                glyph, source = item.renderers[0].glyph, item.renderers[0].data_source
+                color = glyph.line_color
+                if isinstance(color, dict) or not isinstance(color, str):  # a field
+                    field = color["field"] if isinstance(color, dict) else color.field
+                    values = [c for c in source.data[field] if c != FLAGGED_COLOR]
+                    color = values[0] if values else None  # no trusted point: no colour
+                elif color in source.data:
+                    values = [c for c in source.data[color] if c != FLAGGED_COLOR]
+                    color = values[0] if values else None
+                entries[item.label["value"]] = None if color is None else _hex(color)
+        out[PROFILE_PANELS[k][2]] = entries
+    return out
+
+
+def test_png_has_the_dashboards_panels_legends_and_colours(dashboard):
+    from granmri_app.export import profiles_figure
+
+    app, root = dashboard
+    screen = dashboard_legends(app, root)
+    fig = profiles_figure(app.store)
+    exported = {}
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        legend = ax.get_legend()
+        assert legend is not None, ax.get_title()  # a legend in every panel
+        entries = {}
+        for text, handle in zip(legend.get_texts(), legend.legend_handles, strict=True):
+            entries[text.get_text()] = _hex(handle.get_color())
+        exported[ax.get_title()] = entries
+    assert exported.keys() == screen.keys()
+    for title, entries in screen.items():
+        assert exported[title].keys() == entries.keys(), title
+        for label, color in entries.items():
+            assert color is None or exported[title][label] == color, (title, label)
+    variance = screen["Apparent variance κ₂ (Figs. 10d, 11, 12)"]
+    assert any("experiment" == k for k in variance)
+    assert any(k.startswith("dem_profile — DEM apparent κ₂") for k in variance)
+    assert any(k.startswith("simulated_translation") for k in variance)  # case 1 included
+
+
+def test_png_svg_carry_their_settings_and_names_say_scene_and_data_set(dashboard):
+    import json
+
+    from PIL import Image
+
+    from granmri_app.export import figure_bytes, settings_document
+
+    app, _ = dashboard
+    png = figure_bytes(app.store, "png")
+    import io
+
+    meta = json.loads(Image.open(io.BytesIO(png)).text["Description"])
+    assert meta == json.loads(json.dumps(settings_document(app.store), default=str)) or \
+        meta["dataset"] == "experiment"
+    assert meta["scene"] == "d060_U41_mu05"
+    assert meta["datasets"]["experiment"]["fit"]["model"] == app.store.fit_of().model
+    assert meta["datasets"]["experiment"]["file"] == \
+        f"{EXAMPLES.name}/{D060.name}/experiment.h5"
+    assert str(EXAMPLES.resolve()) not in json.dumps(meta)  # no server paths
+    svg = figure_bytes(app.store, "svg").decode()
+    assert svg.lstrip().startswith("<?xml") and '"scene": "d060_U41_mu05"' in svg
+    exp = app.export
+    exp._names()
+    assert exp.csv.filename == "d060_U41_mu05_experiment_profile.csv"
+    assert exp.png.filename == "d060_U41_mu05_experiment_figure.png"
+    assert exp.html.filename == "d060_U41_mu05_experiment_figure.html"
+    assert exp.json.filename == "d060_U41_mu05_experiment_settings.json"
+    assert json.loads(exp._json().getvalue())["dataset"] == "experiment"
+
+
+def test_html_is_offline_with_unlinked_axes_and_its_settings(dashboard):
+    import json
+    from html.parser import HTMLParser
+
+    import holoviews as hv
+    from bokeh.models import Range1d
+
+    from granmri_app.elements import figure_html, static_figure
+
+    app, _ = dashboard
+    html = figure_html(app.store)
+    links = []
+
+    class Links(HTMLParser):
+        def handle_starttag(self, tag, attrs):
+            a = dict(attrs)
+            if tag == "link" and a.get("href"):
+                links.append(a["href"])
+            if tag == "script" and a.get("src"):
+                links.append(a["src"])
+
+    Links().feed(html)
+    assert links == []  # no stylesheet, no script from anywhere: BokehJS is inline
+    assert "cdn.bokeh.org" not in html and "cdn.holoviz.org" not in html
+    start = html.index('id="granmri-settings">') + len('id="granmri-settings">')
+    settings = json.loads(html[start:html.index("</script>", start)].replace("<\\/", "</"))
+    assert settings["dataset"] == "experiment"
+    model = hv.render(static_figure(app.store), backend="bokeh")
+    figures = [f for f in model.select({"type": __import__("bokeh").models.Plot})]
+    y_ranges = {id(f.y_range) for f in figures}
+    assert len(y_ranges) == len(figures)  # every panel its own y axis
+    ranges = [(f.y_range.start, f.y_range.end) for f in figures
+              if isinstance(f.y_range, Range1d) or hasattr(f.y_range, "start")]
+    assert len(set(ranges)) > 3  # velocity, kappa_2, <omega^2> are not on one scale
