@@ -450,23 +450,29 @@ def omega_title(table: pd.DataFrame, shown: str | None) -> str:
     return "⟨ω²⟩ from " + "; ".join(routes)
 
 
-def window_text(prof, auto_window: bool) -> str:
-    """What the window widgets mean for a fit (Markdown, one line).
+def window_text(prof, auto_window: bool, voxel: int | None = None) -> str:
+    """What the window means for a fit (Markdown, one line).
 
-    In automatic mode the core chooses p_max per voxel, so the slider's value does
-    not apply: the text gives the chosen range instead (the window profile panel
-    and the hover show each voxel's).
+    In automatic mode the core chooses p_max per voxel, so no single value applies
+    (the dashboard then hides the window slider): the text gives the selected voxel's
+    chosen window and the range over the gap (the window profile panel and the hover
+    show each voxel's).
     """
     if not auto_window:
         return "Fixed window: every voxel is fitted in |p| ≤ p_max."
     pm = np.array([]) if prof is None else np.asarray(prof.p_max, dtype=np.float64)
+    here = ""
+    if voxel is not None and len(pm):
+        i = min(int(voxel), len(pm) - 1)
+        if np.isfinite(pm[i]):
+            here = f"voxel {i}: **p_max {pm[i]:.4g} s/m**; "
     pm = pm[np.isfinite(pm)]
     if not len(pm):
         return "Automatic window: chosen per voxel (no fitted voxel yet)."
     lo, hi, mid = (float(f(pm)) for f in (np.min, np.max, np.median))
-    return (f"Automatic window, chosen per voxel: p_max {lo:.4g}–{hi:.4g} s/m "
-            f"(median {mid:.4g}; see the window profile). The value below is not used "
-            "until you set it, which fixes one window for every voxel.")
+    return (f"Automatic window, chosen per voxel: {here}across the gap {lo:.4g}–{hi:.4g} s/m "
+            f"(median {mid:.4g}; see the window profile). Untick it to fix one window "
+            "for every voxel (starting from this voxel's).")
 
 
 def profile_panel(table: pd.DataFrame, names: list[str], column: str,

@@ -70,6 +70,8 @@ class FitSettings(param.Parameterized):
 
     def __init__(self, **params):
         super().__init__(**params)
+        #: True while :attr:`auto_window` is switched off because p_max was moved.
+        self.moved_off_auto = False
         # Listeners that need auto_window and p_max consistent watch with a
         # precedence above 0 (app.store does), so they run after this one.
         # onlychanged=False: an explicit auto_window=True set with p_max wins.
@@ -78,7 +80,11 @@ class FitSettings(param.Parameterized):
     def _window_moved(self, *events) -> None:
         moved = any(e.name == "p_max" and e.old != e.new for e in events)
         if moved and all(e.name != "auto_window" for e in events) and self.auto_window:
-            self.auto_window = False
+            self.moved_off_auto = True  # listeners: the new p_max is the user's
+            try:
+                self.auto_window = False
+            finally:
+                self.moved_off_auto = False
 
     def values(self) -> dict[str, Any]:
         """The fit parameters and their values (:data:`FIT_PARAMETERS`)."""

@@ -332,8 +332,32 @@ class DataStore(param.Parameterized):
 
     # ---------------------------------------------------------------- fitting
     def _on_fit(self, name: str, *events) -> None:
-        if not self._syncing:
-            self.refit([name])
+        if self._syncing:
+            return
+        names = {e.name for e in events}
+        fit = self.state.fits[name]
+        leaving_auto = "auto_window" in names and not fit.auto_window
+        if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
+            self._fix_window_here(name)
+        self.refit([name])
+
+    def _fix_window_here(self, name: str) -> None:
+        """Leaving the automatic window: the fixed window starts at the one the core chose
+        for the selected voxel (not at a stale slider value)."""
+        prof, ds, fit = self.results.get(name), self.datasets[name], self.state.fits[name]
+        if prof is None:
+            return
+        voxel = min(self.state.voxel, ds.signal.n_voxel - 1) if name == self.state.dataset \
+            else ds.signal.n_voxel // 2
+        chosen = float(prof.p_max[voxel])
+        if not math.isfinite(chosen):
+            return
+        lo, hi = fit.param.p_max.bounds
+        self._syncing = True
+        try:
+            fit.p_max = min(max(chosen, lo), hi)
+        finally:
+            self._syncing = False
 
     def settings(self, name: str | None = None) -> dict[str, Any]:
         """The core's keyword arguments for data set ``name`` (default: shown), SI units."""
@@ -571,7 +595,7 @@ class DataStore(param.Parameterized):
     def window_text(self) -> str:
         """What the window widgets mean for the shown fit (:func:`app.plotdata.window_text`)."""
         _, prof = self.current()
-        return plotdata.window_text(prof, self.fit_of().auto_window)
+        return plotdata.window_text(prof, self.fit_of().auto_window, self.state.voxel)
 
     # ---------------------------------------------------------------- export
     def export_csv(self) -> bytes:

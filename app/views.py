@@ -378,6 +378,7 @@ class FitControls(pn.viewable.Viewer):
         self._widgets: dict[int, tuple[FitSettings, list]] = {}
         st.param.watch(self._show, ["fit"])
         self.store.param.watch(self._enable, ["revision"])
+        st.param.watch(self._enable, ["voxel"])
         self._show()
 
     @_held
@@ -393,8 +394,13 @@ class FitControls(pn.viewable.Viewer):
 
     @_held
     def _enable(self, *events) -> None:
-        self.apply_all.disabled = len(self.store.state.fits) < 2
+        st = self.store.state
+        self.apply_all.disabled = len(st.fits) < 2
         self.window_note.object = self.store.window_text()
+        known = self._widgets.get(id(st.fit))
+        if known is not None:  # no single window applies in automatic mode: no stale value
+            for widget in known[1][1:3]:
+                widget.visible = not st.fit.auto_window
 
     @staticmethod
     def _make(fit: FitSettings) -> list:

@@ -367,3 +367,48 @@ def test_html_is_offline_with_unlinked_axes_and_its_settings(dashboard):
     ranges = [(f.y_range.start, f.y_range.end) for f in figures
               if isinstance(f.y_range, Range1d) or hasattr(f.y_range, "start")]
     assert len(set(ranges)) > 3  # velocity, kappa_2, <omega^2> are not on one scale
+
+
+# --------------------------------------------------------------------------- items 6, 7
+def test_automatic_window_shows_the_voxels_chosen_window_not_a_stale_value(tmp_path):
+    pytest.importorskip("panel")
+    import panel as pn
+    from bokeh.document import Document
+
+    from granmri_app.main import create_app
+
+    app = create_app([tmp_path])
+    try:
+        sig = scene_signal(n_voxel=16, rng=12)
+        app.store.add(DataSet(name="s", kind="signal", role="experiment", signal=sig))
+        pn.panel(app).get_root(Document())
+        st, fit = app.state, app.state.fit
+        chosen = app.store.results["s"].p_max.copy()
+        st.voxel = 5
+        assert fit.auto_window and fit.p_max not in chosen  # the slider's value: stale
+        slider, box = app.fit._widgets[id(fit)][1][1:3]
+        assert not slider.visible and not box.visible  # so it is not shown
+        note = app.fit.window_note.object
+        assert f"voxel 5: **p_max {chosen[5]:.4g} s/m**" in note
+        st.voxel = 9
+        assert f"voxel 9: **p_max {chosen[9]:.4g} s/m**" in app.fit.window_note.object
+        fit.auto_window = False  # fixing the window starts from this voxel's
+        assert fit.p_max == pytest.approx(chosen[9])
+        assert slider.visible and box.visible and slider.value == pytest.approx(chosen[9])
+        prof = app.store.results["s"]
+        assert prof.settings["p_max_fixed"] == pytest.approx(chosen[9])
+        assert app.store.voxel_data()["p_max"] <= chosen[9]
+    finally:
+        app.close()
+
+
+@pytest.mark.parametrize("model", ["parabola", "gaussian", "cumulant"])
+def test_fit_curve_is_drawn_only_inside_its_window(store, model):
+    sig = scene_signal(n_voxel=8, rng=4)
+    store.add(DataSet(name="s", kind="signal", role="experiment", signal=sig))
+    store.state.fit.param.update(model=model, p_max=120.0)
+    for voxel in range(sig.n_voxel):
+        store.state.voxel = voxel
+        v = store.voxel_data()
+        fp = v["fit_p"][np.isfinite(v["fit_y"])]
+        assert len(fp) and np.all(np.abs(fp) <= v["p_max"] + 1e-9) and v["p_max"] <= 120.0
