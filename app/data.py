@@ -31,6 +31,7 @@ from granmri_core.units import MIB
 
 __all__ = [
     "DATA_SUFFIXES",
+    "LAB_SUFFIXES",
     "DEFAULT_MAX_UPLOAD_BYTES",
     "CASE_ROLES",
     "ROLES",
@@ -46,8 +47,11 @@ __all__ = [
     "scene_of",
 ]
 
-#: Suffixes of the files the dashboard can load.
-DATA_SUFFIXES = (".h5", ".hdf5", ".csv")
+#: Suffixes of the files the dashboard can load: granmri HDF5 (signals, trajectories),
+#: profile CSVs, and lab exports of measured signals (:mod:`granmri_core.formats.lab_exports`).
+DATA_SUFFIXES = (".h5", ".hdf5", ".csv", ".npz", ".mat")
+#: Lab-export suffixes (read with :func:`granmri_core.formats.lab_exports.read_signal_export`).
+LAB_SUFFIXES = (".npz", ".mat")
 #: Default upload cap, bytes (200 MiB).
 DEFAULT_MAX_UPLOAD_BYTES = 200 * MIB
 #: Simulated case -> legend role (the paper's cases 1-3).
@@ -272,6 +276,12 @@ def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
             return DataSet(name=name, kind="signal", role=signal_role(sig), path=path, signal=sig)
         info = gio.trajectory_info(path)
         return DataSet(name=name, kind="trajectories", role="simulation", path=path, info=info)
+    if suffix in LAB_SUFFIXES:
+        from granmri_core.formats.lab_exports import read_signal_export
+
+        sig = read_signal_export(path, attrs={"source": "experiment",
+                                              "description": f"lab export {path.name}"})
+        return DataSet(name=name, kind="signal", role="experiment", path=path, signal=sig)
     if suffix == ".csv":
         frame = read_profile_table(path)
         return DataSet(name=name, kind="profile", role=_profile_role(frame), path=path, frame=frame)
@@ -371,6 +381,9 @@ def save_upload(filename: str, data: bytes | str, directory: str | os.PathLike, 
                          f"a {'/'.join(DATA_SUFFIXES)} file", source=filename)
     if suffix in (".h5", ".hdf5") and not _has_hdf5_signature(data):
         raise FileFormatError("file", "no HDF5 signature", "an HDF5 file (signal or trajectories)",
+                              source=base)
+    if suffix == ".npz" and not data.startswith(b"PK"):
+        raise FileFormatError("file", "not a zip archive", "a numpy .npz export (numpy.savez)",
                               source=base)
     if suffix == ".csv":
         try:

@@ -19,6 +19,7 @@ shows up as a message in the page, never as a dead dashboard.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import os
 import shutil
@@ -185,6 +186,7 @@ class DataStore(param.Parameterized):
         self._cache: OrderedDict[tuple, Any] = OrderedDict()
         self._fitted: dict[str, tuple] = {}  # name -> key of its published fit
         self._watchers: dict[str, Any] = {}
+        self._uploads: dict[str, str | None] = {}  # data set name -> uploaded content digest
         self._lock = threading.RLock()
         self._syncing = False
         self.state.param.watch(self._on_shown, ["dataset"])
@@ -209,6 +211,12 @@ class DataStore(param.Parameterized):
         if key is None:
             self.state.error = "No served file selected."
             return None
+        known = self._already_loaded(key)
+        if known is not None:  # loading a file twice: one data set, said so
+            self.state.error = ""
+            self.state.message = f"{key} is already loaded as {known.name}."
+            return known
+
         def work():
             ds = load_dataset(self.catalog.resolve(key), name=Path(key).stem)
             ds.scene, ds.key = scene_of(key), key
@@ -217,12 +225,25 @@ class DataStore(param.Parameterized):
 
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
+        base = Path(str(filename).replace("\\", "/")).name
+        raw = data.encode("utf-8") if isinstance(data, str) else data
+        digest = hashlib.blake2b(bytes(raw), digest_size=16).hexdigest() \
+            if isinstance(raw, (bytes, bytearray, memoryview)) else None
+        known = next((d for d in self.datasets.values()
+                      if d.key == base and self._uploads.get(d.name) == digest), None)
+        if known is not None and digest is not None:
+            self.state.error = ""
+            self.state.message = f"{base} is already loaded as {known.name}."
+            return known
+
         def work():
             path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
             try:
-                ds = load_dataset(path, name=Path(str(filename)).stem)
-                ds.key = Path(str(filename).replace("\\", "/")).name
-                return self.add(ds)
+                ds = load_dataset(path, name=Path(base).stem)
+                ds.key = base
+                added = self.add(ds)
+                self._uploads[added.name] = digest
+                return added
             except GranmriError:
                 path.unlink(missing_ok=True)
                 raise
@@ -232,10 +253,22 @@ class DataStore(param.Parameterized):
         try:
             result = func()
         except GranmriError as err:
-            self.state.error = f"{what}: {err}"
+            self.state.error = self.public(f"{what}: {err}")
             return None
         self.state.error = ""
         return result
+
+    def public(self, text: str) -> str:
+        """``text`` without the server's private paths: the upload folder becomes
+        ``upload:``, a served folder its label (what the file picker shows)."""
+        text = str(text)
+        pairs = [(str(self.upload_dir.resolve()), "upload:"), (str(self.upload_dir), "upload:")]
+        pairs += [(str(root), label) for label, root in self.catalog.roots.items()]
+        pairs += [(str(path), label) for label, path in self.catalog.files.items()]
+        for private, shown in sorted(pairs, key=lambda p: -len(p[0])):
+            text = text.replace(private + os.sep, shown + ("" if shown.endswith(":") else "/"))
+            text = text.replace(private, shown)
+        return text
 
     # ---------------------------------------------------------------- data sets
     def add(self, ds: DataSet, *, refit: bool = True) -> DataSet:
@@ -249,6 +282,8 @@ class DataStore(param.Parameterized):
         """
         with self._lock:
             base, n = ds.name, 2
+            if base in self.datasets and ds.scene and ds.scene not in base:
+                base = ds.name = f"{base} ({ds.scene})"  # the same file name in another scene
             while ds.name in self.datasets:
                 ds.name, n = f"{base} ({n})", n + 1
             self.datasets[ds.name] = ds
@@ -270,12 +305,68 @@ class DataStore(param.Parameterized):
     def remove(self, name: str) -> None:
         """Forget a data set (data sets referring to it fall back to no reference)."""
         with self._lock:
-            self.datasets.pop(name, None)
+            if self.datasets.pop(name, None) is None:
+                return
             fit = self.state.fits.pop(name, None)
             if fit is not None:
                 fit.param.unwatch(self._watchers.pop(name))
             self._sync_objects()
             self.refit(publish=True)
+            self.state.message = f"Removed {name}."
+
+    def rename(self, old: str, new: str) -> str | None:
+        """Rename a data set; its settings, fit, and the references to it follow.
+
+        Returns the new name, or None (``state.error`` says why: unknown data set, an
+        empty name or one already taken).
+        """
+        new = " ".join(str(new).split())
+        if old not in self.datasets:
+            self.state.error = f"Cannot rename {old!r}: no such data set."
+            return None
+        if not new or (new in self.datasets and new != old):
+            self.state.error = (f"Cannot rename {old} to {new!r}: "
+                                + ("the name is taken." if new else "the name is empty."))
+            return None
+        if new == old:
+            return old
+        with self._lock:
+            st = self.state
+            self.datasets = OrderedDict((new if k == old else k, v)
+                                        for k, v in self.datasets.items())
+            self.datasets[new].name = new
+            referring = [f for f in st.fits.values() if f.translational == old]
+            if old in st.fits:
+                fit = st.fits.pop(old)
+                fit.param.unwatch(self._watchers.pop(old))
+                with param.edit_constant(fit):
+                    fit.name = new
+                st.fits = {(new if k == old else k): v for k, v in {**st.fits, old: fit}.items()}
+                self._watchers[new] = fit.param.watch(
+                    functools.partial(self._on_fit, new), list(FIT_PARAMETERS), precedence=1)
+                self._fitted.pop(old, None)
+                if old in self._uploads:
+                    self._uploads[new] = self._uploads.pop(old)
+                self.results = {k: v for k, v in self.results.items() if k != old}
+                self.fit_errors = {k: v for k, v in self.fit_errors.items() if k != old}
+            shown = st.dataset == old
+            self._syncing = True
+            try:
+                self._sync_objects()
+                for fit in referring:
+                    fit.translational = new
+            finally:
+                self._syncing = False
+            if shown:
+                st.dataset = new
+            self.refit(publish=True)
+            st.error = ""
+            st.message = f"Renamed {old} to {new}."
+        return new
+
+    def _already_loaded(self, key: str) -> DataSet | None:
+        return next((d for d in self.datasets.values() if d.key == key and d.path is not None),
+                    None)
 
     def _role(self, name: str | None) -> str | None:
         ds = self.datasets.get(name) if name else None
@@ -457,7 +548,7 @@ class DataStore(param.Parameterized):
             try:
                 results[name] = self.profile(name)
             except (GranmriError, ValueError) as err:
-                errors[name] = str(err)
+                errors[name] = self.public(str(err))
             except ImportError as err:
                 errors[name] = f"processing core unavailable ({err})"
         if not changed:

@@ -253,9 +253,17 @@ class DataControls(pn.viewable.Viewer):
         # No accepted_filetypes: browsers report HDF5 under varying MIME types (or
         # none), so the dropper would refuse good files; the server checks names
         # and content (app.data.save_upload). The size cap is checked on both sides.
-        self.uploader = pn.widgets.FileDropper(
-            max_file_size=f"{cap:g}MB", multiple=False, sizing_mode="stretch_width")
-        self.uploader.param.watch(self._on_upload, "value")
+        self._cap = cap
+        self.uploader = self._new_uploader()
+        self.upload_box = pn.Column(self.uploader, sizing_mode="stretch_width")
+        self.upload_status = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                              css_classes=["granmri-upload"])
+        self.manage = pn.widgets.Select(label="Data set", options=[], width=150)
+        self.new_name = pn.widgets.TextInput(placeholder="new name", width=110)
+        self.rename_button = pn.widgets.Button(label="Rename", width=70)
+        self.remove_button = pn.widgets.Button(label="Remove", color="danger", width=70)
+        self.rename_button.on_click(self._rename)
+        self.remove_button.on_click(self._remove)
         self.trajectory = pn.widgets.Select(label="Trajectory data set", options=[],
                                             sizing_mode="stretch_width")
         self.simulate_button = pn.widgets.Button(label="Simulate cases 1–3", width=140)
@@ -276,9 +284,35 @@ class DataControls(pn.viewable.Viewer):
         """Stop the worker thread (a running task finishes first, in the background)."""
         self._executor.shutdown(wait=False, cancel_futures=True)
 
+    def _new_uploader(self):
+        uploader = pn.widgets.FileDropper(max_file_size=f"{self._cap:g}MB", multiple=False,
+                                          sizing_mode="stretch_width")
+        uploader.param.watch(self._on_upload, "value")
+        return uploader
+
+    @_held
     def _on_upload(self, event) -> None:
+        done = []
         for filename, data in (event.new or {}).items():
-            self.store.upload(filename, data)
+            name = str(filename).replace("\\", "/").rsplit("/", 1)[-1]
+            ds = self.store.upload(filename, data)
+            done.append(f"**{name}**: loaded as {ds.name}" if ds is not None
+                        else f"**{name}**: refused (see the error above)")
+        if done:
+            # The dropper says "Upload complete" once the bytes arrived, whatever the server
+            # made of them: a fresh one, and the server's verdict instead.
+            self.uploader = self._new_uploader()
+            self.upload_box.objects = [self.uploader]
+            self.upload_status.object = "; ".join(done)
+
+    def _rename(self, event) -> None:
+        if self.manage.value:
+            self.store.rename(self.manage.value, self.new_name.value)
+            self.new_name.value = ""
+
+    def _remove(self, event) -> None:
+        if self.manage.value:
+            self.store.remove(self.manage.value)
 
     @_held
     def _on_revision(self, *events) -> None:
@@ -292,8 +326,14 @@ class DataControls(pn.viewable.Viewer):
         lines = []
         for name, ds in s.datasets.items():
             note = f" — fit failed: {s.fit_errors[name]}" if name in s.fit_errors else ""
-            lines.append(f"- **{name}** ({ds.kind}, {ds.role}){note}")
+            scene = f" — scene {ds.scene}" if ds.scene and ds.scene not in name else ""
+            lines.append(f"- **{name}** ({ds.kind}, {ds.role}){scene}{note}")
         self.inventory.object = "\n".join(lines) if lines else "_No data loaded yet._"
+        names = list(s.datasets)
+        self.manage.options = names
+        if self.manage.value not in names:
+            self.manage.value = names[0] if names else None
+        self.rename_button.disabled = self.remove_button.disabled = not names
 
     async def _simulate(self, event) -> None:
         await self._run("simulate")
@@ -341,10 +381,12 @@ class DataControls(pn.viewable.Viewer):
             pn.pane.Markdown("### Data"),
             self.picker,
             pn.Row(self.load_button, self.rescan_button),
-            pn.pane.Markdown(f"Upload a signal / trajectory `.h5` or a profile `.csv` "
-                             f"(≤ {cap}):"),
-            self.uploader,
+            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, a lab export `.npz` / "
+                             f"`.mat` or a profile `.csv` (≤ {cap}):"),
+            self.upload_box, self.upload_status,
             self.inventory,
+            pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),
+            pn.Row(self.rename_button, self.remove_button),
             self.trajectory,
             pn.Row(self.simulate_button, self.average_button),
             self.progress, self.progress_text,

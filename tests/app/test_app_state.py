@@ -245,7 +245,7 @@ def test_catalog_lists_only_files_inside(tree):
     ("served/dir_out/secret.h5", "a link points outside"),
     ("other/a.h5", "inside the served folders"),
     ("served/missing.h5", "an existing file"),
-    ("served/notes.txt", r"\.h5/\.hdf5/\.csv file"),
+    ("served/notes.txt", r"\.h5/\.hdf5/\.csv/\.npz/\.mat file"),
     ("", "inside the served folders"),
 ])
 def test_catalog_refuses_escapes(tree, key, match):

@@ -63,15 +63,15 @@ def two_experiments(tmp_path, store):
     root = tmp_path.name
     for key in ("d060/experiment.h5", "d060/dem_profile.csv", "d044/experiment.h5"):
         assert store.load_file(f"{root}/{key}") is not None, store.state.error
-    # same file name in both folders: the second is renamed
-    assert store.names("signal") == ["experiment", "experiment (2)"]
+    # same file name in both folders: the second is named after its scene
+    assert store.names("signal") == ["experiment", "experiment (d044)"]  # says the scene
     assert store.state.dataset == "experiment"  # the first experiment stays shown
     return sigs["d060"], sigs["d044"], dem
 
 
 def test_switching_the_shown_data_set_changes_no_other_data_set(store, two_experiments):
     sig060, sig044, dem = two_experiments
-    d060, d044 = "experiment", "experiment (2)"
+    d060, d044 = "experiment", "experiment (d044)"
     assert store.state.fit is store.fit_of(d060)
     assert store.fit_of(d060).radius_mm == pytest.approx(R060 * 1e3)  # from each file
     assert store.fit_of(d044).radius_mm == pytest.approx(R044 * 1e3)

@@ -412,3 +412,103 @@ def test_fit_curve_is_drawn_only_inside_its_window(store, model):
         v = store.voxel_data()
         fp = v["fit_p"][np.isfinite(v["fit_y"])]
         assert len(fp) and np.all(np.abs(fp) <= v["p_max"] + 1e-9) and v["p_max"] <= 120.0
+
+
+# --------------------------------------------------------------------------- items 10, 11
+def test_data_sets_are_renamed_and_removed_with_their_settings_and_references(store):
+    sig = scene_signal(n_voxel=10, rng=8, radius=0.3e-3)
+    store.add(DataSet(name="exp", kind="signal", role="experiment", signal=sig))
+    y = sig.position * 1e3
+    frame = pd.DataFrame({"position_mm": y, "velocity_mm_per_s": 5 + 0 * y,
+                          "variance_mm2_per_s2": 20 * np.exp(-y), "variance_err_mm2_per_s2": 0.1})
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=frame))
+    fit = store.state.fits["exp"]
+    fit.param.update(translational="dem", model="gaussian", p_max=140.0)
+    omega = store.results["exp"].omega_variance.copy()
+    assert np.isfinite(omega).any()
+    assert store.rename("dem", "DEM d060") == "DEM d060"
+    assert fit.translational == "DEM d060"  # the reference follows the rename
+    np.testing.assert_array_equal(store.results["exp"].omega_variance, omega)
+    assert store.rename("exp", "d060 experiment") == "d060 experiment"
+    assert store.state.dataset == "d060 experiment" and store.state.fit is fit
+    assert store.state.fits["d060 experiment"] is fit and fit.p_max == 140.0
+    np.testing.assert_array_equal(store.results["d060 experiment"].omega_variance, omega)
+    fit.p_max = 150.0  # still watched under its new name
+    assert store.results["d060 experiment"].settings["p_max_fixed"] == 150.0
+    assert store.rename("d060 experiment", "DEM d060") is None
+    assert "taken" in store.state.error
+    assert set(store.profile_table()["dataset"]) == {"d060 experiment", "DEM d060",
+                                                     "DEM d060 translational"}
+    store.remove("DEM d060")
+    assert list(store.datasets) == ["d060 experiment"] and fit.translational == "none"
+    assert np.isnan(store.results["d060 experiment"].omega_variance).all() \
+        if store.results["d060 experiment"].omega_variance is not None else True
+    store.remove("d060 experiment")
+    assert not store.datasets and store.state.dataset is None
+
+
+def test_loading_a_file_twice_gives_one_data_set_and_names_say_the_scene(tmp_path):
+    from granmri_core.formats.hdf5 import write_signal
+
+    for scene_name, rng in (("d060", 1), ("d044", 2)):
+        (tmp_path / scene_name).mkdir()
+        write_signal(tmp_path / scene_name / "experiment.h5", scene_signal(n_voxel=6, rng=rng))
+    st = DataStore([tmp_path], upload_dir=tmp_path / "up")
+    try:
+        key = f"{tmp_path.name}/d060/experiment.h5"
+        first = st.load_file(key)
+        assert st.load_file(key) is first and list(st.datasets) == ["experiment"]
+        assert "already loaded as experiment" in st.state.message
+        other = st.load_file(f"{tmp_path.name}/d044/experiment.h5")
+        assert other.name == "experiment (d044)" and other.scene == "d044"
+        raw = (tmp_path / "d060" / "experiment.h5").read_bytes()
+        up = st.upload("experiment.h5", raw)
+        assert st.upload("experiment.h5", raw) is up  # the same upload again
+        assert len(st.datasets) == 3 and "already loaded" in st.state.message
+    finally:
+        st.close()
+
+
+def test_npz_lab_export_is_accepted_at_upload(store, tmp_path):
+    import io
+
+    from granmri_core.formats.lab_exports import read_signal_export
+    from granmri_core.processing.process import process
+
+    sig = scene_signal(n_voxel=8, rng=5)
+    buf = io.BytesIO()
+    np.savez(buf, signal=sig.signal, p=sig.p, position=sig.position)
+    ds = store.upload("lab_scan.npz", buf.getvalue())
+    assert ds is not None, store.state.error
+    assert ds.kind == "signal" and ds.role == "experiment" and store.state.error == ""
+    (tmp_path / "lab_scan.npz").write_bytes(buf.getvalue())
+    want = process(read_signal_export(tmp_path / "lab_scan.npz"))
+    np.testing.assert_array_equal(store.results["lab_scan"].variance, want.variance)
+    assert store.upload("fake.npz", b"not a zip at all") is None
+    assert "not a zip archive" in store.state.error
+
+
+def test_refused_uploads_name_no_server_path(store):
+    assert store.upload("bad.csv", "a,b\n1,2\n") is None
+    err = store.state.error
+    assert err.startswith("Upload of 'bad.csv' refused") and "position_mm" in err
+    assert str(store.upload_dir) not in err and str(store.upload_dir.resolve()) not in err
+    assert "upload:bad.csv" in err
+
+
+def test_refused_upload_resets_the_dropper_and_says_refused(tmp_path):
+    pytest.importorskip("panel")
+    from granmri_app.main import create_app
+
+    app = create_app([tmp_path])
+    try:
+        data = app.data
+        old = data.uploader
+        data.uploader.value = {"broken.h5": b"not hdf5" * 20}
+        assert data.uploader is not old and not data.uploader.value
+        assert data.upload_box.objects == [data.uploader]
+        assert "refused" in data.upload_status.object and "complete" not in \
+            data.upload_status.object
+        assert "no HDF5 signature" in app.state.error
+    finally:
+        app.close()
