@@ -21,11 +21,12 @@ import param
 from granmri_core.units import MIB
 
 from .data import DEFAULT_MAX_UPLOAD_BYTES
-from .state import SessionState
+from .state import EXAMPLE_DIR, SessionState
 from .store import DataStore
 from .views import DataControls, ExportControls, FitControls, Plots, StatusBar
 
-__all__ = ["Dashboard", "create_app", "serve", "DEFAULT_PORT"]
+__all__ = ["Dashboard", "create_app", "open_first_scene", "serve", "DEFAULT_PORT",
+           "FIRST_SCENE", "FIRST_SCENE_FILES"]
 
 DEFAULT_PORT = 5006
 #: Headroom of the websocket message size over one upload chunk (bytes).
@@ -102,13 +103,56 @@ def create_app(paths: Iterable[str | os.PathLike] | None = None, *,
     """
     _extension()
     store = DataStore(paths, max_upload_bytes=max_upload_bytes)
+    first_page = paths is None and load is None
     if load is None:
         load = list(store.catalog.files)
     elif load is True:
         load = store.catalog.keys()
     for key in load or ():
         store.load_file(key)
+    if first_page:
+        open_first_scene(store)
     return Dashboard(store=store)
+
+
+#: The scene the bundled examples open on, and what of it is loaded (in this order).
+FIRST_SCENE = "d060_U41_mu05"
+FIRST_SCENE_FILES = ("experiment.h5", "simulated_translation.h5", "simulated_rotation.h5",
+                     "simulated_both.h5", "dem_profile.csv")
+
+
+def open_first_scene(store: DataStore) -> bool:
+    """The first page on the bundled examples: the d060 scene, ready to read.
+
+    Loads its experiment, the three simulated cases and the DEM profile, gives the
+    experiment and case 3 the DEM profile as translational reference (so the ⟨ω²⟩
+    panel has something to show), picks the experiment in the file picker and selects
+    a voxel in the shear band. Returns False (and loads nothing) if the bundled scene
+    is not served.
+    """
+    label = next((k for k, root in store.catalog.roots.items() if root == EXAMPLE_DIR.resolve()),
+                 None)
+    keys = [f"{label}/{FIRST_SCENE}/{name}" for name in FIRST_SCENE_FILES]
+    if label is None or not all(k in store.catalog.keys() for k in keys):
+        return False
+    loaded = {}
+    for key in keys:
+        ds = store.load_file(key)
+        if ds is not None:
+            loaded[Path(key).name] = ds.name
+    store.state.file = keys[0]
+    exp, dem = loaded.get("experiment.h5"), loaded.get("dem_profile.csv")
+    if exp is None:
+        return False
+    if dem is not None:
+        for name in (exp, loaded.get("simulated_both.h5")):
+            if name in store.state.fits:
+                store.state.fits[name].translational = dem
+    store.state.dataset = exp
+    store.select_shear_band()
+    store.state.message = (f"Scene {FIRST_SCENE}: the experiment, its three simulated cases and "
+                           "the DEM profile; a voxel in the shear band is selected.")
+    return True
 
 
 def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_PORT,
@@ -144,7 +188,8 @@ def serve(paths: Iterable[str | os.PathLike] | None = None, port: int = DEFAULT_
         origins = [f"127.0.0.1:{port}", f"localhost:{port}"]
 
     def session():
-        app = create_app(paths, max_upload_bytes=max_upload_bytes)
+        # no PATHs: the bundled examples, opening on the first scene
+        app = create_app(paths or None, max_upload_bytes=max_upload_bytes)
         pn.state.on_session_destroyed(lambda ctx: app.close())
         return app
 

@@ -653,6 +653,40 @@ class DataStore(param.Parameterized):
         ds = self.datasets.get(name) if name else None
         return (ds, self.results.get(ds.name)) if ds is not None else (None, None)
 
+    def select_shear_band(self) -> int | None:
+        """Select the voxel of the shown data set where the fitted apparent variance
+        kappa_2 peaks among trusted voxels (the shear band, the paper's Fig. 10b)."""
+        ds, prof = self.current()
+        if ds is None or prof is None:
+            return None
+        var = np.asarray(prof.variance, dtype=np.float64)
+        ok = np.array([plotdata.trusted(f, "variance_mm2_per_s2") for f in prof.flag])
+        ok &= np.isfinite(var)
+        if not ok.any():
+            return None
+        self.state.voxel = int(np.flatnonzero(ok)[np.argmax(var[ok])])
+        return self.state.voxel
+
+    def status_text(self) -> str:
+        """One line in the user's terms: what is shown, how it is fitted, how fresh."""
+        ds, prof = self.current()
+        n = len(self.datasets)
+        loaded = f"{n} data set{'s' if n != 1 else ''} loaded"
+        if ds is None:
+            return f"{loaded}; no signal shown yet." if n else "Nothing loaded yet."
+        scene = f" (scene {ds.scene})" if ds.scene else ""
+        fit = self.fit_of()
+        window = "automatic window per voxel" if fit.auto_window else \
+            f"window |p| ≤ {fit.p_max:g} s/m"
+        ref = f", ⟨ω²⟩ with reference {fit.translational}" \
+            if fit.translational != NO_REFERENCE else ""
+        state = "fitted" if prof is not None else "not fitted (see the error)"
+        took = f" The last re-fit took {self.last_update_s:.1f} s." \
+            if self.last_update_s >= 0.05 else ""
+        return (f"Showing {ds.name}{scene}: {ds.signal.n_voxel} voxels {state}, "
+                f"{fit.model} model, {window}, fit on the {fit.fit_on} part{ref}. "
+                f"{loaded}.{took}")
+
     def heatmap(self) -> dict[str, np.ndarray] | None:
         """|S/S0| of the data set shown (:func:`app.plotdata.heatmap_data`), or None."""
         ds, prof = self.current()

@@ -547,7 +547,8 @@ class StatusBar(pn.viewable.Viewer):
                                    sizing_mode="stretch_width", css_classes=["granmri-error"])
         self.info = pn.pane.Markdown("", sizing_mode="stretch_width",
                                      css_classes=["granmri-message"])
-        self.timing = pn.pane.Str("", css_classes=["granmri-timing"])
+        self.timing = pn.pane.Markdown("", css_classes=["granmri-timing"],
+                                       sizing_mode="stretch_width", margin=(0, 10))
         s.param.watch(self._update, ["revision"])
         s.state.param.watch(self._update, ["error", "message", "dataset"])
         self._update()
@@ -558,10 +559,7 @@ class StatusBar(pn.viewable.Viewer):
         self.alert.object = s.state.error
         self.alert.visible = bool(s.state.error)
         self.info.object = s.state.message
-        n_vox = sum(d.signal.n_voxel for n, d in s.datasets.items() if n in s.results)
-        self.timing.object = (f"last fit: {s.last_update_s * 1e3:.0f} ms "
-                              f"({len(s.results)} signal(s), {n_vox} voxels); "
-                              f"{s.describe_settings()}")
+        self.timing.object = s.status_text()
 
     def __panel__(self):
         return pn.Column(self.alert, self.info, self.timing, sizing_mode="stretch_width")

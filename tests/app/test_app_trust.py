@@ -512,3 +512,35 @@ def test_refused_upload_resets_the_dropper_and_says_refused(tmp_path):
         assert "no HDF5 signature" in app.state.error
     finally:
         app.close()
+
+
+# --------------------------------------------------------------------------- item 12
+def test_first_page_opens_on_the_d060_scene_with_a_shear_band_voxel():
+    pytest.importorskip("panel")
+    from granmri_app.main import create_app
+
+    app = create_app()  # `granmri serve` without arguments: the bundled examples
+    try:
+        st, store = app.state, app.store
+        assert set(store.datasets) == {"experiment", "simulated_translation",
+                                       "simulated_rotation", "simulated_both", "dem_profile"}
+        assert {d.scene for d in store.datasets.values()} == {"d060_U41_mu05"}
+        assert st.dataset == "experiment" and st.error == ""
+        assert st.file.endswith("d060_U41_mu05/experiment.h5")  # not a DEM CSV
+        assert st.fits["experiment"].translational == "dem_profile"
+        assert np.isfinite(store.results["experiment"].omega_variance).any()
+        # the shear band: where the DEM's own velocity profile is steepest (independent
+        # of the fit that chose the voxel)
+        dem = pd.read_csv(D060 / "dem_profile.csv", comment="#").dropna(
+            subset=["velocity_mm_per_s"])
+        shear = np.abs(np.gradient(dem["velocity_mm_per_s"], dem["position_mm"]))
+        y = store.datasets["experiment"].signal.position[st.voxel] * 1e3
+        assert np.interp(y, dem["position_mm"], shear) > 0.3 * shear.max()
+        v = store.voxel_data()
+        assert v["flag"] != "no fit" and np.isfinite(v["velocity_mm_per_s"])
+        status = store.status_text()
+        assert status.startswith("Showing experiment (scene d060_U41_mu05): ")
+        assert "signal(s)" not in status and "last fit:" not in status
+        assert app.status.timing.object == status
+    finally:
+        app.close()
