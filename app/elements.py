@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import re
 
 import holoviews as hv
 import numpy as np
@@ -82,7 +81,10 @@ DIMS = {
     "flag": hv.Dimension("flag", label="flag"),
     "route": hv.Dimension("route", label="⟨ω²⟩ route"),
 }
-_PLOT = dict(width=420, height=300, tools=["hover"], show_grid=True, toolbar="right",
+#: Every plot stretches to the width its slot in the page gives it (the page wraps the
+#: plots into as many columns as fit: no horizontal scroll from 1366 px up).
+_PLOT = dict(responsive=True, min_width=300, height=290, tools=["hover"], show_grid=True,
+             toolbar="right",
              fontscale=0.9)
 _HOLLOW = "#ffffff"
 
@@ -243,14 +245,16 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
             cache[key] = made
     if not layers:
         layers = [hv.Curve(([], []), DIMS["position_mm"], ydim).opts(framewise=True)]
-    opts = dict(_PLOT, width=600 if layers_in else 420)
+    opts = dict(_PLOT)
     if data.get("y_range") is not None:
         opts["ylim"] = tuple(data["y_range"])
     if data.get("log_y"):
         opts["logy"] = True
     return hv.Overlay(layers).opts(
-        title=data.get("title", ""), legend_position="right",
-        legend_opts={"click_policy": "mute"}, **opts)
+        title=data.get("title", ""), legend_position="top_right",
+        legend_opts={"click_policy": "mute", "label_text_font_size": "7.5pt",
+                     "background_fill_alpha": 0.7, "spacing": 0, "padding": 4,
+                     "glyph_height": 12, "label_height": 12}, **opts)
 
 
 def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list:
@@ -323,14 +327,10 @@ def static_figure(store: DataStore) -> hv.Layout:
                                 roles, k) for k in shown]
     panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
               voxel_phase_element(v), scan_element(store.scan_data()), *profiles]
-    for panel in panels:
-        panel.opts(axiswise=True)
+    for panel in panels:  # a file has no page to stretch into: fixed sizes
+        panel.opts(axiswise=True, responsive=False, width=480, height=330)
     title = f"granmri — {store.state.dataset}: {store.describe_settings()}"
     return hv.Layout(panels).cols(3).opts(title=title, shared_axes=False)
-
-
-_EXTERNAL_TAG = re.compile(r'<link[^>]*\shref="[^"]*"[^>]*>\s*'
-                           r'|<script[^>]*\ssrc="[^"]*"[^>]*>\s*</script>\s*')
 
 
 def figure_html(store: DataStore) -> str:
@@ -339,20 +339,26 @@ def figure_html(store: DataStore) -> str:
     The settings that produced it (:func:`app.export.settings_json`) are embedded as
     ``<script type="application/json" id="granmri-settings">``.
     """
-    from bokeh.embed import file_html
+    from bokeh.embed.bundle import bundle_for_objs_and_resources
+    from bokeh.embed.elements import html_page_for_render_items
+    from bokeh.embed.util import OutputDocumentFor, standalone_docs_json_and_render_items
     from bokeh.resources import INLINE
 
     from .export import settings_json
 
     model = hv.render(static_figure(store), backend="bokeh")
-    html = file_html(model, resources=INLINE, title="granmri figure")
-    # Bokeh lists the external files of every *registered* model class (Panel's widgets
-    # among them, as relative server paths), used or not: the figure needs none of them
-    # (BokehJS itself is inline), and offline they would only fail to load.
-    html = _EXTERNAL_TAG.sub("", html)
+    with OutputDocumentFor([model], always_new=False) as doc:
+        docs_json, items = standalone_docs_json_and_render_items([model])
+        bundle = bundle_for_objs_and_resources([doc], INLINE)
+        # Bokeh lists the external files of every *registered* model class (Panel's
+        # widgets among them, as relative server paths), used or not: the figure needs
+        # none of them (BokehJS itself is inline), and offline they could only fail.
+        bundle.js_files, bundle.css_files = [], []
+        html = html_page_for_render_items(bundle, docs_json, items, title="granmri figure")
     settings = settings_json(store).decode("utf-8").replace("</", "<\\/")
     tag = f'<script type="application/json" id="granmri-settings">{settings}</script>'
-    return html.replace("</head>", tag + "\n</head>", 1)
+    end = html.rindex("</head>")  # the page's own: BokehJS's code has the string too
+    return html[:end] + tag + "\n" + html[end:]
 
 
 def _framewise(overlay):

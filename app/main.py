@@ -35,6 +35,8 @@ _WS_HEADROOM = 4 * MIB
 _CSS = """
 .granmri-error .alert { white-space: pre-wrap; word-break: break-word; }
 """
+#: Sidebar width, px.
+_SIDEBAR_PX = 300
 _extension_loaded = False
 
 
@@ -72,12 +74,15 @@ class Dashboard(pn.viewable.Viewer):
 
     def __panel__(self):
         header = pn.pane.Markdown(
-            "## granmri — rheo-NMR velocimetry of granular flows\n"
-            f"Serving {self.store.catalog.description}.", sizing_mode="stretch_width")
-        sidebar = pn.Column(self.data, self.fit, self.export, width=330,
+            "### granmri — rheo-NMR velocimetry of granular flows", sizing_mode="stretch_width",
+            margin=(0, 10))
+        sidebar = pn.Column(self.data, self.fit, self.export, width=_SIDEBAR_PX,
                             styles={"background": "#f6f6f6", "padding": "4px"})
-        main = pn.Column(header, self.status, self.plots, sizing_mode="stretch_width")
-        return pn.Row(sidebar, main, sizing_mode="stretch_width")
+        main = pn.Column(header, self.status, self.plots, sizing_mode="stretch_width",
+                         min_width=400)
+        # the page never needs a horizontal scroll bar: the plots wrap (app.views.Plots)
+        return pn.Row(sidebar, main, sizing_mode="stretch_width",
+                      styles={"max-width": "100vw", "overflow-x": "hidden"})
 
 
 def create_app(paths: Iterable[str | os.PathLike] | None = None, *,

@@ -108,7 +108,7 @@ class FitSettings(param.Parameterized):
         """One line: model, window, fit target, radius (if used), reference."""
         s = self.core_kwargs()
         window = "auto" if s["p_max"] is None else f"|p| ≤ {s['p_max']:g} s/m"
-        radius = f", R = {self.radius_mm:g} mm" if s["radius"] else ""
+        radius = f", R = {self.radius_mm:.3g} mm" if s["radius"] else ""
         ref = f", reference {self.translational}" if self.translational != NO_REFERENCE else ""
         return f"model {s['model']}, window {window}, fit on {s['fit_on']}{radius}{ref}"
 

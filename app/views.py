@@ -46,6 +46,8 @@ from .store import DataStore
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
+#: Narrowest slot of one plot in the page, px (two columns beside the sidebar at 1366 px).
+_SLOT_MIN_PX = 400
 #: Profile panels shown only for some settings (rendered only when shown).
 _OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
 
@@ -222,17 +224,21 @@ class Plots(pn.viewable.Viewer):
         self.store.state.voxel = int(np.argmin(np.abs(pos - y)))
 
     def __panel__(self):
-        def pane(live):
-            return pn.pane.HoloViews(live.dmap, linked_axes=False)
+        slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX,
+                    styles={"flex": f"1 1 {_SLOT_MIN_PX}px"})
 
-        return pn.Column(
-            self.summary,
-            pn.Row(pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False),
-                   pane(self.signal), pane(self.phase)),
-            pn.Row(pane(self.scan), self.profiles[0]),
-            pn.Row(self.profiles[1], self.profiles[2]),
-            pn.Row(self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL]),
-        )
+        def pane(live):
+            return pn.pane.HoloViews(live.dmap, linked_axes=False, **slot)
+
+        for profile in self.profiles:
+            profile.param.update(**slot)
+        heat = pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False, **slot)
+        # one wrapping box: as many columns as the window fits, results first
+        box = pn.FlexBox(heat, pane(self.signal), self.profiles[1], self.profiles[0],
+                         self.profiles[2], pane(self.phase), pane(self.scan),
+                         self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL],
+                         flex_wrap="wrap", sizing_mode="stretch_width")
+        return pn.Column(self.summary, box, sizing_mode="stretch_width")
 
 
 class DataControls(pn.viewable.Viewer):
