@@ -186,9 +186,8 @@ def figure_bytes(store, fmt: str = "png") -> bytes:
         raise InputError("figure format", fmt, "one of " + ", ".join(FIGURE_FORMATS))
     fig = profiles_figure(store)
     text = settings_json(store).decode("utf-8")
-    meta = {"Description": text} if fmt == "png" else {"Description": text}
-    buf = io.BytesIO()
-    fig.savefig(buf, format=fmt, metadata=meta)
+    buf = io.BytesIO()  # PNG: a tEXt chunk; SVG: <dc:description>
+    fig.savefig(buf, format=fmt, metadata={"Description": text})
     return buf.getvalue()
 
 

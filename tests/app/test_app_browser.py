@@ -199,6 +199,8 @@ def test_window_change_updates_plot(app_page, served):
     before = curves(app_page, "variance_mm2_per_s2")["experiment"][1]
     muted = app_page.evaluate(_MUTE, ["dem", True])  # hide the DEM layers via the legend
     assert muted and all(muted)
+    # the window box is hidden while the window is automatic (no stale value): untick it
+    app_page.get_by_role("checkbox").first.uncheck()
     box = app_page.get_by_label("p_max (s/m)")
     box.fill("150")
     box.press("Enter")
