@@ -333,6 +333,7 @@ def test_png_svg_carry_their_settings_and_names_say_scene_and_data_set(dashboard
     assert json.loads(exp._json().getvalue())["dataset"] == "experiment"
 
 
+@pytest.mark.slow  # renders every panel to Bokeh models and inlines BokehJS
 def test_html_is_offline_with_unlinked_axes_and_its_settings(dashboard):
     import json
     from html.parser import HTMLParser
