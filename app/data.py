@@ -31,9 +31,11 @@ from granmri_core.units import MIB
 
 __all__ = [
     "DATA_SUFFIXES",
+    "LAB_SUFFIXES",
     "DEFAULT_MAX_UPLOAD_BYTES",
     "CASE_ROLES",
     "ROLES",
+    "DEM_TRANSLATIONAL",
     "PROFILE_COLUMNS",
     "FileCatalog",
     "DataSet",
@@ -42,16 +44,24 @@ __all__ = [
     "read_profile_table",
     "save_upload",
     "safe_name",
+    "scene_of",
 ]
 
-#: Suffixes of the files the dashboard can load.
-DATA_SUFFIXES = (".h5", ".hdf5", ".csv")
+#: Suffixes of the files the dashboard can load: granmri HDF5 (signals, trajectories),
+#: profile CSVs, and lab exports of measured signals (:mod:`granmri_core.formats.lab_exports`).
+DATA_SUFFIXES = (".h5", ".hdf5", ".csv", ".npz", ".mat")
+#: Lab-export suffixes (read with :func:`granmri_core.formats.lab_exports.read_signal_export`).
+LAB_SUFFIXES = (".npz", ".mat")
 #: Default upload cap, bytes (200 MiB).
 DEFAULT_MAX_UPLOAD_BYTES = 200 * MIB
 #: Simulated case -> legend role (the paper's cases 1-3).
 CASE_ROLES = {"translation": "case 1 (translation)", "rotation": "case 2 (rotation)",
               "both": "case 3 (both)"}
-ROLES = ("experiment", *CASE_ROLES.values(), "simulation", "DEM average", "profile")
+#: The translational part <u^2> of a DEM average, drawn beside its apparent kappa_2 in the
+#: variance panel (not a data set of its own: :func:`app.plotdata.profile_table` adds it).
+DEM_TRANSLATIONAL = "DEM translational ⟨u²⟩"
+ROLES = ("experiment", *CASE_ROLES.values(), "simulation", "DEM average", "profile",
+         DEM_TRANSLATIONAL)
 #: Profile columns the dashboard plots (display units, as in the CSVs).
 PROFILE_COLUMNS = ("position_mm", "velocity_mm_per_s", "velocity_err_mm_per_s",
                    "variance_mm2_per_s2", "variance_err_mm2_per_s2",
@@ -63,6 +73,14 @@ _MAX_CSV_ROWS = 1_000_000
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 _UNSAFE = re.compile(r"[^A-Za-z0-9._+-]+")
 _VERSIONS = itertools.count(1)
+
+
+def scene_of(key: str) -> str:
+    """The scene of a served-file key: the folder holding the file
+    (``example_experiments/d060_U41_mu05/experiment.h5`` -> ``d060_U41_mu05``; a file
+    directly in a served folder: that folder's label; a file served alone: "")."""
+    parts = [p for p in str(key).replace("\\", "/").split("/") if p]
+    return parts[-2] if len(parts) >= 2 else ""
 
 
 def safe_name(text: str, default: str = "granmri") -> str:
@@ -201,6 +219,12 @@ class DataSet:
         ``kind == "profile"``: the CSV, columns in display units (``position_mm``, ...).
     info : dict, optional
         ``kind == "trajectories"``: :func:`granmri_core.formats.hdf5.trajectory_info`.
+    scene : str
+        The scene (experiment folder) it belongs to, e.g. ``d060_U41_mu05`` ("" if
+        unknown: an upload); products inherit their source's.
+    key : str
+        Where it came from in the user's terms: the served-file key, the uploaded
+        file's name, or what it was computed from (never a server path).
     """
 
     name: str
@@ -210,6 +234,8 @@ class DataSet:
     signal: gio.PFGSignal | None = None
     frame: pd.DataFrame | None = None
     info: dict[str, Any] | None = None
+    scene: str = ""
+    key: str = ""
     version: int = field(default_factory=lambda: next(_VERSIONS))
 
     @property
@@ -250,6 +276,12 @@ def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
             return DataSet(name=name, kind="signal", role=signal_role(sig), path=path, signal=sig)
         info = gio.trajectory_info(path)
         return DataSet(name=name, kind="trajectories", role="simulation", path=path, info=info)
+    if suffix in LAB_SUFFIXES:
+        from granmri_core.formats.lab_exports import read_signal_export
+
+        sig = read_signal_export(path, attrs={"source": "experiment",
+                                              "description": f"lab export {path.name}"})
+        return DataSet(name=name, kind="signal", role="experiment", path=path, signal=sig)
     if suffix == ".csv":
         frame = read_profile_table(path)
         return DataSet(name=name, kind="profile", role=_profile_role(frame), path=path, frame=frame)
@@ -349,6 +381,9 @@ def save_upload(filename: str, data: bytes | str, directory: str | os.PathLike, 
                          f"a {'/'.join(DATA_SUFFIXES)} file", source=filename)
     if suffix in (".h5", ".hdf5") and not _has_hdf5_signature(data):
         raise FileFormatError("file", "no HDF5 signature", "an HDF5 file (signal or trajectories)",
+                              source=base)
+    if suffix == ".npz" and not data.startswith(b"PK"):
+        raise FileFormatError("file", "not a zip archive", "a numpy .npz export (numpy.savez)",
                               source=base)
     if suffix == ".csv":
         try:

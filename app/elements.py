@@ -9,14 +9,28 @@ values are dropped before plotting (HoloViews warns on all-NaN ranges).
 from __future__ import annotations
 
 import hashlib
-import itertools
 import math
 
 import holoviews as hv
 import numpy as np
 
 from . import plotdata
-from .plotdata import error_bars, plottable
+from .data import DEM_TRANSLATIONAL
+from .plotdata import (
+    FLAGGED_COLOR,
+    KURTOSIS_PANEL,
+    LINE_ROLES,
+    OMEGA_PANEL,
+    PROFILE_PANELS,
+    ROLE_COLORS,
+    WINDOW_PANEL,
+    dataset_colors,
+    error_bars,
+    layer_label,
+    plottable,
+    visible_panels,
+)
+from .state import LOG_COLUMNS
 from .store import DataStore
 
 __all__ = [
@@ -35,7 +49,10 @@ __all__ = [
     "scan_element",
     "profile_data",
     "profile_element",
+    "layer_label",
+    "LINE_ROLES",
     "static_figure",
+    "figure_html",
     "signature",
 ]
 
@@ -64,25 +81,11 @@ DIMS = {
     "flag": hv.Dimension("flag", label="flag"),
     "route": hv.Dimension("route", label="⟨ω²⟩ route"),
 }
-ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
-               "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
-               "simulation": "#7f7f7f", "DEM average": "#d62728", "profile": "#9467bd"}
-_EXTRA_COLORS = ("#8c564b", "#e377c2", "#17becf", "#bcbd22", "#1f77b4", "#ff7f0e")
-_PLOT = dict(width=420, height=300, tools=["hover"], show_grid=True, toolbar="right",
+#: Every plot stretches to the width its slot in the page gives it (the page wraps the
+#: plots into as many columns as fit: no horizontal scroll from 1366 px up).
+_PLOT = dict(responsive=True, min_width=300, height=290, tools=["hover"], show_grid=True,
+             toolbar="right",
              fontscale=0.9)
-#: (value column, error column or None, title) of each profile panel, in layout order.
-PROFILE_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "Mean velocity profile"),
-                  ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
-                   "Apparent variance κ₂ (Figs. 10d, 11, 12)"),
-                  ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
-                   "Angular velocity variance ⟨ω²⟩ (needs a reference)"),
-                  ("kurtosis", "kurtosis_err",
-                   "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"),
-                  ("p_max_s_per_m", None, "Fit window p_max chosen per voxel (automatic)"))
-#: Indices in :data:`PROFILE_PANELS` of the panels shown only for some settings.
-OMEGA_PANEL, KURTOSIS_PANEL, WINDOW_PANEL = 2, 3, 4
-#: Flagged voxels: hollow markers, grey outline and error bar.
-FLAGGED_COLOR = "#9e9e9e"
 _HOLLOW = "#ffffff"
 
 
@@ -165,7 +168,7 @@ def scan_element(s: dict | None) -> hv.Overlay:
     if s is None:
         s = {"p_max_grid": np.array([]), "variance_mm2_per_s2": np.array([]),
              "variance_err_mm2_per_s2": np.array([]), "p_max": 0.0,
-             "reference_mm2_per_s2": math.nan}
+             "reference_mm2_per_s2": math.nan, "reference_kappa2_mm2_per_s2": math.nan}
     grid, var, err = plottable(s["p_max_grid"], s["variance_mm2_per_s2"],
                              error_bars(s["variance_err_mm2_per_s2"]))
     vdim = DIMS["variance_mm2_per_s2"]
@@ -175,23 +178,29 @@ def scan_element(s: dict | None) -> hv.Overlay:
                         [vdim, DIMS["variance_err_mm2_per_s2"]]).opts(color="#1f77b4")
     chosen = hv.VLine(s["p_max"] if np.isfinite(s["p_max"]) else 0.0).opts(
         color="#d62728", line_dash="dashed")
-    ref = s["reference_mm2_per_s2"]
     lo, hi = (grid.min(), grid.max()) if len(grid) else (0.0, 1.0)
-    dem = hv.Curve(plottable([lo, hi], [ref, ref]), DIMS["p_max"], vdim,
-                   label="DEM average").opts(color="#d62728", line_width=1.5)
-    return _framewise(points * bars * chosen * dem).opts(
-        title="Variance against fit window (Figs. 7, 9)", legend_position="top_left",
+    # like with like: the fitted kappa_2 against the DEM's apparent kappa_2, and the
+    # translational part beside it (always both layers: a DynamicMap keeps its structure)
+    k2, trans = s.get("reference_kappa2_mm2_per_s2", math.nan), s["reference_mm2_per_s2"]
+    dem = hv.Curve(plottable([lo, hi], [k2, k2]), DIMS["p_max"], vdim,
+                   label="DEM apparent κ₂").opts(color=ROLE_COLORS["DEM average"],
+                                                 line_width=1.5, line_dash="dashed")
+    dem_trans = hv.Curve(plottable([lo, hi], [trans, trans]), DIMS["p_max"], vdim,
+                         label="DEM translational ⟨u²⟩").opts(
+        color=ROLE_COLORS[DEM_TRANSLATIONAL], line_width=1.5, line_dash="dotted")
+    return _framewise(points * bars * chosen * dem * dem_trans).opts(
+        title="Apparent variance κ₂ against fit window (Figs. 7, 9)", legend_position="top_left",
         xlabel="fit window p_max (s/m)", ylabel="apparent variance κ₂ (mm²/s²)", **_PLOT)
 
 
 def profile_data(table, names: list[str], column: str, err: str | None,
-                 shown: str | None = None) -> dict:
+                 shown: str | None = None, log_y: bool = False) -> dict:
     """One profile panel's data (:func:`app.plotdata.profile_panel`) and its ``title``.
 
     The <omega^2> panel's title names the route that produced the shown data
     set's values (:func:`app.plotdata.omega_title`).
     """
-    out = plotdata.profile_panel(table, names, column, err)
+    out = plotdata.profile_panel(table, names, column, err, log_y and column in LOG_COLUMNS)
     titles = {c: t for c, _, t in PROFILE_PANELS}
     out["title"] = (plotdata.omega_title(table, shown) if column == PROFILE_PANELS[OMEGA_PANEL][0]
                     else titles.get(column, column))
@@ -219,7 +228,9 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
     col, err, _ = PROFILE_PANELS[panel]
     data = data or {"layers": [], "y_range": None, "title": PROFILE_PANELS[panel][2]}
     layers_in = data["layers"]
-    colors = _colors([d["name"] for d in layers_in], roles)
+    # one colour per data set for the whole dashboard (every panel, every export)
+    colors = dataset_colors(list(dict.fromkeys([*roles, *(d["name"] for d in layers_in)])),
+                            roles)
     ydim = DIMS[col]
     layers = []
     for d in layers_in:
@@ -234,18 +245,22 @@ def profile_element(data: dict | None, roles: dict[str, str], panel: int,
             cache[key] = made
     if not layers:
         layers = [hv.Curve(([], []), DIMS["position_mm"], ydim).opts(framewise=True)]
-    opts = dict(_PLOT, width=600 if layers_in else 420)
+    opts = dict(_PLOT)
     if data.get("y_range") is not None:
         opts["ylim"] = tuple(data["y_range"])
+    if data.get("log_y"):
+        opts["logy"] = True
     return hv.Overlay(layers).opts(
-        title=data.get("title", ""), legend_position="right",
-        legend_opts={"click_policy": "mute"}, **opts)
+        title=data.get("title", ""), legend_position="top_right",
+        legend_opts={"click_policy": "mute", "label_text_font_size": "7.5pt",
+                     "background_fill_alpha": 0.7, "spacing": 0, "padding": 4,
+                     "glyph_height": 12, "label_height": 12}, **opts)
 
 
 def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list:
     """Main glyph and error bars of one data set in a profile panel (see profile_element)."""
     name, x, y, e, ok = d["name"], d["x"], d["y"], d["err"], d["ok"]
-    label = name if not role or role in name else f"{name} — {role}"
+    label = layer_label(name, role, d.get("definition", ""))
     n = len(x)
     tag = np.full(n, name, dtype=object)  # the data set, for hover and tests
     text = np.array([_pm(a, b) if has_err else f"{a:.4g}" for a, b in zip(y, e, strict=True)],
@@ -265,9 +280,9 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
              hv.Dimension("window_s_per_m", label="fit window p_max", unit="s/m"),
              "marker_line", "marker_fill"]
     table = (x, y, tag, text, flag, route, window, line, fill)
-    if role in ("DEM average", "profile"):
+    if role in LINE_ROLES:
         main = hv.Curve(table, DIMS["position_mm"], vdims, label=label).opts(
-            line_width=2, line_dash="dashed" if role == "DEM average" else "solid",
+            line_width=2, line_dash=LINE_ROLES[role],
             tools=["hover"], hover_tooltips=hover, framewise=True, color=color,
             muted_alpha=0.05)
     else:
@@ -280,7 +295,7 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
                        [DIMS["position_mm"], ydim, "position_end_mm", "value_end"],
                        ["bar_color"], label=label).opts(
         alpha=0.6, framewise=True, color="bar_color", muted_alpha=0.05)
-    if role not in ("DEM average", "profile"):
+    if role not in LINE_ROLES:
         return [main, bars]
     # a line cannot be hollow point by point: flagged rows of a table get hollow markers
     # (always a layer, possibly empty, so the panel keeps its structure)
@@ -294,23 +309,56 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
 
 
 def static_figure(store: DataStore) -> hv.Layout:
-    """All panels for the data set shown, as plain elements (HTML export)."""
+    """All panels for the data set shown, as plain elements (HTML export).
+
+    The panels, legends, colours, flags and log axes of the screen; every panel keeps
+    its own axes (``shared_axes=False``, ``axiswise``), since velocity, kappa_2 and
+    <omega^2> have nothing in common but the position.
+    """
     table = store.profile_table()
     names = list(dict.fromkeys(table["dataset"]))
-    roles = {n: store.datasets[n].role for n in names}
+    roles = dict(zip(table["dataset"], table["role"], strict=True))
     v = store.voxel_data()
     heat = heatmap_element(store.heatmap()) * voxel_marker(v["position_mm"] if v else math.nan)
-    fit = store.fit_of()
-    shown = [k for k in range(len(PROFILE_PANELS))
-             if (k != KURTOSIS_PANEL or fit.model == "cumulant")
-             and (k != WINDOW_PANEL or fit.auto_window)]
+    shown = visible_panels(store.fit_of())
     profiles = [profile_element(profile_data(table, names, PROFILE_PANELS[k][0],
-                                             PROFILE_PANELS[k][1], store.state.dataset),
+                                             PROFILE_PANELS[k][1], store.state.dataset,
+                                             store.state.log_y),
                                 roles, k) for k in shown]
     panels = [heat, voxel_signal_element(v, store.fit_of().fit_on == "real"),
               voxel_phase_element(v), scan_element(store.scan_data()), *profiles]
+    for panel in panels:  # a file has no page to stretch into: fixed sizes
+        panel.opts(axiswise=True, responsive=False, width=480, height=330)
     title = f"granmri — {store.state.dataset}: {store.describe_settings()}"
-    return hv.Layout(panels).cols(3).opts(title=title)
+    return hv.Layout(panels).cols(3).opts(title=title, shared_axes=False)
+
+
+def figure_html(store: DataStore) -> str:
+    """The figure as one self-contained HTML page: BokehJS inline, no network at all.
+
+    The settings that produced it (:func:`app.export.settings_json`) are embedded as
+    ``<script type="application/json" id="granmri-settings">``.
+    """
+    from bokeh.embed.bundle import bundle_for_objs_and_resources
+    from bokeh.embed.elements import html_page_for_render_items
+    from bokeh.embed.util import OutputDocumentFor, standalone_docs_json_and_render_items
+    from bokeh.resources import INLINE
+
+    from .export import settings_json
+
+    model = hv.render(static_figure(store), backend="bokeh")
+    with OutputDocumentFor([model], always_new=False) as doc:
+        docs_json, items = standalone_docs_json_and_render_items([model])
+        bundle = bundle_for_objs_and_resources([doc], INLINE)
+        # Bokeh lists the external files of every *registered* model class (Panel's
+        # widgets among them, as relative server paths), used or not: the figure needs
+        # none of them (BokehJS itself is inline), and offline they could only fail.
+        bundle.js_files, bundle.css_files = [], []
+        html = html_page_for_render_items(bundle, docs_json, items, title="granmri figure")
+    settings = settings_json(store).decode("utf-8").replace("</", "<\\/")
+    tag = f'<script type="application/json" id="granmri-settings">{settings}</script>'
+    end = html.rindex("</head>")  # the page's own: BokehJS's code has the string too
+    return html[:end] + tag + "\n" + html[end:]
 
 
 def _framewise(overlay):
@@ -326,17 +374,6 @@ def _pm(value, err) -> str:
     if err is None or not np.isfinite(err) or err == 0:
         return f"{value:.4g}"
     return f"{value:.4g} ± {err:.2g}"
-
-
-def _colors(names, roles) -> dict[str, str]:
-    used, extra, out = set(), itertools.cycle(_EXTRA_COLORS), {}
-    for name in names:
-        color = ROLE_COLORS.get(roles.get(name), "#7f7f7f")
-        if color in used:
-            color = next(extra)
-        used.add(color)
-        out[name] = color
-    return out
 
 
 def _empty_voxel() -> dict:

@@ -8,6 +8,7 @@ them. Units: mm, mm/s, mm^2/s^2, rad^2/s^2, s/m, rad.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -15,19 +16,33 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from .data import CASE_ROLES, PROFILE_COLUMNS, DataSet
+from .data import CASE_ROLES, DEM_TRANSLATIONAL, PROFILE_COLUMNS, DataSet
 
 __all__ = [
     "DECOMPOSITION_FLAGS",
+    "ROLE_COLORS",
+    "LINE_ROLES",
+    "FLAGGED_COLOR",
+    "dataset_colors",
     "error_bars",
     "plottable",
     "trusted",
+    "panel_flags",
+    "PANEL_FLAGS",
     "TABLE_EXTRA_COLUMNS",
     "heatmap_data",
     "voxel_data",
     "scan_data",
     "profile_table",
+    "dem_kappa2",
+    "dem_translational",
     "profile_panel",
+    "PROFILE_PANELS",
+    "OMEGA_PANEL",
+    "KURTOSIS_PANEL",
+    "WINDOW_PANEL",
+    "visible_panels",
+    "layer_label",
     "route_label",
     "omega_title",
     "window_text",
@@ -65,6 +80,62 @@ _WILD_ERROR = 10.0
 _ROBUST_COLUMNS = ("kurtosis",)
 #: Padding of an autoscaled range, fraction of its span.
 _PAD = 0.06
+
+
+#: (value column, error column or None, title) of each profile panel, in layout order.
+PROFILE_PANELS = (("velocity_mm_per_s", "velocity_err_mm_per_s", "Mean velocity profile"),
+                  ("variance_mm2_per_s2", "variance_err_mm2_per_s2",
+                   "Apparent variance κ₂ (Figs. 10d, 11, 12)"),
+                  ("omega_variance_rad2_per_s2", "omega_variance_err_rad2_per_s2",
+                   "Angular velocity variance ⟨ω²⟩ (needs a reference)"),
+                  ("kurtosis", "kurtosis_err",
+                   "excess kurtosis κ₄/κ₂² (heterogeneity of agitation)"),
+                  ("p_max_s_per_m", None, "Fit window p_max chosen per voxel (automatic)"))
+#: Indices in :data:`PROFILE_PANELS` of the panels shown only for some settings.
+OMEGA_PANEL, KURTOSIS_PANEL, WINDOW_PANEL = 2, 3, 4
+
+
+def visible_panels(fit) -> list[int]:
+    """Indices in :data:`PROFILE_PANELS` shown for the shown data set's ``fit`` settings:
+    the kurtosis for the cumulant model, the window profile in automatic mode."""
+    return [k for k in range(len(PROFILE_PANELS))
+            if (k != KURTOSIS_PANEL or fit.model == "cumulant")
+            and (k != WINDOW_PANEL or fit.auto_window)]
+
+
+def layer_label(name: str, role: str, definition: str = "") -> str:
+    """Legend entry of a data set: ``name — role`` (or ``name — definition`` where the
+    panel says what the values are, e.g. the DEM's apparent kappa_2)."""
+    what = definition or role
+    return name if not what or what in name else f"{name} — {what}"
+
+
+#: Colour of each legend role, shared by every panel and export.
+ROLE_COLORS = {"experiment": "#222222", "case 1 (translation)": "#1f77b4",
+               "case 2 (rotation)": "#ff7f0e", "case 3 (both)": "#2ca02c",
+               "simulation": "#7f7f7f", "DEM average": "#d62728", "profile": "#9467bd",
+               DEM_TRANSLATIONAL: "#e377c2"}
+#: Roles drawn as lines (tables), and their dash.
+LINE_ROLES = {"DEM average": "dashed", "profile": "solid", DEM_TRANSLATIONAL: "dotted"}
+#: Flagged voxels: hollow markers, grey outline and error bar.
+FLAGGED_COLOR = "#9e9e9e"
+#: Colours of further data sets of a role already coloured, in turn.
+EXTRA_COLORS = ("#8c564b", "#bcbd22", "#17becf", "#7f7f7f", "#1f77b4", "#ff7f0e")
+
+
+def dataset_colors(names, roles: Mapping[str, str]) -> dict[str, str]:
+    """One colour per data set: its role's (:data:`ROLE_COLORS`), then
+    :data:`EXTRA_COLORS` for a second data set of a role, in the order of ``names``."""
+    used, extra, out = set(), itertools.cycle(EXTRA_COLORS), {}
+    for name in names:
+        color = ROLE_COLORS.get(roles.get(name), "#7f7f7f")
+        for _ in range(len(EXTRA_COLORS)):  # an extra colour no other data set has
+            if color not in used:
+                break
+            color = next(extra)
+        used.add(color)
+        out[name] = color
+    return out
 
 
 def heatmap_data(ds: DataSet, prof=None) -> dict[str, np.ndarray]:
@@ -163,15 +234,20 @@ def scan_data(ds: DataSet, prof, voxel: int,
     -------
     dict
         ``p_max_grid`` (s/m), ``variance_mm2_per_s2`` and its error on that grid,
-        the chosen ``p_max``, and ``reference_mm2_per_s2``: the reference's
-        variance at the voxel (NaN without a reference or outside it).
+        the chosen ``p_max``, ``reference_kappa2_mm2_per_s2``: the reference's
+        apparent kappa_2 at the voxel (:func:`dem_kappa2`, like with like) and
+        ``reference_mm2_per_s2``: its translational part (:func:`dem_translational`;
+        NaN without a reference, outside it, or where the file lacks the quantity).
     """
     i = min(voxel, ds.signal.n_voxel - 1)
     return {"p_max_grid": np.asarray(prof.scan_p_max, dtype=np.float64),
             "variance_mm2_per_s2": np.asarray(prof.scan_variance[i]) * 1e6,
             "variance_err_mm2_per_s2": np.asarray(prof.scan_variance_err[i]) * 1e6,
             "p_max": float(prof.p_max[i]),
-            "reference_mm2_per_s2": _variance_at(reference, ds.signal.position[i])}
+            "reference_mm2_per_s2": _variance_at(reference, ds.signal.position[i],
+                                                 dem_translational),
+            "reference_kappa2_mm2_per_s2": _variance_at(reference, ds.signal.position[i],
+                                                        dem_kappa2)}
 
 
 def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
@@ -224,17 +300,107 @@ def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
                 "DEM direct average" if ds.role == "DEM average" else "imported profile")
         else:
             route = route_label(settings.get("decomposition"), flags)
+        definition = ""
+        if ds.kind == "profile" and ds.role == "DEM average":
+            # like with like: the signals' variance is the apparent kappa_2 (translation,
+            # rotation and their cross term), so is the DEM's; its <u^2> is drawn beside it
+            k2, k2_err, definition = dem_kappa2(frame)
+            part["variance_mm2_per_s2"], part["variance_err_mm2_per_s2"] = k2, k2_err
         part.insert(0, "role", ds.role)
         part.insert(0, "dataset", name)
         part["flag"] = flags
         part["route"] = route
+        part["definition"] = definition
         parts.append(part)
+        if ds.kind == "profile" and ds.role == "DEM average":
+            trans, trans_err, what = dem_translational(frame)
+            extra = pd.DataFrame({c: np.full(len(frame), np.nan)
+                                  for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
+            extra["position_mm"] = part["position_mm"].to_numpy()
+            extra["variance_mm2_per_s2"], extra["variance_err_mm2_per_s2"] = trans, trans_err
+            extra.insert(0, "role", DEM_TRANSLATIONAL)
+            extra.insert(0, "dataset", f"{name} translational")
+            extra["flag"], extra["route"], extra["definition"] = flags, "", what
+            parts.append(extra)
     if not parts:
-        return pd.DataFrame({c: pd.Series(dtype=object if c in ("dataset", "role", "flag",
-                                                                "route") else np.float64)
+        return pd.DataFrame({c: pd.Series(dtype=object if c in _TEXT_COLUMNS else np.float64)
                              for c in ("dataset", "role", *PROFILE_COLUMNS,
-                                       *TABLE_EXTRA_COLUMNS, "flag", "route")})
+                                       *TABLE_EXTRA_COLUMNS, "flag", "route", "definition")})
     return pd.concat(parts, ignore_index=True)
+
+
+_TEXT_COLUMNS = ("dataset", "role", "flag", "route", "definition")
+#: What a DEM average's variance columns are (:func:`dem_kappa2`, :func:`dem_translational`).
+DEM_DEFINITIONS = {
+    "kappa2": "DEM apparent κ₂ (spin-resolved, MRI-consistent)",
+    "sum": "DEM apparent κ₂ ≈ ⟨u²⟩ + (2/5)R²⟨ω²⟩ (file has no spin-resolved κ₂)",
+    "kappa2_translational": "DEM translational part of κ₂ (spin-resolved)",
+    "variance": "DEM translational ⟨u²⟩ (free-grain)",
+}
+
+
+def _column(frame: pd.DataFrame, name: str) -> np.ndarray | None:
+    """A numeric column (NaN where not a number), or None if absent or empty."""
+    if name not in frame.columns:
+        return None
+    values = pd.to_numeric(frame[name], errors="coerce").to_numpy(dtype=np.float64)
+    return values if np.isfinite(values).any() else None
+
+
+def dem_kappa2(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
+    """A DEM average's apparent variance kappa_2 (what an MRI measurement fits), mm^2/s^2.
+
+    The spin-resolved ``kappa2_mm2_per_s2`` of ``granmri average`` where the file has
+    it; otherwise ⟨u²⟩ + (2/5) R² ⟨ω²⟩ (Eq. 14) from ``variance_mm2_per_s2`` and
+    ``rotational_variance_mm2_per_s2`` (or ``radius_rms_mm`` and
+    ``omega_variance_rad2_per_s2``), without the cross term, and said so.
+
+    Returns
+    -------
+    values, errors : ndarray, shape (n,)
+        NaN where unknown (all NaN if the file has no rotational information).
+    definition : str
+        One of :data:`DEM_DEFINITIONS` ("" if unknown).
+    """
+    n = len(frame)
+    k2 = _column(frame, "kappa2_mm2_per_s2")
+    if k2 is not None:
+        err = _column(frame, "kappa2_err_mm2_per_s2")
+        return k2, np.full(n, np.nan) if err is None else err, DEM_DEFINITIONS["kappa2"]
+    var = _column(frame, "variance_mm2_per_s2")
+    var_err = _column(frame, "variance_err_mm2_per_s2")
+    rot = _column(frame, "rotational_variance_mm2_per_s2")
+    rot_err = _column(frame, "rotational_variance_err_mm2_per_s2")
+    if rot is None:
+        radius = _column(frame, "radius_rms_mm")
+        omega = _column(frame, "omega_variance_rad2_per_s2")
+        if radius is not None and omega is not None:
+            rot = 0.4 * radius**2 * omega
+            omega_err = _column(frame, "omega_variance_err_rad2_per_s2")
+            rot_err = None if omega_err is None else 0.4 * radius**2 * omega_err
+    if var is None or rot is None:
+        return np.full(n, np.nan), np.full(n, np.nan), ""
+    zero = np.zeros(n)
+    err = np.hypot(zero if var_err is None else var_err, zero if rot_err is None else rot_err)
+    return var + rot, err, DEM_DEFINITIONS["sum"]
+
+
+def dem_translational(frame: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, str]:
+    """A DEM average's translational variance, mm^2/s^2: the one ``granmri process`` uses.
+
+    ``kappa2_translational_mm2_per_s2`` (spin-resolved) where the file has it, else
+    ``variance_mm2_per_s2`` (the preference of
+    :func:`granmri_core.processing.decompose.read_translational_profile`).
+    """
+    n = len(frame)
+    for name, key in (("kappa2_translational_mm2_per_s2", "kappa2_translational"),
+                      ("variance_mm2_per_s2", "variance")):
+        values = _column(frame, name)
+        if values is not None:
+            err = _column(frame, name.replace("_mm2_per_s2", "_err_mm2_per_s2") if
+                          name.startswith("kappa2") else "variance_err_mm2_per_s2")
+            return values, np.full(n, np.nan) if err is None else err, DEM_DEFINITIONS[key]
+    return np.full(n, np.nan), np.full(n, np.nan), ""
 
 
 def route_label(decomposition: str | None, flags=()) -> str:
@@ -284,27 +450,33 @@ def omega_title(table: pd.DataFrame, shown: str | None) -> str:
     return "⟨ω²⟩ from " + "; ".join(routes)
 
 
-def window_text(prof, auto_window: bool) -> str:
-    """What the window widgets mean for a fit (Markdown, one line).
+def window_text(prof, auto_window: bool, voxel: int | None = None) -> str:
+    """What the window means for a fit (Markdown, one line).
 
-    In automatic mode the core chooses p_max per voxel, so the slider's value does
-    not apply: the text gives the chosen range instead (the window profile panel
-    and the hover show each voxel's).
+    In automatic mode the core chooses p_max per voxel, so no single value applies
+    (the dashboard then hides the window slider): the text gives the selected voxel's
+    chosen window and the range over the gap (the window profile panel and the hover
+    show each voxel's).
     """
     if not auto_window:
         return "Fixed window: every voxel is fitted in |p| ≤ p_max."
     pm = np.array([]) if prof is None else np.asarray(prof.p_max, dtype=np.float64)
+    here = ""
+    if voxel is not None and len(pm):
+        i = min(int(voxel), len(pm) - 1)
+        if np.isfinite(pm[i]):
+            here = f"voxel {i}: **p_max {pm[i]:.4g} s/m**; "
     pm = pm[np.isfinite(pm)]
     if not len(pm):
         return "Automatic window: chosen per voxel (no fitted voxel yet)."
     lo, hi, mid = (float(f(pm)) for f in (np.min, np.max, np.median))
-    return (f"Automatic window, chosen per voxel: p_max {lo:.4g}–{hi:.4g} s/m "
-            f"(median {mid:.4g}; see the window profile). The value below is not used "
-            "until you set it, which fixes one window for every voxel.")
+    return (f"Automatic window, chosen per voxel: {here}across the gap {lo:.4g}–{hi:.4g} s/m "
+            f"(median {mid:.4g}; see the window profile). Untick it to fix one window "
+            "for every voxel (starting from this voxel's).")
 
 
 def profile_panel(table: pd.DataFrame, names: list[str], column: str,
-                  err: str | None) -> dict[str, Any]:
+                  err: str | None, log_y: bool = False) -> dict[str, Any]:
     """What one profile panel draws: per data set its finite rows, trust marks, the range.
 
     Parameters
@@ -315,6 +487,9 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
         Data sets in drawing order.
     column, err : str
         Value column and its error column (``None``: no error bars).
+    log_y : bool
+        Logarithmic y axis: rows whose value is not positive are left out (they
+        cannot be drawn), and the range is padded by a factor.
 
     Returns
     -------
@@ -322,19 +497,22 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
         ``layers``: per data set ``{"name", "x", "y", "err", "flag", "ok", "p_max"}``
         (finite rows only; ``p_max`` the voxel's fit window, s/m, NaN for direct
         averages; ``ok`` False for a voxel whose flags concern this panel, see
-        :func:`trusted`),
-        and ``y_range``: (low, high) of the unflagged values, padded (all values if
-        none is unflagged; ``None`` if nothing is plotted). Error bars are not part
-        of the range, so one wild error bar does not flatten the profile; nor are
-        undetermined values, whose error exceeds both :data:`_WILD_ERROR` times their
-        data set's median error and half the value (say the excess kurtosis where
-        kappa_2 ~ 0: drawn, but not setting the scale). For the excess kurtosis,
-        whose denominator kappa_2^2 makes it explode where the agitation vanishes,
-        values beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
+        :func:`trusted`; ``flag`` the voxel's flags plus the panel's own checks,
+        :func:`panel_flags`), ``y_range``: (low, high) of the trusted values with
+        their error bars, padded (all values if none is trusted; ``None`` if nothing
+        is plotted), and ``log_y``. Wild error bars do not set the range, so one
+        does not flatten the profile: undetermined values, whose error exceeds both
+        :data:`_WILD_ERROR` times their data set's median error and half the value,
+        are drawn but leave the scale to the others. For the excess kurtosis, whose
+        denominator kappa_2^2 makes it explode where the agitation vanishes, values
+        beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
     """
     layers, kept, every = [], [], []
     for name in names:
         part = table[table["dataset"] == name]
+        role = str(part["role"].iloc[0]) if "role" in part.columns and len(part) else ""
+        if role == DEM_TRANSLATIONAL and column != "variance_mm2_per_s2":
+            continue
         e = part[err] if err is not None and err in part.columns else np.zeros(len(part))
         flag = part["flag"].to_numpy(dtype=object) if "flag" in part.columns \
             else np.full(len(part), "ok", dtype=object)
@@ -342,17 +520,61 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
             else np.full(len(part), np.nan)
         x, y, e, flag, window = plottable(part["position_mm"], part[column], error_bars(e),
                                         flag, np.asarray(window, dtype=np.float64))
+        flag = panel_flags(flag, column, y, e, role)
+        if log_y:
+            pos = y > 0
+            x, y, e, flag, window = x[pos], y[pos], e[pos], flag[pos], window[pos]
         ok = np.array([trusted(f, column) for f in flag], dtype=bool)
+        definition = ""
+        if column == "variance_mm2_per_s2" and "definition" in part.columns and len(part):
+            definition = str(part["definition"].iloc[0])
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
-                       "ok": ok, "p_max": window})
-        kept.append(y[ok & _determined(y, e, ok)])
+                       "ok": ok, "p_max": window, "definition": definition})
+        good = ok & _determined(y, e, ok)
+        lo, hi = y[good] - e[good], y[good] + e[good]
+        if log_y:  # a lower error bar through zero cannot be drawn: the value sets the floor
+            lo = np.where(lo > 0, lo, y[good])
+        kept.append(np.concatenate([lo, hi]))
         every.append(y)
     values = np.concatenate(kept) if kept else np.array([])
     if column in _ROBUST_COLUMNS and len(values) >= 8:
         values = values[_within_fences(values)]
     if not len(values):
         values = np.concatenate(every) if every else np.array([])
-    return {"layers": layers, "y_range": _padded(values)}
+    return {"layers": layers, "y_range": _padded(values, log_y), "log_y": bool(log_y)}
+
+
+#: Panel checks of :func:`panel_flags`: a value this many errors below zero is impossible.
+_NEGATIVE_SIGMAS = 2.0
+#: Flags :func:`panel_flags` adds (never written by the core: they are the panel's own).
+PANEL_FLAGS = {"negative": "a variance below zero by more than 2 errors: impossible",
+               "no_rotation_case": "case 1 has no rotation: its ⟨ω²⟩ is not a measurement"}
+
+
+def panel_flags(flag, column: str, y: np.ndarray, err: np.ndarray, role: str = "") -> np.ndarray:
+    """The voxels' flags plus the panel's physical checks (:data:`PANEL_FLAGS`).
+
+    A variance (apparent kappa_2, <omega^2>) is never negative: a value more than
+    :data:`_NEGATIVE_SIGMAS` errors below zero is flagged ``negative``. The
+    translation-only case (case 1) has no rotation to measure, so any <omega^2> of
+    it (say from a joint fit) is flagged ``no_rotation_case``. Flagged values are
+    drawn hollow and grey and set no range (:func:`trusted` refuses unknown flags).
+    """
+    out = np.array([str(f) for f in np.asarray(flag, dtype=object)], dtype=object)
+    added: list[list[str]] = [[] for _ in out]
+    if column.startswith(("variance_", "omega_variance_")):
+        with np.errstate(invalid="ignore"):
+            e = np.where(np.isfinite(err), err, 0.0)
+            for i in np.flatnonzero(y + _NEGATIVE_SIGMAS * e < 0):
+                added[i].append("negative")
+    if column.startswith("omega_") and role == CASE_ROLES["translation"]:
+        for names in added:
+            names.append("no_rotation_case")
+    for i, names in enumerate(added):
+        if names:
+            own = [f for f in out[i].split(";") if f and f not in ("ok", "nan")]
+            out[i] = ";".join(own + names)
+    return out
 
 
 def _has_flag(flag: str, name: str) -> bool:
@@ -388,9 +610,15 @@ def _within_fences(values: np.ndarray, k: float = 3.0) -> np.ndarray:
     return (values >= q1 - k * iqr) & (values <= q3 + k * iqr)
 
 
-def _padded(values: np.ndarray) -> tuple[float, float] | None:
+def _padded(values: np.ndarray, log_y: bool = False) -> tuple[float, float] | None:
+    if log_y:
+        values = values[values > 0]
     if not len(values):
         return None
+    if log_y:
+        lo, hi = float(np.min(values)), float(np.max(values))
+        factor = (hi / lo) ** _PAD if hi > lo else 1.2
+        return lo / factor, hi * factor
     lo, hi = float(np.min(values)), float(np.max(values))
     span = hi - lo
     pad = _PAD * span if span > 0 else max(abs(hi) * _PAD, 1e-12)
@@ -437,14 +665,17 @@ def _window_grid(p: np.ndarray, p_max: float) -> np.ndarray:
     return np.linspace(lo, hi, _FINE_POINTS) if hi > lo else np.array([np.nan])
 
 
-def _variance_at(frame: pd.DataFrame | None, position_m: float) -> float:
-    """A profile table's variance at a position, mm^2/s^2 (NaN: none, or outside it)."""
-    if frame is None or "variance_mm2_per_s2" not in frame.columns:
+def _variance_at(frame: pd.DataFrame | None, position_m: float, quantity) -> float:
+    """A DEM table's ``quantity(frame)`` at a position, mm^2/s^2 (NaN: none, or outside it)."""
+    if frame is None or "position_mm" not in frame.columns:
         return math.nan
-    f = frame.dropna(subset=["variance_mm2_per_s2"]).sort_values("position_mm")
-    if not len(f):
+    values = quantity(frame)[0]
+    pos = pd.to_numeric(frame["position_mm"], errors="coerce").to_numpy(dtype=np.float64)
+    keep = np.isfinite(values) & np.isfinite(pos)
+    if not keep.any():
         return math.nan
-    return float(np.interp(position_m * 1e3, f["position_mm"], f["variance_mm2_per_s2"],
+    order = np.argsort(pos[keep], kind="stable")
+    return float(np.interp(position_m * 1e3, pos[keep][order], values[keep][order],
                            left=np.nan, right=np.nan))
 
 

@@ -27,6 +27,7 @@ __all__ = [
     "FIT_ON",
     "NO_REFERENCE",
     "FIT_PARAMETERS",
+    "LOG_COLUMNS",
     "SHARED_FIT_PARAMETERS",
     "FitSettings",
     "SessionState",
@@ -38,6 +39,8 @@ EXAMPLE_DIR = bundled_examples()
 MODELS = ("cumulant", "gaussian", "parabola", "rotation")
 FIT_ON = ("real", "magnitude")
 NO_REFERENCE = "none"
+#: Profile columns whose panel follows :attr:`SessionState.log_y`.
+LOG_COLUMNS = ("variance_mm2_per_s2", "omega_variance_rad2_per_s2")
 #: The parameters of :class:`FitSettings` that change a fit.
 FIT_PARAMETERS = ("auto_window", "p_max", "model", "fit_on", "radius_mm", "translational")
 #: What "apply to all signals" copies: the analysis choices, not the sample's radius
@@ -67,6 +70,8 @@ class FitSettings(param.Parameterized):
 
     def __init__(self, **params):
         super().__init__(**params)
+        #: True while :attr:`auto_window` is switched off because p_max was moved.
+        self.moved_off_auto = False
         # Listeners that need auto_window and p_max consistent watch with a
         # precedence above 0 (app.store does), so they run after this one.
         # onlychanged=False: an explicit auto_window=True set with p_max wins.
@@ -75,7 +80,11 @@ class FitSettings(param.Parameterized):
     def _window_moved(self, *events) -> None:
         moved = any(e.name == "p_max" and e.old != e.new for e in events)
         if moved and all(e.name != "auto_window" for e in events) and self.auto_window:
-            self.auto_window = False
+            self.moved_off_auto = True  # listeners: the new p_max is the user's
+            try:
+                self.auto_window = False
+            finally:
+                self.moved_off_auto = False
 
     def values(self) -> dict[str, Any]:
         """The fit parameters and their values (:data:`FIT_PARAMETERS`)."""
@@ -99,7 +108,7 @@ class FitSettings(param.Parameterized):
         """One line: model, window, fit target, radius (if used), reference."""
         s = self.core_kwargs()
         window = "auto" if s["p_max"] is None else f"|p| ≤ {s['p_max']:g} s/m"
-        radius = f", R = {self.radius_mm:g} mm" if s["radius"] else ""
+        radius = f", R = {self.radius_mm:.3g} mm" if s["radius"] else ""
         ref = f", reference {self.translational}" if self.translational != NO_REFERENCE else ""
         return f"model {s['model']}, window {window}, fit on {s['fit_on']}{radius}{ref}"
 
@@ -117,6 +126,9 @@ class SessionState(param.Parameterized):
                               doc="Fit settings of the data set shown (an entry of fits).")
     fits = param.Dict(default={}, doc="Signal data set name -> its FitSettings.")
     voxel = param.Integer(default=0, bounds=(0, 1), label="Voxel")
+    log_y = param.Boolean(default=False, label="Log y axis (κ₂ and ⟨ω²⟩ profiles)",
+                          doc="Variances span decades across the gap; non-positive values "
+                              "are then not drawn.")
 
     message = param.String(default="", doc="Last information message.")
     error = param.String(default="", doc="Last error message (empty: none).")

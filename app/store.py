@@ -19,6 +19,7 @@ shows up as a message in the page, never as a dead dashboard.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import os
 import shutil
@@ -47,6 +48,7 @@ from .data import (
     load_dataset,
     safe_name,
     save_upload,
+    scene_of,
     signal_role,
 )
 from .state import (
@@ -184,6 +186,7 @@ class DataStore(param.Parameterized):
         self._cache: OrderedDict[tuple, Any] = OrderedDict()
         self._fitted: dict[str, tuple] = {}  # name -> key of its published fit
         self._watchers: dict[str, Any] = {}
+        self._uploads: dict[str, str | None] = {}  # data set name -> uploaded content digest
         self._lock = threading.RLock()
         self._syncing = False
         self.state.param.watch(self._on_shown, ["dataset"])
@@ -208,16 +211,39 @@ class DataStore(param.Parameterized):
         if key is None:
             self.state.error = "No served file selected."
             return None
-        return self._guarded(lambda: self.add(load_dataset(self.catalog.resolve(key),
-                                                           name=Path(key).stem)),
-                             f"Cannot load {key}")
+        known = self._already_loaded(key)
+        if known is not None:  # loading a file twice: one data set, said so
+            self.state.error = ""
+            self.state.message = f"{key} is already loaded as {known.name}."
+            return known
+
+        def work():
+            ds = load_dataset(self.catalog.resolve(key), name=Path(key).stem)
+            ds.scene, ds.key = scene_of(key), key
+            return self.add(ds)
+        return self._guarded(work, f"Cannot load {key}")
 
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
+        base = Path(str(filename).replace("\\", "/")).name
+        raw = data.encode("utf-8") if isinstance(data, str) else data
+        digest = hashlib.blake2b(bytes(raw), digest_size=16).hexdigest() \
+            if isinstance(raw, (bytes, bytearray, memoryview)) else None
+        known = next((d for d in self.datasets.values()
+                      if d.key == base and self._uploads.get(d.name) == digest), None)
+        if known is not None and digest is not None:
+            self.state.error = ""
+            self.state.message = f"{base} is already loaded as {known.name}."
+            return known
+
         def work():
             path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
             try:
-                return self.add(load_dataset(path, name=Path(str(filename)).stem))
+                ds = load_dataset(path, name=Path(base).stem)
+                ds.key = base
+                added = self.add(ds)
+                self._uploads[added.name] = digest
+                return added
             except GranmriError:
                 path.unlink(missing_ok=True)
                 raise
@@ -227,10 +253,22 @@ class DataStore(param.Parameterized):
         try:
             result = func()
         except GranmriError as err:
-            self.state.error = f"{what}: {err}"
+            self.state.error = self.public(f"{what}: {err}")
             return None
         self.state.error = ""
         return result
+
+    def public(self, text: str) -> str:
+        """``text`` without the server's private paths: the upload folder becomes
+        ``upload:``, a served folder its label (what the file picker shows)."""
+        text = str(text)
+        pairs = [(str(self.upload_dir.resolve()), "upload:"), (str(self.upload_dir), "upload:")]
+        pairs += [(str(root), label) for label, root in self.catalog.roots.items()]
+        pairs += [(str(path), label) for label, path in self.catalog.files.items()]
+        for private, shown in sorted(pairs, key=lambda p: -len(p[0])):
+            text = text.replace(private + os.sep, shown + ("" if shown.endswith(":") else "/"))
+            text = text.replace(private, shown)
+        return text
 
     # ---------------------------------------------------------------- data sets
     def add(self, ds: DataSet, *, refit: bool = True) -> DataSet:
@@ -244,6 +282,8 @@ class DataStore(param.Parameterized):
         """
         with self._lock:
             base, n = ds.name, 2
+            if base in self.datasets and ds.scene and ds.scene not in base:
+                base = ds.name = f"{base} ({ds.scene})"  # the same file name in another scene
             while ds.name in self.datasets:
                 ds.name, n = f"{base} ({n})", n + 1
             self.datasets[ds.name] = ds
@@ -265,12 +305,68 @@ class DataStore(param.Parameterized):
     def remove(self, name: str) -> None:
         """Forget a data set (data sets referring to it fall back to no reference)."""
         with self._lock:
-            self.datasets.pop(name, None)
+            if self.datasets.pop(name, None) is None:
+                return
             fit = self.state.fits.pop(name, None)
             if fit is not None:
                 fit.param.unwatch(self._watchers.pop(name))
             self._sync_objects()
             self.refit(publish=True)
+            self.state.message = f"Removed {name}."
+
+    def rename(self, old: str, new: str) -> str | None:
+        """Rename a data set; its settings, fit, and the references to it follow.
+
+        Returns the new name, or None (``state.error`` says why: unknown data set, an
+        empty name or one already taken).
+        """
+        new = " ".join(str(new).split())
+        if old not in self.datasets:
+            self.state.error = f"Cannot rename {old!r}: no such data set."
+            return None
+        if not new or (new in self.datasets and new != old):
+            self.state.error = (f"Cannot rename {old} to {new!r}: "
+                                + ("the name is taken." if new else "the name is empty."))
+            return None
+        if new == old:
+            return old
+        with self._lock:
+            st = self.state
+            self.datasets = OrderedDict((new if k == old else k, v)
+                                        for k, v in self.datasets.items())
+            self.datasets[new].name = new
+            referring = [f for f in st.fits.values() if f.translational == old]
+            if old in st.fits:
+                fit = st.fits.pop(old)
+                fit.param.unwatch(self._watchers.pop(old))
+                with param.edit_constant(fit):
+                    fit.name = new
+                st.fits = {(new if k == old else k): v for k, v in {**st.fits, old: fit}.items()}
+                self._watchers[new] = fit.param.watch(
+                    functools.partial(self._on_fit, new), list(FIT_PARAMETERS), precedence=1)
+                self._fitted.pop(old, None)
+                if old in self._uploads:
+                    self._uploads[new] = self._uploads.pop(old)
+                self.results = {k: v for k, v in self.results.items() if k != old}
+                self.fit_errors = {k: v for k, v in self.fit_errors.items() if k != old}
+            shown = st.dataset == old
+            self._syncing = True
+            try:
+                self._sync_objects()
+                for fit in referring:
+                    fit.translational = new
+            finally:
+                self._syncing = False
+            if shown:
+                st.dataset = new
+            self.refit(publish=True)
+            st.error = ""
+            st.message = f"Renamed {old} to {new}."
+        return new
+
+    def _already_loaded(self, key: str) -> DataSet | None:
+        return next((d for d in self.datasets.values() if d.key == key and d.path is not None),
+                    None)
 
     def _role(self, name: str | None) -> str | None:
         ds = self.datasets.get(name) if name else None
@@ -327,8 +423,32 @@ class DataStore(param.Parameterized):
 
     # ---------------------------------------------------------------- fitting
     def _on_fit(self, name: str, *events) -> None:
-        if not self._syncing:
-            self.refit([name])
+        if self._syncing:
+            return
+        names = {e.name for e in events}
+        fit = self.state.fits[name]
+        leaving_auto = "auto_window" in names and not fit.auto_window
+        if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
+            self._fix_window_here(name)
+        self.refit([name])
+
+    def _fix_window_here(self, name: str) -> None:
+        """Leaving the automatic window: the fixed window starts at the one the core chose
+        for the selected voxel (not at a stale slider value)."""
+        prof, ds, fit = self.results.get(name), self.datasets[name], self.state.fits[name]
+        if prof is None:
+            return
+        voxel = min(self.state.voxel, ds.signal.n_voxel - 1) if name == self.state.dataset \
+            else ds.signal.n_voxel // 2
+        chosen = float(prof.p_max[voxel])
+        if not math.isfinite(chosen):
+            return
+        lo, hi = fit.param.p_max.bounds
+        self._syncing = True
+        try:
+            fit.p_max = min(max(chosen, lo), hi)
+        finally:
+            self._syncing = False
 
     def settings(self, name: str | None = None) -> dict[str, Any]:
         """The core's keyword arguments for data set ``name`` (default: shown), SI units."""
@@ -349,15 +469,31 @@ class DataStore(param.Parameterized):
             return None
         if ref.kind == "signal":
             return ref.signal
-        from granmri_core.processing.decompose import TranslationalProfile
+        return self._translational_profile(ref)
 
-        frame = ref.frame.dropna(subset=["position_mm", "variance_mm2_per_s2"])
-        err = frame.get("variance_err_mm2_per_s2")
-        return TranslationalProfile(
-            position=frame["position_mm"].to_numpy() * 1e-3,
-            variance=frame["variance_mm2_per_s2"].to_numpy() * 1e-6,
-            variance_err=None if err is None else err.fillna(0.0).to_numpy() * 1e-6,
-            source=ref.name)
+    def _translational_profile(self, ref: DataSet):
+        """A profile data set as the core's translational input, as ``granmri process
+        --translational FILE`` reads it (:func:`~granmri_core.processing.decompose.
+        read_translational_profile`): the spin-resolved ``kappa2_translational`` and the
+        DEM's own cross term ``kappa2_cross`` where the file has them, else its
+        ``variance_mm2_per_s2``. A table computed here (no file) is written out first."""
+        from granmri_core.processing.decompose import read_translational_profile
+
+        key = ("translational", ref.name, ref.version)
+        with self._lock:
+            if key in self._cache:
+                return self._cache[key]
+        if ref.path is not None and ref.path.suffix.lower() == ".csv" and ref.path.is_file():
+            prof = read_translational_profile(ref.path)
+        else:
+            with tempfile.TemporaryDirectory(prefix="granmri-reference-") as tmp:
+                path = Path(tmp) / f"{safe_name(ref.name)}.csv"
+                ref.frame.to_csv(path, index=False)
+                prof = read_translational_profile(path)
+        prof.source = ref.name  # recorded in the settings: the data set, not a server path
+        with self._lock:
+            self._cache[key] = prof
+        return prof
 
     def _reference_dataset(self, name: str) -> DataSet | None:
         fit = self.state.fits.get(name)
@@ -412,7 +548,7 @@ class DataStore(param.Parameterized):
             try:
                 results[name] = self.profile(name)
             except (GranmriError, ValueError) as err:
-                errors[name] = str(err)
+                errors[name] = self.public(str(err))
             except ImportError as err:
                 errors[name] = f"processing core unavailable ({err})"
         if not changed:
@@ -472,7 +608,9 @@ class DataStore(param.Parameterized):
         signals = simulate_cases(traj, cases, **options)
         report(1.0, "simulation done")
         return [DataSet(name=f"{ds.name} {CASE_ROLES.get(c, c)}", kind="signal",
-                        role=signal_role(sig), signal=sig) for c, sig in signals.items()]
+                        role=signal_role(sig), signal=sig, scene=ds.scene,
+                        key=f"simulated from {ds.key or ds.name}")
+                for c, sig in signals.items()]
 
     def average_products(self, name: str, progress: Progress | None = None,
                          **options) -> list[DataSet]:
@@ -484,7 +622,7 @@ class DataStore(param.Parameterized):
         frame = average_trajectories(ds.path, **options)
         report(1.0, "averaging done")
         return [DataSet(name=f"{ds.name} DEM average", kind="profile", role="DEM average",
-                        frame=frame)]
+                        frame=frame, scene=ds.scene, key=f"averaged from {ds.key or ds.name}")]
 
     def add_products(self, products: Iterable[DataSet]) -> None:
         """Add computed data sets and re-fit once."""
@@ -514,6 +652,40 @@ class DataStore(param.Parameterized):
         name = self.state.dataset
         ds = self.datasets.get(name) if name else None
         return (ds, self.results.get(ds.name)) if ds is not None else (None, None)
+
+    def select_shear_band(self) -> int | None:
+        """Select the voxel of the shown data set where the fitted apparent variance
+        kappa_2 peaks among trusted voxels (the shear band, the paper's Fig. 10b)."""
+        ds, prof = self.current()
+        if ds is None or prof is None:
+            return None
+        var = np.asarray(prof.variance, dtype=np.float64)
+        ok = np.array([plotdata.trusted(f, "variance_mm2_per_s2") for f in prof.flag])
+        ok &= np.isfinite(var)
+        if not ok.any():
+            return None
+        self.state.voxel = int(np.flatnonzero(ok)[np.argmax(var[ok])])
+        return self.state.voxel
+
+    def status_text(self) -> str:
+        """One line in the user's terms: what is shown, how it is fitted, how fresh."""
+        ds, prof = self.current()
+        n = len(self.datasets)
+        loaded = f"{n} data set{'s' if n != 1 else ''} loaded"
+        if ds is None:
+            return f"{loaded}; no signal shown yet." if n else "Nothing loaded yet."
+        scene = f" (scene {ds.scene})" if ds.scene else ""
+        fit = self.fit_of()
+        window = "automatic window per voxel" if fit.auto_window else \
+            f"window |p| ≤ {fit.p_max:g} s/m"
+        ref = f", ⟨ω²⟩ with reference {fit.translational}" \
+            if fit.translational != NO_REFERENCE else ""
+        state = "fitted" if prof is not None else "not fitted (see the error)"
+        took = f" The last re-fit took {self.last_update_s:.1f} s." \
+            if self.last_update_s >= 0.05 else ""
+        return (f"Showing {ds.name}{scene}: {ds.signal.n_voxel} voxels {state}, "
+                f"{fit.model} model, {window}, fit on the {fit.fit_on} part{ref}. "
+                f"{loaded}.{took}")
 
     def heatmap(self) -> dict[str, np.ndarray] | None:
         """|S/S0| of the data set shown (:func:`app.plotdata.heatmap_data`), or None."""
@@ -548,7 +720,7 @@ class DataStore(param.Parameterized):
     def window_text(self) -> str:
         """What the window widgets mean for the shown fit (:func:`app.plotdata.window_text`)."""
         _, prof = self.current()
-        return plotdata.window_text(prof, self.fit_of().auto_window)
+        return plotdata.window_text(prof, self.fit_of().auto_window, self.state.voxel)
 
     # ---------------------------------------------------------------- export
     def export_csv(self) -> bytes:
@@ -559,9 +731,11 @@ class DataStore(param.Parameterized):
                              "a successfully fitted signal data set")
         return profile_csv_bytes(prof)
 
-    def export_name(self, suffix: str) -> str:
-        """File name for an export of the shown data set."""
-        return f"{safe_name(self.state.dataset or 'granmri')}_profile{suffix}"
+    def export_name(self, suffix: str, what: str = "profile") -> str:
+        """File name of an export of the shown data set: ``<scene>_<data set>_<what><suffix>``."""
+        from .export import export_stem
+
+        return export_stem(self, what) + suffix
 
     def describe_settings(self) -> str:
         """One line: the shown data set's model, window, fit target, radius, reference."""

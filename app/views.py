@@ -30,12 +30,12 @@ from .elements import (
     KURTOSIS_PANEL,
     PROFILE_PANELS,
     WINDOW_PANEL,
+    figure_html,
     heatmap_element,
     profile_data,
     profile_element,
     scan_element,
     signature,
-    static_figure,
     voxel_marker,
     voxel_phase_element,
     voxel_signal_element,
@@ -46,6 +46,8 @@ from .store import DataStore
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
+#: Narrowest slot of one plot in the page, px (two columns beside the sidebar at 1366 px).
+_SLOT_MIN_PX = 400
 #: Profile panels shown only for some settings (rendered only when shown).
 _OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
 
@@ -114,7 +116,7 @@ class Plots(pn.viewable.Viewer):
         self.last_profiles_s = self.last_render_s = 0.0
         # fit_on changes re-fit, hence a new revision
         self.store.param.watch(self._schedule, ["revision"])
-        self.store.state.param.watch(self._schedule, ["dataset", "voxel"])
+        self.store.state.param.watch(self._schedule, ["dataset", "voxel", "log_y"])
         self.update()
 
     def _schedule(self, *events) -> None:
@@ -159,23 +161,26 @@ class Plots(pn.viewable.Viewer):
 
     def _update_profiles(self) -> None:
         s = self.store
-        inventory = tuple((n, d.role) for n, d in s.datasets.items()
-                          if (d.kind == "signal" and n in s.results) or d.kind == "profile")
         table = s.profile_table()
+        # every drawn layer: fitted signals, tables, the DEM's translational parts
+        inventory = tuple(dict(zip(table["dataset"], table["role"], strict=True)).items())
+        # a Bokeh axis cannot change its scale in place: a log switch makes new maps
+        key = (inventory, s.state.log_y)
         names = [n for n, _ in inventory]
-        data = [profile_data(table, names, col, err, s.state.dataset)
+        log_y = s.state.log_y
+        data = [profile_data(table, names, col, err, s.state.dataset, log_y)
                 for col, err, _ in PROFILE_PANELS]
         # panels that apply only to some settings of the data set shown
         fit = s.fit_of()
         self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
         self.profiles[WINDOW_PANEL].visible = fit.auto_window
-        if inventory == self._inventory:
+        if key == self._inventory:
             for live, panel_data in zip(self._profile_live, data, strict=True):
                 live.push(panel_data)
         else:
             # New layers: new DynamicMaps, born with their data so that the first
             # render already has the final structure (legend included).
-            self._inventory = inventory
+            self._inventory = key
             roles = dict(inventory)
             cache: dict = {}
             self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
@@ -219,17 +224,21 @@ class Plots(pn.viewable.Viewer):
         self.store.state.voxel = int(np.argmin(np.abs(pos - y)))
 
     def __panel__(self):
-        def pane(live):
-            return pn.pane.HoloViews(live.dmap, linked_axes=False)
+        slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX,
+                    styles={"flex": f"1 1 {_SLOT_MIN_PX}px"})
 
-        return pn.Column(
-            self.summary,
-            pn.Row(pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False),
-                   pane(self.signal), pane(self.phase)),
-            pn.Row(pane(self.scan), self.profiles[0]),
-            pn.Row(self.profiles[1], self.profiles[2]),
-            pn.Row(self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL]),
-        )
+        def pane(live):
+            return pn.pane.HoloViews(live.dmap, linked_axes=False, **slot)
+
+        for profile in self.profiles:
+            profile.param.update(**slot)
+        heat = pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False, **slot)
+        # one wrapping box: as many columns as the window fits, results first
+        box = pn.FlexBox(heat, pane(self.signal), self.profiles[1], self.profiles[0],
+                         self.profiles[2], pane(self.phase), pane(self.scan),
+                         self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL],
+                         flex_wrap="wrap", sizing_mode="stretch_width")
+        return pn.Column(self.summary, box, sizing_mode="stretch_width")
 
 
 class DataControls(pn.viewable.Viewer):
@@ -250,9 +259,17 @@ class DataControls(pn.viewable.Viewer):
         # No accepted_filetypes: browsers report HDF5 under varying MIME types (or
         # none), so the dropper would refuse good files; the server checks names
         # and content (app.data.save_upload). The size cap is checked on both sides.
-        self.uploader = pn.widgets.FileDropper(
-            max_file_size=f"{cap:g}MB", multiple=False, sizing_mode="stretch_width")
-        self.uploader.param.watch(self._on_upload, "value")
+        self._cap = cap
+        self.uploader = self._new_uploader()
+        self.upload_box = pn.Column(self.uploader, sizing_mode="stretch_width")
+        self.upload_status = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                              css_classes=["granmri-upload"])
+        self.manage = pn.widgets.Select(label="Data set", options=[], width=150)
+        self.new_name = pn.widgets.TextInput(placeholder="new name", width=110)
+        self.rename_button = pn.widgets.Button(label="Rename", width=70)
+        self.remove_button = pn.widgets.Button(label="Remove", color="danger", width=70)
+        self.rename_button.on_click(self._rename)
+        self.remove_button.on_click(self._remove)
         self.trajectory = pn.widgets.Select(label="Trajectory data set", options=[],
                                             sizing_mode="stretch_width")
         self.simulate_button = pn.widgets.Button(label="Simulate cases 1–3", width=140)
@@ -273,9 +290,35 @@ class DataControls(pn.viewable.Viewer):
         """Stop the worker thread (a running task finishes first, in the background)."""
         self._executor.shutdown(wait=False, cancel_futures=True)
 
+    def _new_uploader(self):
+        uploader = pn.widgets.FileDropper(max_file_size=f"{self._cap:g}MB", multiple=False,
+                                          sizing_mode="stretch_width")
+        uploader.param.watch(self._on_upload, "value")
+        return uploader
+
+    @_held
     def _on_upload(self, event) -> None:
+        done = []
         for filename, data in (event.new or {}).items():
-            self.store.upload(filename, data)
+            name = str(filename).replace("\\", "/").rsplit("/", 1)[-1]
+            ds = self.store.upload(filename, data)
+            done.append(f"**{name}**: loaded as {ds.name}" if ds is not None
+                        else f"**{name}**: refused (see the error above)")
+        if done:
+            # The dropper says "Upload complete" once the bytes arrived, whatever the server
+            # made of them: a fresh one, and the server's verdict instead.
+            self.uploader = self._new_uploader()
+            self.upload_box.objects = [self.uploader]
+            self.upload_status.object = "; ".join(done)
+
+    def _rename(self, event) -> None:
+        if self.manage.value:
+            self.store.rename(self.manage.value, self.new_name.value)
+            self.new_name.value = ""
+
+    def _remove(self, event) -> None:
+        if self.manage.value:
+            self.store.remove(self.manage.value)
 
     @_held
     def _on_revision(self, *events) -> None:
@@ -289,8 +332,14 @@ class DataControls(pn.viewable.Viewer):
         lines = []
         for name, ds in s.datasets.items():
             note = f" — fit failed: {s.fit_errors[name]}" if name in s.fit_errors else ""
-            lines.append(f"- **{name}** ({ds.kind}, {ds.role}){note}")
+            scene = f" — scene {ds.scene}" if ds.scene and ds.scene not in name else ""
+            lines.append(f"- **{name}** ({ds.kind}, {ds.role}){scene}{note}")
         self.inventory.object = "\n".join(lines) if lines else "_No data loaded yet._"
+        names = list(s.datasets)
+        self.manage.options = names
+        if self.manage.value not in names:
+            self.manage.value = names[0] if names else None
+        self.rename_button.disabled = self.remove_button.disabled = not names
 
     async def _simulate(self, event) -> None:
         await self._run("simulate")
@@ -338,10 +387,12 @@ class DataControls(pn.viewable.Viewer):
             pn.pane.Markdown("### Data"),
             self.picker,
             pn.Row(self.load_button, self.rescan_button),
-            pn.pane.Markdown(f"Upload a signal / trajectory `.h5` or a profile `.csv` "
-                             f"(≤ {cap}):"),
-            self.uploader,
+            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, a lab export `.npz` / "
+                             f"`.mat` or a profile `.csv` (≤ {cap}):"),
+            self.upload_box, self.upload_status,
             self.inventory,
+            pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),
+            pn.Row(self.rename_button, self.remove_button),
             self.trajectory,
             pn.Row(self.simulate_button, self.average_button),
             self.progress, self.progress_text,
@@ -367,6 +418,7 @@ class FitControls(pn.viewable.Viewer):
         wide = dict(sizing_mode="stretch_width")
         self.dataset = pn.widgets.Select.from_param(st.param.dataset, **wide)
         self.voxel = pn.widgets.IntSlider.from_param(st.param.voxel, **wide)
+        self.log_y = pn.widgets.Checkbox.from_param(st.param.log_y, **wide)
         self.apply_all = pn.widgets.Button(label="Apply window & model to all signals", **wide)
         self.apply_all.on_click(lambda e: self.store.apply_to_all())
         self.settings = pn.Column(**wide)
@@ -374,6 +426,7 @@ class FitControls(pn.viewable.Viewer):
         self._widgets: dict[int, tuple[FitSettings, list]] = {}
         st.param.watch(self._show, ["fit"])
         self.store.param.watch(self._enable, ["revision"])
+        st.param.watch(self._enable, ["voxel"])
         self._show()
 
     @_held
@@ -389,8 +442,13 @@ class FitControls(pn.viewable.Viewer):
 
     @_held
     def _enable(self, *events) -> None:
-        self.apply_all.disabled = len(self.store.state.fits) < 2
+        st = self.store.state
+        self.apply_all.disabled = len(st.fits) < 2
         self.window_note.object = self.store.window_text()
+        known = self._widgets.get(id(st.fit))
+        if known is not None:  # no single window applies in automatic mode: no stale value
+            for widget in known[1][1:3]:
+                widget.visible = not st.fit.auto_window
 
     @staticmethod
     def _make(fit: FitSettings) -> list:
@@ -408,11 +466,16 @@ class FitControls(pn.viewable.Viewer):
 
     def __panel__(self):
         return pn.Column(pn.pane.Markdown("### Fit"), self.dataset, self.settings,
-                         self.apply_all, self.voxel, sizing_mode="stretch_width")
+                         self.apply_all, self.voxel, self.log_y, sizing_mode="stretch_width")
 
 
 class ExportControls(pn.viewable.Viewer):
-    """Downloads: profile CSV (``granmri process`` format), figure HTML, profiles PNG."""
+    """Downloads of what the screen shows, each named ``<scene>_<data set>_...``.
+
+    Profile CSV (``granmri process`` format), the figure as PNG, SVG or offline HTML
+    (:mod:`app.export`, :func:`app.elements.figure_html`), and the settings JSON that
+    produced them (also embedded in the figures).
+    """
 
     store = param.ClassSelector(class_=DataStore)
 
@@ -422,10 +485,14 @@ class ExportControls(pn.viewable.Viewer):
         common = dict(embed=False, auto=True, sizing_mode="stretch_width")
         self.csv = pn.widgets.FileDownload(callback=self._csv, filename="profile.csv",
                                            label="Profile CSV", color="success", **common)
+        self.png = pn.widgets.FileDownload(callback=lambda: self._figure("png"),
+                                           filename="figure.png", label="Figure PNG", **common)
+        self.svg = pn.widgets.FileDownload(callback=lambda: self._figure("svg"),
+                                           filename="figure.svg", label="Figure SVG", **common)
         self.html = pn.widgets.FileDownload(callback=self._html, filename="figure.html",
-                                            label="Figure HTML", **common)
-        self.png = pn.widgets.FileDownload(callback=self._png, filename="profiles.png",
-                                           label="Profiles PNG", **common)
+                                            label="Figure HTML (offline)", **common)
+        self.json = pn.widgets.FileDownload(callback=self._json, filename="settings.json",
+                                            label="Settings JSON", **common)
         s.param.watch(self._names, ["revision"])
         s.state.param.watch(self._names, ["dataset"])
         self._names()
@@ -434,41 +501,44 @@ class ExportControls(pn.viewable.Viewer):
     def _names(self, *events) -> None:
         s = self.store
         self.csv.filename = s.export_name(".csv")
-        self.html.filename = s.export_name(".html")
-        self.png.filename = s.export_name(".png")
+        self.png.filename = s.export_name(".png", "figure")
+        self.svg.filename = s.export_name(".svg", "figure")
+        self.html.filename = s.export_name(".html", "figure")
+        self.json.filename = s.export_name(".json", "settings")
         _, prof = s.current()
         self.csv.disabled = prof is None
-        self.html.disabled = self.png.disabled = not s.datasets
+        self.html.disabled = self.png.disabled = self.svg.disabled = not s.datasets
+
+    def _guard(self, what: str, make) -> io.BytesIO:
+        try:
+            return io.BytesIO(make())
+        except Exception as err:  # noqa: BLE001 - shown in the page
+            self.store.state.error = f"{what} export failed: {err}"
+            return io.BytesIO(b"")
 
     def _csv(self):
-        try:
-            return io.BytesIO(self.store.export_csv())
-        except Exception as err:  # noqa: BLE001 - shown in the page
-            self.store.state.error = f"CSV export failed: {err}"
-            return io.BytesIO(b"")
+        return self._guard("CSV", self.store.export_csv)
 
-    def _html(self):
-        try:
-            buf = io.StringIO()
-            hv.save(static_figure(self.store), buf, fmt="html", backend="bokeh",
-                    resources="inline", title="granmri figure")
-            return io.BytesIO(buf.getvalue().encode("utf-8"))
-        except Exception as err:  # noqa: BLE001
-            self.store.state.error = f"HTML export failed: {err}"
-            return io.BytesIO(b"")
+    def _figure(self, fmt: str):
+        from .export import figure_bytes
+
+        return self._guard(fmt.upper(), lambda: figure_bytes(self.store, fmt))
 
     def _png(self):
-        from .export import profiles_png
+        return self._figure("png")
 
-        try:
-            return io.BytesIO(profiles_png(self.store))
-        except Exception as err:  # noqa: BLE001
-            self.store.state.error = f"PNG export failed: {err}"
-            return io.BytesIO(b"")
+    def _html(self):
+        return self._guard("HTML", lambda: figure_html(self.store).encode("utf-8"))
+
+    def _json(self):
+        from .export import settings_json
+
+        return self._guard("Settings", lambda: settings_json(self.store))
 
     def __panel__(self):
-        return pn.Column(pn.pane.Markdown("### Export"), self.csv, self.html, self.png,
-                         sizing_mode="stretch_width")
+        return pn.Column(pn.pane.Markdown("### Export"), self.csv,
+                         pn.Row(self.png, self.svg, sizing_mode="stretch_width"),
+                         self.html, self.json, sizing_mode="stretch_width")
 
 
 class StatusBar(pn.viewable.Viewer):
@@ -483,7 +553,8 @@ class StatusBar(pn.viewable.Viewer):
                                    sizing_mode="stretch_width", css_classes=["granmri-error"])
         self.info = pn.pane.Markdown("", sizing_mode="stretch_width",
                                      css_classes=["granmri-message"])
-        self.timing = pn.pane.Str("", css_classes=["granmri-timing"])
+        self.timing = pn.pane.Markdown("", css_classes=["granmri-timing"],
+                                       sizing_mode="stretch_width", margin=(0, 10))
         s.param.watch(self._update, ["revision"])
         s.state.param.watch(self._update, ["error", "message", "dataset"])
         self._update()
@@ -494,10 +565,7 @@ class StatusBar(pn.viewable.Viewer):
         self.alert.object = s.state.error
         self.alert.visible = bool(s.state.error)
         self.info.object = s.state.message
-        n_vox = sum(d.signal.n_voxel for n, d in s.datasets.items() if n in s.results)
-        self.timing.object = (f"last fit: {s.last_update_s * 1e3:.0f} ms "
-                              f"({len(s.results)} signal(s), {n_vox} voxels); "
-                              f"{s.describe_settings()}")
+        self.timing.object = s.status_text()
 
     def __panel__(self):
         return pn.Column(self.alert, self.info, self.timing, sizing_mode="stretch_width")

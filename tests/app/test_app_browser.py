@@ -189,8 +189,9 @@ def test_load_example_plots_core_profile(app_page, served):
                    want["velocity_mm_per_s"].to_numpy())
     load(app_page, f"{served['data'].name}/dem.csv")
     dem = pd.read_csv(served["data"] / "dem.csv")
-    wait_for_curve(app_page, "dem", "variance_mm2_per_s2", dem["position_mm"].to_numpy(),
-                   dem["variance_mm2_per_s2"].to_numpy())
+    # its translational variance (the file has no rotational columns for its apparent kappa_2)
+    wait_for_curve(app_page, "dem translational", "variance_mm2_per_s2",
+                   dem["position_mm"].to_numpy(), dem["variance_mm2_per_s2"].to_numpy())
     app_page.screenshot(path=app_page.shots / "loaded.png", full_page=True)
 
 
@@ -198,6 +199,8 @@ def test_window_change_updates_plot(app_page, served):
     before = curves(app_page, "variance_mm2_per_s2")["experiment"][1]
     muted = app_page.evaluate(_MUTE, ["dem", True])  # hide the DEM layers via the legend
     assert muted and all(muted)
+    # the window box is hidden while the window is automatic (no stale value): untick it
+    app_page.get_by_role("checkbox").first.uncheck()
     box = app_page.get_by_label("p_max (s/m)")
     box.fill("150")
     box.press("Enter")
@@ -279,7 +282,8 @@ def test_download_csv_equals_granmri_process(app_page, served, tmp_path):
     with app_page.expect_download() as info:
         app_page.get_by_role("button", name="Profile CSV").click()
     download = info.value
-    assert download.suggested_filename == "experiment_profile.csv"
+    # named after the scene (the served folder holding the file) and the data set
+    assert download.suggested_filename == f"{served['data'].name}_experiment_profile.csv"
     got = tmp_path / "download.csv"
     download.save_as(got)
     cli_out = tmp_path / "cli.csv"
