@@ -51,7 +51,8 @@ __all__ = [
 _FINE_POINTS = 241
 #: Flags that concern only the rotational decomposition (<omega^2>): the apparent variance
 #: and the velocity of such a voxel stay valid (profile.FLAGS).
-DECOMPOSITION_FLAGS = frozenset({"unseparated", "no_translational", "decomposition_failed"})
+DECOMPOSITION_FLAGS = frozenset({"unseparated", "no_translational", "decomposition_failed",
+                                 "shape_mismatch"})
 #: Flags of the attenuation fit (window, model, truncation, variance ~ 0): not the velocity's.
 _ATTENUATION_FLAGS = frozenset({"zero_variance", "non_parabolic", "truncation", "no_plateau",
                                 "beyond_plateau"})
@@ -69,7 +70,7 @@ TABLE_EXTRA_COLUMNS = ("kurtosis", "kurtosis_err", "p_max_s_per_m")
 _ROUTES = (("second cumulants", "κ₂ difference with rolling cross term"),
            ("ratio S_total/S_trans", "ratio S_total/S_trans"),
            ("linear", "linear difference V_total − ⟨u²⟩"),
-           ("exact rotation model", "rotation model with translational prior"),
+           ("exact rotation model", "rotation model, ⟨u²⟩ held at the reference"),
            ("joint fit", "joint fit"),
            ("rotation-only signal", "rotation-only signal"))
 _CASE2_ROUTE = "rotation-only signal (Eq. 14: κ₂ / (0.4 R²))"

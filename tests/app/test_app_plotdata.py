@@ -285,7 +285,7 @@ def test_route_label_follows_the_settings(store):
     fit.model = "rotation"
     assert route()[0] == "ratio S_total/S_trans"
     fit.translational = "dem"
-    assert route()[0] == "rotation model with translational prior"
+    assert route()[0] == "rotation model, ⟨u²⟩ held at the reference"
     fit.translational = "none"
     assert route()[0] == "joint fit (unseparated)"
     assert "joint fit" in store.results["exp"].settings["decomposition"]
