@@ -199,6 +199,9 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         tin = _translational_input(sig, trans, _source_of(translational), cfg, min_snr,
                                    s0_points)
         res = _analyse(prep, cfg, prior=(tin.variance, tin.err) if v_mode == "prior" else None)
+        if v_mode == "zero":
+            tin = dataclasses.replace(tin, kappa=_analyse(
+                prep, dataclasses.replace(cfg, model="cumulant", v_mode="free")))
         if v_mode == "prior":
             # the model-free second cumulant of the same signal: the check of the Rot shape
             tin = dataclasses.replace(
@@ -804,6 +807,19 @@ def _decompose(cfg, prep, res: VoxelFit, tin: _Translational, flags, settings) -
         if v_mode == "zero":
             out["translational_variance"] = np.where(np.isfinite(par[:, 2]), 0.0, np.nan)
             out["translational_variance_err"] = out["translational_variance"].copy()
+            if tin.kappa is not None:
+                # the isotropic Rot against the model-free k2 / (0.4 R^2) of the same signal
+                # (exact whatever the anisotropy; audit: isotropic Rot 2-5 % low on 200 / 1800)
+                model_e2, mismatch = _rot_shape_check(
+                    out["omega_variance"], out["omega_variance_err"],
+                    tin.kappa.variance / scale, tin.kappa.variance_err / scale)
+                out["omega_variance_err"] = np.sqrt(out["omega_variance_err"]**2 + model_e2)
+                flags["shape_mismatch"] |= mismatch & np.isfinite(out["omega_variance"])
+                settings["decomposition"] += (
+                    "; isotropic exact Rot checked against the model-free kappa2 / (0.4 R^2) "
+                    "of the same signal (exact for anisotropic or sliced grains): the squared "
+                    "difference beyond its noise added to the error, beyond 3 sd flagged "
+                    "shape_mismatch")
     if covered is not None:
         lost = ~covered & np.isfinite(res.variance)
         flags["no_translational"] |= lost
@@ -854,9 +870,7 @@ def _prior_route(out, res, tin, flags, cfg, scale, settings) -> None:
         cross, cross_err = rolling_cross_term(prep_position(settings), kap.velocity, cfg.radius)
         w_k = (kap.variance - tin.variance - cross) / scale
         e_k = np.sqrt(kap.variance_err**2 + cross_err**2) / scale
-        d = w_fit - w_k
-        var_d = e_k**2 + e_fit**2
-        model_e2 = np.where(np.isfinite(d), np.maximum(d**2 - var_d, 0.0), 0.0)
+        model_e2, mismatch = _rot_shape_check(w_fit, e_fit, w_k, e_k)
         out["omega_variance_err"] = np.sqrt(e_fit**2 + e_prop**2 + model_e2)
         # the total <u^2> + (2/5) R^2 <omega^2> moves by (1 + 0.4 R^2 dwdu) per unit <u^2>
         res.variance_err = np.sqrt(res.variance_err**2
@@ -865,7 +879,6 @@ def _prior_route(out, res, tin, flags, cfg, scale, settings) -> None:
         out["translational_variance_err"] = tin.err.copy()
         out["u_omega_correlation"] = np.where(out["omega_variance_err"] > 0,
                                               -e_prop / out["omega_variance_err"], np.nan)
-        mismatch = np.isfinite(d) & (np.abs(d) > 3.0 * np.sqrt(e_fit**2 + e_k**2))
     flags["shape_mismatch"] |= mismatch & np.isfinite(w_fit)
     settings["decomposition"] = (
         "exact rotation model with <u^2> held at the translational profile's value (data, "
@@ -873,6 +886,21 @@ def _prior_route(out, res, tin, flags, cfg, scale, settings) -> None:
         "against the model-free decomposition (kappa2 - <u^2> - cross)/(0.4 R^2) of the same "
         "signal (cross term: measured shear rate, rolling at half the vorticity): the squared "
         "difference beyond its noise added to the error, beyond 3 sd flagged shape_mismatch")
+
+
+def _rot_shape_check(w_fit, e_fit, w_k, e_k):
+    """Model error of an exact-Rot <omega^2> against the model-free k2 value of the same signal.
+
+    Returns the squared difference beyond its noise (e_fit^2 + e_k^2, conservative: the two are
+    positively correlated), 0 where either is missing, and where the difference exceeds 3 of
+    those standard errors (``shape_mismatch``).
+    """
+    with np.errstate(invalid="ignore"):
+        d = w_fit - w_k
+        var_d = e_k**2 + e_fit**2
+        model_e2 = np.where(np.isfinite(d), np.maximum(d**2 - var_d, 0.0), 0.0)
+        mismatch = np.isfinite(d) & (np.abs(d) > 3.0 * np.sqrt(var_d))
+    return model_e2, mismatch
 
 
 def prep_position(settings) -> np.ndarray:

@@ -49,7 +49,8 @@ FLAGS = {
     "no_translational": "the translational profile does not cover this position: "
                         "decomposition NaN",
     "decomposition_failed": "the rotational fit failed: decomposition NaN",
-    "shape_mismatch": "rotation model with a translational profile: the exact Rot shape's "
+    "shape_mismatch": "rotation model with a translational profile or on a rotation-only "
+                      "signal: the exact isotropic Rot shape's "
                       "<omega^2> disagrees with the model-free second-cumulant decomposition "
                       "of the same signal beyond 3 standard errors (heterogeneous agitation or "
                       "grain slices: Rot is exact only for homogeneous Gaussian spin of whole "

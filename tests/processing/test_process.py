@@ -409,3 +409,25 @@ def test_translational_csv_nan_in_ok_row_is_an_error(tmp_path):
     path.write_text("position_mm,variance_mm2_per_s2,flag\n0.0,1.0,ok\n1.0,nan,ok\n")
     with pytest.raises(FileFormatError, match=r"dem.csv:3"):
         read_translational_profile(path)
+
+
+def test_isotropic_rot_on_anisotropic_rotation_carries_its_model_error():
+    """Audit item 4: synth --omega-var 200 --omega-var-z 1800, rotation-only, --model rotation:
+    the isotropic Rot read <omega^2> 6-13 % low at SNR 200 with z to -20. The fit is now checked
+    against the model-free k2 / (0.4 R^2) of the same signal (exact for any anisotropy): the
+    difference is in the error (measured mean z -1.35, sd 1.5 at SNR 200; -1.2 / 1.4 at 1000)
+    and the voxels where it exceeds 3 sd are flagged shape_mismatch."""
+    from granmri_core.signal.models import signal as exact_signal
+
+    radius, n = 0.3e-3, 100
+    clean = exact_signal(P64, 0.0, 0.0, radius, 200.0, 1800.0)
+    gen = np.random.default_rng(4)
+    s = 1000.0 * clean[None, :] + 1000.0 / 1000 * (gen.standard_normal((n, 64))
+                                                   + 1j * gen.standard_normal((n, 64)))
+    sig = PFGSignal(signal=s, p=P64, position=np.arange(n) * 1e-4,
+                    attrs={"particle_radius_m": radius, "case": "rotation"})
+    prof = process(sig, model="rotation")
+    z = (prof.omega_variance - 1000.0) / prof.omega_variance_err
+    assert abs(np.mean(z)) < 2.0 and np.std(z) < 2.0
+    assert np.mean(prof.flagged("shape_mismatch")) > 0.2
+    assert "isotropic exact Rot checked" in prof.settings["decomposition"]
