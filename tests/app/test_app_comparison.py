@@ -1,0 +1,153 @@
+"""The dashboard's comparison view (granmri_app.comparison), headless: no browser.
+
+The view must show the core's answer, not its own: the ranking and the χ²/dof in the score
+table are those of an independent :func:`granmri_core.compare` call with the same arguments,
+and a scene whose acquisition cannot be matched shows the core's one-line error. The
+experiment is synthetic (the bundled d060 trimmed trajectories through the paper ROI, 0-3 mm,
+SNR 150, the recipe of ``tests/test_compare.py``), served from a folder of its own beside the
+bundled scenes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+from conftest import EXAMPLES
+
+from granmri_app.comparison import (
+    QUANTITY_LABELS,
+    SYNTHETIC,
+    ComparisonState,
+    profile_element,
+    residual_element,
+)
+from granmri_app.data import FileCatalog
+from granmri_core import compare
+from granmri_core.errors import InputError
+from granmri_core.formats.hdf5 import read_trajectories, write_signal
+from granmri_core.geometry.roi import make_roi, particle_z_range
+from granmri_core.simulation.sequence import Sequence
+from granmri_core.simulation.simulate import simulate
+
+D060 = EXAMPLES / "d060_U41_mu05"
+ROLLING = EXAMPLES / "d060_U41_mu05_mur005"
+SCENE_KEYS = ["example_experiments/d060_U41_mu05", "example_experiments/d060_U41_mu05_mur005"]
+
+
+def _experiment(path):
+    traj = read_trajectories(D060 / "trajectories_trimmed.h5")
+    roi = make_roi(traj.geometry, "paper", 127e-6, z_range=particle_z_range(traj.position))
+    roi = dataclasses.replace(roi, edges=roi.edges[:25])
+    seq = Sequence.bipolar(delta=1e-3, Delta=3e-3, g_max=0.34, n_steps=32)
+    exp = simulate(traj, seq, case="both", roi=roi, snr=150.0, rng=7, progress=False)
+    exp.attrs.update(source="experiment", description="synthetic test experiment",
+                     inner_radius_m=traj.geometry.inner_radius,
+                     outer_radius_m=traj.geometry.outer_radius)  # the cell it was measured in
+    exp.attrs.pop("case", None)
+    write_signal(path, exp)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    root = tmp_path_factory.mktemp("served")
+    (root / "lab").mkdir()
+    _experiment(root / "lab" / "experiment.h5")
+    # a scene of another cell: inner radius 15 mm instead of the experiment's 16 mm
+    bad = root / "other_cell"
+    bad.mkdir()
+    shutil.copy(D060 / "trajectories_trimmed.h5", bad / "trajectories_trimmed.h5")
+    with h5py.File(bad / "trajectories_trimmed.h5", "r+") as h5:
+        h5.attrs["inner_radius_m"] = 0.015
+    return root
+
+
+@pytest.fixture(scope="module")
+def state(served):
+    st = ComparisonState(FileCatalog([EXAMPLES, served]))
+    st.experiment = f"{served.name}/lab/experiment.h5"
+    st.scenes = list(reversed(SCENE_KEYS))  # the order chosen is not the ranking
+    assert st.run(), st.error
+    return st
+
+
+def test_choices_are_the_served_signals_and_scene_folders(served):
+    st = ComparisonState(FileCatalog([EXAMPLES, served]))
+    scenes = st.param.scenes.objects
+    assert {*SCENE_KEYS, "example_experiments/d044_U17_mu01",
+            f"{served.name}/other_cell"} == set(scenes)
+    exps = st.param.experiment.objects
+    assert f"{served.name}/lab/experiment.h5" in exps
+    assert "example_experiments/d060_U41_mu05/simulated_both.h5" in exps
+    assert not any(k.endswith("trajectories_trimmed.h5") for k in exps)
+    assert SYNTHETIC + SCENE_KEYS[0] in exps
+
+
+def test_ranking_shown_is_the_cores(state, served):
+    core = compare(served / "lab" / "experiment.h5", [ROLLING, D060], noise="match", rng=1,
+                   progress=False)
+    table = state.score_table()
+    assert list(table["scene"]) == [s.name for s in core.scenes]
+    assert list(table["rank"]) == [s.rank for s in core.scenes] == [1, 2]
+    assert table["scene"].iloc[0] == "d060_U41_mu05"  # the generating scene
+    np.testing.assert_allclose(table["total χ²/dof"], [s.total_chi2_dof for s in core.scenes])
+    for q, (label, _) in QUANTITY_LABELS.items():
+        chi = [s.scores[q].chi2_dof if q in s.scores else math.nan for s in core.scenes]
+        np.testing.assert_allclose(table[f"{label}: χ²/dof"], chi)
+        assert list(table[f"{label}: |z| > 3σ"]) == [
+            s.scores[q].n_outliers if q in s.scores else 0 for s in core.scenes]
+    assert state.error == "" and "best: d060_U41_mu05" in state.message
+
+
+def test_profiles_and_residuals_are_the_cores_in_display_units(state):
+    r = state.result
+    d = state.profiles("velocity")
+    assert [x["scene"] for x in d] == [s.name for s in r.scenes]
+    best = r.scenes[0].residuals["velocity"]
+    np.testing.assert_allclose(d[0]["x"], r.position * 1e3)
+    np.testing.assert_allclose(d[0]["simulation"], best["simulation"] * 1e3)
+    np.testing.assert_allclose(d[0]["z"], best["z"], equal_nan=True)
+    # z by hand from what is shown: (exp - sim) / sqrt(err_exp^2 + err_sim^2)
+    v = d[0]["valid"]
+    z = (d[0]["experiment"] - d[0]["simulation"]) / np.hypot(d[0]["experiment_err"],
+                                                             d[0]["simulation_err"])
+    np.testing.assert_allclose(d[0]["z"][v], z[v], rtol=1e-9)
+    assert state.quantities()[:3] == ["velocity", "variance", "kurtosis"]
+    assert "omega2" in state.quantities() and not state.ranked("omega2")
+
+
+def test_panels_say_what_is_shown(state):
+    import holoviews as hv
+
+    hv.extension("bokeh", logo=False)
+    for q in state.quantities():
+        title = profile_element(state, q).opts.get().kwargs["title"]
+        assert QUANTITY_LABELS[q][0] in title
+    for q in ("variance", "omega2"):  # the one with one experiment, the one with one per scene
+        hv.render(profile_element(state, q), backend="bokeh")
+        hv.render(residual_element(state, q), backend="bokeh")
+    assert "apparent variance κ₂" in state.title("variance")
+    assert "processed alike" in state.title("velocity")
+    assert "not ranked" in state.title("omega2")
+
+
+def test_unmatchable_scene_shows_the_cores_one_line_error(served):
+    st = ComparisonState(FileCatalog([EXAMPLES, served]))
+    st.experiment = f"{served.name}/lab/experiment.h5"
+    st.scenes = [SCENE_KEYS[0], f"{served.name}/other_cell"]
+    with pytest.raises(InputError, match="different geometry") as core:
+        compare(served / "lab" / "experiment.h5", [served / "other_cell"], progress=False)
+    assert not st.run()
+    assert st.error == f"Comparison failed: {core.value}"
+    assert "\n" not in st.error and st.result is None and st.score_table().empty
+
+
+def test_nothing_chosen_is_said(served):
+    st = ComparisonState(FileCatalog([served]))
+    st.experiment = f"{served.name}/lab/experiment.h5"
+    assert not st.run()
+    assert "one or more DEM scenes" in st.error
