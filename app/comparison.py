@@ -37,10 +37,12 @@ from granmri_core.errors import GranmriError, InputError
 from granmri_core.formats import hdf5 as gio
 
 from .data import FileCatalog
+from .state import EXAMPLE_DIR
 
 __all__ = [
     "QUANTITY_LABELS",
     "SCORE_COLUMNS",
+    "BUNDLED_SCENES",
     "SYNTHETIC",
     "synthetic_experiment",
     "ComparisonState",
@@ -65,8 +67,15 @@ SAME_PROCESSING = ("Each scene is simulated like the experiment (its p values, g
                    "waveform, voxels and ROI) and both sides are processed the same way "
                    "(`granmri process` defaults, identical settings); with noise \"match\" the "
                    "simulation also gets the experiment's SNR.")
+#: The bundled scenes, the generating one first (:meth:`ComparisonState.choose_bundled`).
+BUNDLED_SCENES = ("d060_U41_mu05", "d044_U17_mu01", "d060_U41_mu05_mur005")
 #: Prefix of the experiment choices made from a scene (:func:`synthetic_experiment`).
 SYNTHETIC = "synthetic from "
+#: Why the synthetic experiments are offered.
+TRIMMED_NOTE = ("Trimmed trajectory files (the bundled scenes) can only be simulated through "
+                "the paper ROI; the bundled experiments record the annulus ROI, so compare "
+                "them through \"synthetic from …\": the scene's trajectories through the paper "
+                "ROI, 0–3 mm, SNR 150.")
 _SCENE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
                  "#e377c2", "#bcbd22", "#17becf", "#7f7f7f")
 
@@ -180,6 +189,18 @@ class ComparisonState(param.Parameterized):
         if not signals or not scenes:
             self.message = ("Nothing to compare: the served folders need a signal file "
                             f"({len(signals)} found) and trajectory files ({len(scenes)} found).")
+
+    def choose_bundled(self) -> bool:
+        """The bundled examples' first choice: the synthetic d060 experiment against every
+        bundled scene (their experiments record the annulus ROI, which the trimmed trajectories
+        cannot be simulated with). False if the bundled scenes are not served."""
+        label = next((k for k, root in self.catalog.roots.items()
+                      if root == EXAMPLE_DIR.resolve()), None)
+        scenes = [f"{label}/{name}" for name in BUNDLED_SCENES]
+        if label is None or not all(k in self._scene_files for k in scenes):
+            return False
+        self.param.update(experiment=SYNTHETIC + scenes[0], scenes=scenes)
+        return True
 
     def request(self) -> dict[str, Any]:
         """The arguments of :func:`granmri_core.compare` for the current choices.
@@ -414,7 +435,7 @@ class ComparisonView(pn.viewable.Viewer):
         self.scenes = pn.widgets.MultiSelect.from_param(st.param.scenes, size=6, **wide)
         self.noise = pn.widgets.RadioButtonGroup.from_param(st.param.noise)
         self.seed = pn.widgets.IntInput.from_param(st.param.seed, width=100)
-        self.run_button = pn.widgets.Button(label="Compare", button_type="primary", width=120)
+        self.run_button = pn.widgets.Button(label="Compare", color="primary", width=120)
         self.rescan_button = pn.widgets.Button(label="Rescan", width=80)
         self.run_button.on_click(self._run)
         self.rescan_button.on_click(lambda e: st.refresh())
@@ -505,6 +526,8 @@ class ComparisonView(pn.viewable.Viewer):
                    pn.Column(self.noise, self.seed, pn.Row(self.run_button, self.rescan_button),
                              width=260),
                    sizing_mode="stretch_width"),
+            pn.pane.Markdown(TRIMMED_NOTE, styles={"font-size": "85%", "color": "#555"},
+                             sizing_mode="stretch_width"),
             self.progress, self.progress_text, self.status, self.info,
             pn.pane.Markdown("#### Scores (rank order: the core's ranking)"), self.table,
             pn.pane.Markdown("#### Profiles: experiment (markers) and each scene's simulation "

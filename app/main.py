@@ -20,6 +20,7 @@ import param
 
 from granmri_core.units import MIB
 
+from .comparison import ComparisonState, ComparisonView
 from .data import DEFAULT_MAX_UPLOAD_BYTES
 from .state import EXAMPLE_DIR, SessionState
 from .store import DataStore
@@ -49,7 +50,8 @@ def _extension() -> None:
 
 
 class Dashboard(pn.viewable.Viewer):
-    """Sidebar (data, fit, export) and the six plot panels of one session."""
+    """Sidebar (data, fit, export), the six plot panels of one session and, in a second tab,
+    the comparison of DEM scenes with an experiment (:mod:`app.comparison`)."""
 
     store = param.ClassSelector(class_=DataStore)
 
@@ -61,6 +63,7 @@ class Dashboard(pn.viewable.Viewer):
         self.export = ExportControls(store=s)
         self.status = StatusBar(store=s)
         self.plots = Plots(store=s)
+        self.comparison = ComparisonView(state=ComparisonState(s.catalog, public=s.public))
 
     @property
     def state(self) -> SessionState:
@@ -70,6 +73,7 @@ class Dashboard(pn.viewable.Viewer):
     def close(self) -> None:
         """Release the session's resources: worker thread, private upload folder."""
         self.data.close()
+        self.comparison.close()
         self.store.close()
 
     def __panel__(self):
@@ -78,8 +82,11 @@ class Dashboard(pn.viewable.Viewer):
             margin=(0, 10))
         sidebar = pn.Column(self.data, self.fit, self.export, width=_SIDEBAR_PX,
                             styles={"background": "#f6f6f6", "padding": "4px"})
-        main = pn.Column(header, self.status, self.plots, sizing_mode="stretch_width",
-                         min_width=400)
+        tabs = pn.Tabs(("Profiles and fits", pn.Column(self.status, self.plots,
+                                                       sizing_mode="stretch_width")),
+                       ("Compare DEM scenes", self.comparison), dynamic=True,
+                       sizing_mode="stretch_width")
+        main = pn.Column(header, tabs, sizing_mode="stretch_width", min_width=400)
         # the page never needs a horizontal scroll bar: the plots wrap (app.views.Plots)
         return pn.Row(sidebar, main, sizing_mode="stretch_width",
                       styles={"max-width": "100vw", "overflow-x": "hidden"})
@@ -117,7 +124,10 @@ def create_app(paths: Iterable[str | os.PathLike] | None = None, *,
         store.load_file(key)
     if first_page:
         open_first_scene(store)
-    return Dashboard(store=store)
+    dashboard = Dashboard(store=store)
+    if first_page:
+        dashboard.comparison.state.choose_bundled()
+    return dashboard
 
 
 #: The scene the bundled examples open on, and what of it is loaded (in this order).

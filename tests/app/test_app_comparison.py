@@ -10,6 +10,7 @@ bundled scenes.
 
 from __future__ import annotations
 
+import asyncio
 import dataclasses
 import math
 import shutil
@@ -20,9 +21,11 @@ import pytest
 from conftest import EXAMPLES
 
 from granmri_app.comparison import (
+    BUNDLED_SCENES,
     QUANTITY_LABELS,
     SYNTHETIC,
     ComparisonState,
+    ComparisonView,
     profile_element,
     residual_element,
 )
@@ -138,7 +141,7 @@ def test_panels_say_what_is_shown(state):
 def test_unmatchable_scene_shows_the_cores_one_line_error(served):
     st = ComparisonState(FileCatalog([EXAMPLES, served]))
     st.experiment = f"{served.name}/lab/experiment.h5"
-    st.scenes = [SCENE_KEYS[0], f"{served.name}/other_cell"]
+    st.scenes = [f"{served.name}/other_cell", SCENE_KEYS[0]]
     with pytest.raises(InputError, match="different geometry") as core:
         compare(served / "lab" / "experiment.h5", [served / "other_cell"], progress=False)
     assert not st.run()
@@ -151,3 +154,34 @@ def test_nothing_chosen_is_said(served):
     st.experiment = f"{served.name}/lab/experiment.h5"
     assert not st.run()
     assert "one or more DEM scenes" in st.error
+
+
+def test_bundled_first_choice_is_comparable():
+    st = ComparisonState(FileCatalog([EXAMPLES]))
+    assert st.choose_bundled()
+    assert st.experiment == SYNTHETIC + SCENE_KEYS[0]
+    assert st.scenes == [f"example_experiments/{n}" for n in BUNDLED_SCENES]
+    req = st.request()
+    assert req["synthetic_from"] == D060 / "trajectories_trimmed.h5"
+    assert [p.name for p in req["scenes"]] == list(BUNDLED_SCENES)
+
+
+def test_view_runs_in_a_worker_and_shows_the_same_ranking(state, served):
+    from granmri_app.main import create_app
+
+    ranking = [s.name for s in state.result.scenes]
+    view = ComparisonView(state=state)
+    try:
+        assert len(view.profile_panes.objects) == len(state.quantities())
+        asyncio.run(view._run())
+    finally:
+        view.close()
+    assert not state.busy and state.error == "" and not view.status.visible
+    assert list(view.table.object["scene"]) == ranking
+    assert not view.progress.visible
+    dash = create_app([served])  # the page has the view as its second tab
+    try:
+        assert isinstance(dash.comparison, ComparisonView)
+        dash.__panel__()
+    finally:
+        dash.close()
