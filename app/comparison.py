@@ -76,6 +76,7 @@ TRIMMED_NOTE = ("Trimmed trajectory files (the bundled scenes) can only be simul
                 "the paper ROI; the bundled experiments record the annulus ROI, so compare "
                 "them through \"synthetic from …\": the scene's trajectories through the paper "
                 "ROI, 0–3 mm, SNR 150.")
+_SLOT_MIN_PX = 320
 _SCENE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
                  "#e377c2", "#bcbd22", "#17becf", "#7f7f7f")
 
@@ -383,12 +384,13 @@ def profile_element(state: ComparisonState, quantity: str):
                 color=e_color, line_width=1))
             layers.append(hv.Scatter((xe, ye), xdim, ydim, label=e_label).opts(
                 color=e_color, size=5, marker="circle", tools=["hover"]))
-    if not layers:
-        layers = [hv.Curve([], xdim, ydim)]
+    layers.insert(0, hv.Curve([], xdim, ydim))  # first: it names the axes
     ylim = _robust_range([a for d in data for a in (d["experiment"], d["simulation"])])
     overlay = hv.Overlay(layers).opts(
-        title=state.title(quantity) if data else label, responsive=True, min_width=320,
-        height=300, show_grid=True, legend_position="top_left", fontscale=0.85,
+        title=state.title(quantity) if data else (
+            f"{label}: not scored" if state.result is not None else label),
+        responsive=True, min_width=320, height=300, show_grid=True, legend_position="top_left",
+        fontscale=0.85,
         **({"ylim": ylim} if ylim else {}))
     return overlay
 
@@ -400,7 +402,8 @@ def residual_element(state: ComparisonState, quantity: str):
     label = QUANTITY_LABELS[quantity][0]
     xdim = hv.Dimension("position_mm", label="distance from inner wall", unit="mm")
     zdim = hv.Dimension("z", label="(exp − sim) / √(σ_exp² + σ_sim²)")
-    layers = [hv.HSpan(-OUTLIER_SIGMA, OUTLIER_SIGMA).opts(color="#dddddd", alpha=0.6),
+    layers = [hv.Curve([], xdim, zdim),  # first: it names the axes
+              hv.HSpan(-OUTLIER_SIGMA, OUTLIER_SIGMA).opts(color="#dddddd", alpha=0.6),
               hv.HLine(0).opts(color="black", line_width=0.8)]
     zmax = 4.0
     for k, d in enumerate(state.profiles(quantity)):
@@ -447,12 +450,23 @@ class ComparisonView(pn.viewable.Viewer):
         self.info = pn.pane.Markdown("", **wide)
         self.table = pn.pane.DataFrame(pd.DataFrame(), index=False, float_format="{:.3g}".format,
                                        **wide)
-        self.profile_panes = pn.FlexBox(sizing_mode="stretch_width")
+        slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX)
+        # one pane per quantity, kept and updated in place; linked_axes=False: the panels
+        # share the position dimension but not their ranges
+        # always visible: a plot first drawn hidden keeps a zero size in Bokeh
+        self.profile_panes = {q: pn.pane.HoloViews(profile_element(st, q), linked_axes=False,
+                                                   **slot)
+                              for q in QUANTITY_LABELS}
+        panes = list(self.profile_panes.values())
+        self.profile_box = pn.Column(*(pn.Row(*panes[i:i + 2], sizing_mode="stretch_width")
+                                       for i in range(0, len(panes), 2)),
+                                     sizing_mode="stretch_width")
         self.residual_pane = pn.pane.HoloViews(residual_element(st, self.quantity),
-                                               sizing_mode="stretch_width")
+                                               linked_axes=False, sizing_mode="stretch_width")
         self.quantity_widget = pn.widgets.RadioButtonGroup.from_param(self.param.quantity)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="granmri-compare")
-        st.param.watch(self._on_revision, ["revision"])
+        self._pending = False
+        st.param.watch(self._schedule, ["revision"])
         self.param.watch(self._on_quantity, ["quantity"])
         self._on_revision()
 
@@ -495,6 +509,21 @@ class ComparisonView(pn.viewable.Viewer):
             self.progress_text.visible = False
         st.publish(result, error, elapsed_s=time.perf_counter() - t0)
 
+    def _schedule(self, *events) -> None:
+        """Redraw now (headless) or once on the next tick, all models in one message (served:
+        a HoloViews pane changed from inside a running callback is not redrawn otherwise)."""
+        doc = pn.state.curdoc
+        if doc is None or doc.session_context is None:
+            self._on_revision()
+        elif not self._pending:
+            self._pending = True
+
+            def later():
+                self._pending = False
+                with pn.io.hold(doc):
+                    self._on_revision()
+            doc.add_next_tick_callback(later)
+
     def _on_quantity(self, *events) -> None:
         self.residual_pane.object = residual_element(self.state, self.quantity)
 
@@ -508,10 +537,8 @@ class ComparisonView(pn.viewable.Viewer):
             + ", ".join(QUANTITY_LABELS[q][0] for q in qs if st.ranked(q)) + "; "
             "|z| > 3σ counts the voxels disagreeing beyond 3σ." if qs else "")
         self.table.object = st.score_table()
-        self.profile_panes.objects = [
-            pn.pane.HoloViews(profile_element(st, q), min_width=340, height=310,
-                              sizing_mode="stretch_width", styles={"flex": "1 1 420px"})
-            for q in qs]
+        for q, pane in self.profile_panes.items():
+            pane.object = profile_element(st, q)
         if qs:
             self.param.quantity.objects = qs
             if self.quantity not in qs:
@@ -532,7 +559,7 @@ class ComparisonView(pn.viewable.Viewer):
             pn.pane.Markdown("#### Scores (rank order: the core's ranking)"), self.table,
             pn.pane.Markdown("#### Profiles: experiment (markers) and each scene's simulation "
                              "(line, band = its error)"),
-            self.profile_panes,
+            self.profile_box,
             pn.Row(pn.pane.Markdown("#### Normalised residuals"), self.quantity_widget),
             self.residual_pane,
             sizing_mode="stretch_width",

@@ -172,7 +172,7 @@ def test_view_runs_in_a_worker_and_shows_the_same_ranking(state, served):
     ranking = [s.name for s in state.result.scenes]
     view = ComparisonView(state=state)
     try:
-        assert len(view.profile_panes.objects) == len(state.quantities())
+        assert list(view.profile_panes) == list(QUANTITY_LABELS)
         asyncio.run(view._run())
     finally:
         view.close()
