@@ -77,6 +77,10 @@ TRIMMED_NOTE = ("Trimmed trajectory files (the bundled scenes) can only be simul
                 "them through \"synthetic from …\": the scene's trajectories through the paper "
                 "ROI, 0–3 mm, SNR 150.")
 _SLOT_MIN_PX = 320
+#: Small legends that mute a scene on click (the profiles fill the panel).
+_LEGEND = {"click_policy": "mute", "label_text_font_size": "7.5pt",
+           "background_fill_alpha": 0.6, "spacing": 0, "padding": 4, "glyph_height": 12,
+           "label_height": 12}
 _SCENE_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
                  "#e377c2", "#bcbd22", "#17becf", "#7f7f7f")
 
@@ -325,14 +329,13 @@ class ComparisonState(param.Parameterized):
         return out
 
     def title(self, quantity: str) -> str:
-        """Panel title: which quantity, and how the scenes were treated."""
+        """Panel title: which quantity, and how the two sides were treated."""
         label = QUANTITY_LABELS[quantity][0]
         if quantity != "omega2":
-            return f"{label}: experiment and like-with-like simulations, processed alike"
-        how = ("ranked: experiment decomposed with the independent translational input"
-               if self.ranked(quantity) else
-               "not ranked: both sides decomposed with the scene's own DEM translational part")
-        return f"{label} ({how})"
+            return f"{label} (both sides processed alike)"
+        if self.ranked(quantity):
+            return f"{label} (ranked: independent translational input)"
+        return f"{label} (not ranked: the scene's own DEM translation)"
 
 
 # --------------------------------------------------------------------------- elements
@@ -371,26 +374,30 @@ def profile_element(state: ComparisonState, quantity: str):
         x, sim, err = d["x"], d["simulation"], _finite(d["simulation_err"])
         name = f"{d['rank']}. {d['scene']} (χ²/dof {d['chi2_dof']:.3g})"
         layers.append(hv.Area((x, sim - err, sim + err), xdim, [ydim, "upper"],
-                              label=name).opts(color=color, alpha=0.2, line_alpha=0))
+                              label=name).opts(color=color, alpha=0.2, line_alpha=0,
+                                               muted_alpha=0.02))
         layers.append(hv.Curve((x, sim), xdim, ydim, label=name).opts(
-            color=color, line_width=2, tools=["hover"]))
+            color=color, line_width=2, tools=["hover"], muted_alpha=0.05))
         if per_scene_exp or k == 0:
             ok = np.isfinite(d["experiment"])
             e_label = (f"experiment (with {d['scene']}'s translation)" if per_scene_exp
                        else "experiment")
             xe, ye, ee = x[ok], d["experiment"][ok], _finite(d["experiment_err"][ok])
             e_color = color if per_scene_exp else "#222222"
-            layers.append(hv.ErrorBars((xe, ye, ee), xdim, [ydim, "err"]).opts(
-                color=e_color, line_width=1))
+            # error bars as Segments, a glyph the legend mutes with its markers
+            layers.append(hv.Segments((xe, ye - ee, xe, ye + ee),
+                                      [xdim, ydim, "position_end_mm", "value_end"],
+                                      label=e_label).opts(color=e_color, line_width=1,
+                                                          muted_alpha=0.05))
             layers.append(hv.Scatter((xe, ye), xdim, ydim, label=e_label).opts(
-                color=e_color, size=5, marker="circle", tools=["hover"]))
+                color=e_color, size=5, marker="circle", tools=["hover"], muted_alpha=0.05))
     layers.insert(0, hv.Curve([], xdim, ydim))  # first: it names the axes
     ylim = _robust_range([a for d in data for a in (d["experiment"], d["simulation"])])
     overlay = hv.Overlay(layers).opts(
         title=state.title(quantity) if data else (
             f"{label}: not scored" if state.result is not None else label),
         responsive=True, min_width=320, height=300, show_grid=True, legend_position="top_left",
-        fontscale=0.85,
+        fontscale=0.85, legend_opts=_LEGEND,
         **({"ylim": ylim} if ylim else {}))
     return overlay
 
@@ -419,7 +426,7 @@ def residual_element(state: ComparisonState, quantity: str):
     return hv.Overlay(layers).opts(
         title=f"normalised residuals of {label} (grey: ±{OUTLIER_SIGMA:g}σ)",
         responsive=True, min_width=320, height=300, show_grid=True, ylim=(-zmax, zmax),
-        legend_position="top_left", fontscale=0.85)
+        legend_position="top_left", fontscale=0.85, legend_opts=_LEGEND)
 
 
 # --------------------------------------------------------------------------- view

@@ -134,7 +134,7 @@ def test_panels_say_what_is_shown(state):
         hv.render(profile_element(state, q), backend="bokeh")
         hv.render(residual_element(state, q), backend="bokeh")
     assert "apparent variance κ₂" in state.title("variance")
-    assert "processed alike" in state.title("velocity")
+    assert "both sides processed alike" in state.title("velocity")
     assert "not ranked" in state.title("omega2")
 
 
