@@ -30,6 +30,7 @@ from granmri_app.comparison import (
     residual_element,
 )
 from granmri_app.data import FileCatalog
+from granmri_app.store import DataStore
 from granmri_core import compare
 from granmri_core.errors import InputError
 from granmri_core.formats.hdf5 import read_trajectories, write_signal
@@ -147,6 +148,16 @@ def test_unmatchable_scene_shows_the_cores_one_line_error(served):
     assert not st.run()
     assert st.error == f"Comparison failed: {core.value}"
     assert "\n" not in st.error and st.result is None and st.score_table().empty
+    # in the page, the server's folders are shown by their labels
+    store = DataStore([EXAMPLES, served])
+    try:
+        paged = ComparisonState(store.catalog, public=store.public)
+        paged.param.update(experiment=st.experiment, scenes=st.scenes)
+        assert not paged.run()
+    finally:
+        store.close()
+    assert str(served) in st.error and str(served) not in paged.error
+    assert "different geometry" in paged.error and "\n" not in paged.error
 
 
 def test_nothing_chosen_is_said(served):
@@ -166,19 +177,21 @@ def test_bundled_first_choice_is_comparable():
     assert [p.name for p in req["scenes"]] == list(BUNDLED_SCENES)
 
 
-def test_view_runs_in_a_worker_and_shows_the_same_ranking(state, served):
+def test_view_runs_in_a_worker_and_shows_the_state(state, served):
     from granmri_app.main import create_app
 
-    ranking = [s.name for s in state.result.scenes]
-    view = ComparisonView(state=state)
+    st = ComparisonState(FileCatalog([served, EXAMPLES]))
+    st.param.update(experiment=state.experiment, scenes=SCENE_KEYS[:1])
+    view = ComparisonView(state=st)
     try:
         assert list(view.profile_panes) == list(QUANTITY_LABELS)
         asyncio.run(view._run())
     finally:
         view.close()
-    assert not state.busy and state.error == "" and not view.status.visible
-    assert list(view.table.object["scene"]) == ranking
+    assert not st.busy and st.error == "" and not view.status.visible
     assert not view.progress.visible
+    assert list(view.table.object["scene"]) == ["d060_U41_mu05"]
+    assert view.table.object.equals(st.score_table())
     dash = create_app([served])  # the page has the view as its second tab
     try:
         assert isinstance(dash.comparison, ComparisonView)
