@@ -13,7 +13,11 @@
 
 Scenes are the trajectory files of the served folders; a folder holding exactly one
 trajectory file is offered as that folder (the bundled ``example_experiments/d060_U41_mu05``
-...), so the scene carries the folder's name, as with ``granmri compare FOLDER``.
+...), so the scene carries the folder's name, as with ``granmri compare FOLDER``. Every
+scene is also offered as a synthetic experiment (:func:`synthetic_experiment`: its
+trajectories through the paper ROI), since the bundled experiments record the annulus ROI,
+which the bundled *trimmed* trajectories cannot be simulated with (the core says so in one
+line if tried).
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ from .state import EXAMPLE_DIR
 __all__ = [
     "QUANTITY_LABELS",
     "SCORE_COLUMNS",
+    "SAME_PROCESSING",
+    "TRIMMED_NOTE",
     "BUNDLED_SCENES",
     "SYNTHETIC",
     "synthetic_experiment",
