@@ -54,6 +54,7 @@ __all__ = [
     "static_figure",
     "figure_html",
     "signature",
+    "VoxelPanels",
 ]
 
 DIMS = {
@@ -381,6 +382,136 @@ def _empty_voxel() -> dict:
     return {"voxel": 0, "position_mm": math.nan, "p": nan, "magnitude": nan, "real": nan,
             "phase": nan, "phase_line": nan, "fit_p": nan, "fit_y": nan, "p_max": math.nan,
             "velocity_mm_per_s": math.nan, "variance_mm2_per_s2": math.nan, "flag": ""}
+
+
+class VoxelPanels:
+    """The per-voxel panels of the live page as Bokeh figures updated in place.
+
+    The same plots as :func:`voxel_signal_element`, :func:`voxel_phase_element`,
+    :func:`scan_element` and :func:`voxel_marker` (which the exports keep using),
+    but a voxel change only replaces the data of a few ``ColumnDataSource`` objects
+    and moves a few annotations: no element is rebuilt and no range is computed on the
+    server (the figures' ``DataRange1d`` follow the data in the browser). Rebuilding
+    four HoloViews overlays per voxel cost about 0.3 s on the server (issue 16).
+
+    :attr:`marker` is a horizontal :class:`bokeh.models.Span` for the heat map
+    (:meth:`add_marker` is a HoloViews hook that puts it on the rendered figure).
+    """
+
+    def __init__(self):
+        from bokeh.models import BoxAnnotation, ColumnDataSource, HoverTool, Span, Whisker
+        from bokeh.plotting import figure
+
+        size = dict(sizing_mode="stretch_width", min_width=300, height=290,
+                    toolbar_location="right", tools="pan,wheel_zoom,box_zoom,reset,save")
+
+        def fig(title, xlabel, ylabel):
+            f = figure(title=title, x_axis_label=xlabel, y_axis_label=ylabel, **size)
+            f.title.text_font_size = "11pt"
+            return f
+
+        def window():
+            return BoxAnnotation(left=0.0, right=0.0, fill_color="#ffd54f", fill_alpha=0.25,
+                                 line_alpha=0.0)
+
+        empty = {"x": np.array([]), "y": np.array([])}
+        self.signal_points = ColumnDataSource(dict(empty))
+        self.signal_fit = ColumnDataSource(dict(empty))
+        self.signal = fig("", "p (s/m)", "S/S0 (1)")
+        self.signal_window = window()
+        self.signal.add_layout(self.signal_window)
+        r = self.signal.scatter("x", "y", source=self.signal_points, size=4, color="#222222")
+        self.signal.line("x", "y", source=self.signal_fit, color="#d62728", line_width=2)
+        self.signal.add_tools(HoverTool(renderers=[r], tooltips=[("p (s/m)", "@x{0.0}"),
+                                                                 ("S/S0", "@y{0.0000}")]))
+
+        self.phase_points = ColumnDataSource(dict(empty))
+        self.phase_line = ColumnDataSource(dict(empty))
+        self.phase = fig("", "p (s/m)", "phase of S/S0 (rad)")
+        self.phase_window = window()
+        self.phase.add_layout(self.phase_window)
+        r = self.phase.scatter("x", "y", source=self.phase_points, size=4, color="#222222")
+        self.phase.line("x", "y", source=self.phase_line, color="#1f77b4", line_width=2)
+        self.phase.add_tools(HoverTool(renderers=[r], tooltips=[("p (s/m)", "@x{0.0}"),
+                                                                ("phase (rad)", "@y{0.000}")]))
+
+        self.scan_points = ColumnDataSource({**empty, "lower": np.array([]),
+                                             "upper": np.array([])})
+        self.scan_dem = ColumnDataSource(dict(empty))
+        self.scan_dem_trans = ColumnDataSource(dict(empty))
+        self.scan = fig("Apparent variance κ₂ against fit window (Figs. 7, 9)",
+                        "fit window p_max (s/m)", "apparent variance κ₂ (mm²/s²)")
+        r = self.scan.scatter("x", "y", source=self.scan_points, size=6, color="#1f77b4",
+                              legend_label="fit")
+        self.scan.add_layout(Whisker(source=self.scan_points, base="x", lower="lower",
+                                     upper="upper", line_color="#1f77b4"))
+        self.scan_chosen = Span(location=0.0, dimension="height", line_color="#d62728",
+                                line_dash="dashed")
+        self.scan.add_layout(self.scan_chosen)
+        self.scan.line("x", "y", source=self.scan_dem, color=ROLE_COLORS["DEM average"],
+                       line_width=1.5, line_dash="dashed", legend_label="DEM apparent κ₂")
+        self.scan.line("x", "y", source=self.scan_dem_trans,
+                       color=ROLE_COLORS[DEM_TRANSLATIONAL], line_width=1.5,
+                       line_dash="dotted", legend_label="DEM translational ⟨u²⟩")
+        self.scan.legend.location = "top_left"
+        self.scan.add_tools(HoverTool(renderers=[r], tooltips=[
+            ("p_max (s/m)", "@x{0.0}"), ("κ₂ (mm²/s²)", "@y{0.0000}")]))
+        self.marker = Span(location=0.0, dimension="width", line_color="white",
+                           line_dash="dashed", line_width=1.5, visible=False)
+
+    def add_marker(self, plot, element) -> None:
+        """HoloViews hook of the heat map: the voxel marker on its figure (once)."""
+        fig = plot.state
+        if self.marker not in fig.center:
+            fig.add_layout(self.marker)
+
+    def update(self, v: dict | None, use_real: bool = True, scan: dict | None = None) -> None:
+        """Show voxel data ``v`` (:func:`app.plotdata.voxel_data`) and its window scan
+        (:func:`app.plotdata.scan_data`); ``None``: nothing to show."""
+        shown = v is not None
+        v = v or _empty_voxel()
+        win = float(v["p_max"]) if np.isfinite(v["p_max"]) else 0.0
+        pos = v["position_mm"]
+        self.marker.update(location=float(pos) if np.isfinite(pos) else 0.0,
+                           visible=bool(shown and np.isfinite(pos)))
+        y = v["real"] if use_real else v["magnitude"]
+        self.signal_points.data = _xy(v["p"], y)
+        self.signal_fit.data = _xy(v["fit_p"], v["fit_y"])
+        self.signal_window.update(left=-win, right=win)
+        self.signal.title.text = f"Voxel {v['voxel']}: data and fit, window shaded (Fig. 10b)"
+        self.signal.yaxis.axis_label = ("Re(S/S0·e^(−ivp)) (1)" if use_real
+                                        else "|S/S0| (1)")
+        self.phase_points.data = _xy(v["p"], v["phase"])
+        self.phase_line.data = _xy(v["p"], v["phase_line"])
+        self.phase_window.update(left=-win, right=win)
+        self.phase.title.text = (f"Phase; slope v = {v['velocity_mm_per_s']:.4g} mm/s "
+                                 "(Fig. 10c)")
+        if scan is None:
+            scan = {"p_max_grid": np.array([]), "variance_mm2_per_s2": np.array([]),
+                    "variance_err_mm2_per_s2": np.array([]), "p_max": math.nan,
+                    "reference_mm2_per_s2": math.nan,
+                    "reference_kappa2_mm2_per_s2": math.nan}
+        grid, var, err = plottable(scan["p_max_grid"], scan["variance_mm2_per_s2"],
+                                   error_bars(scan["variance_err_mm2_per_s2"]))
+        self.scan_points.data = {"x": grid, "y": var, "lower": var - err, "upper": var + err}
+        chosen = scan["p_max"]
+        self.scan_chosen.update(location=float(chosen) if np.isfinite(chosen) else 0.0,
+                                visible=bool(np.isfinite(chosen)))
+        lo, hi = (float(grid.min()), float(grid.max())) if len(grid) else (0.0, 1.0)
+        k2 = scan.get("reference_kappa2_mm2_per_s2", math.nan)
+        trans = scan["reference_mm2_per_s2"]
+        self.scan_dem.data = _xy([lo, hi], [k2, k2])
+        self.scan_dem_trans.data = _xy([lo, hi], [trans, trans])
+
+    @property
+    def figures(self) -> tuple:
+        """(signal, phase, scan) figures, in page order."""
+        return self.signal, self.phase, self.scan
+
+
+def _xy(x, y) -> dict:
+    x, y = plottable(x, y)
+    return {"x": x, "y": y}
 
 
 def signature(obj) -> str:

@@ -189,6 +189,7 @@ class DataStore(param.Parameterized):
         self._uploads: dict[str, str | None] = {}  # data set name -> uploaded content digest
         self._lock = threading.RLock()
         self._syncing = False
+        self._table: tuple | None = None  # (key, profile table): a voxel change reuses it
         self.state.param.watch(self._on_shown, ["dataset"])
         self.refresh_files()
 
@@ -714,8 +715,19 @@ class DataStore(param.Parameterized):
 
         A case-2 signal's <omega^2> (Eq. 14) uses its own radius.
         """
-        return plotdata.profile_table(self.datasets, self.results,
-                                      lambda name: self.fit_of(name).radius_mm * 1e-3)
+        key = self._table_key()
+        if self._table is None or self._table[0] != key:
+            self._table = (key, plotdata.profile_table(
+                self.datasets, self.results, lambda name: self.fit_of(name).radius_mm * 1e-3))
+        return self._table[1].copy()
+
+    def _table_key(self) -> tuple:
+        """What :meth:`profile_table` depends on: the published fits (``revision``), the
+        data sets (name, version, role) and the case-2 radii (Eq. 14)."""
+        rotation = CASE_ROLES["rotation"]
+        return (self.revision, id(self.results),
+                tuple((n, d.version, d.role, self.fit_of(n).radius_mm if d.role == rotation
+                       else None) for n, d in self.datasets.items()))
 
     def window_text(self) -> str:
         """What the window widgets mean for the shown fit (:func:`app.plotdata.window_text`)."""

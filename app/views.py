@@ -17,7 +17,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import io
-import math
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -30,15 +29,12 @@ from .elements import (
     KURTOSIS_PANEL,
     PROFILE_PANELS,
     WINDOW_PANEL,
+    VoxelPanels,
     figure_html,
     heatmap_element,
     profile_data,
     profile_element,
-    scan_element,
     signature,
-    voxel_marker,
-    voxel_phase_element,
-    voxel_signal_element,
     voxel_summary,
 )
 from .state import FitSettings
@@ -99,11 +95,10 @@ class Plots(pn.viewable.Viewer):
 
     def __init__(self, **params):
         super().__init__(**params)
-        self.heatmap = _Live(heatmap_element)
-        self.marker = _Live(lambda d: voxel_marker(math.nan if d is None else d))
-        self.signal = _Live(lambda d: voxel_signal_element(*(d or (None, True))))
-        self.phase = _Live(voxel_phase_element)
-        self.scan = _Live(scan_element)
+        # per-voxel panels: Bokeh sources updated in place (a voxel click is frequent)
+        self.voxel = VoxelPanels()
+        self._voxel_signature = None
+        self.heatmap = _Live(lambda d: heatmap_element(d).opts(hooks=[self.voxel.add_marker]))
         self.tap = hv.streams.Tap(source=self.heatmap.dmap, x=None, y=None)
         self.tap.add_subscriber(self._on_tap)
         self._inventory = None
@@ -116,17 +111,36 @@ class Plots(pn.viewable.Viewer):
         self.last_profiles_s = self.last_render_s = 0.0
         # fit_on changes re-fit, hence a new revision
         self.store.param.watch(self._schedule, ["revision"])
-        self.store.state.param.watch(self._schedule, ["dataset", "voxel", "log_y"])
+        # "fit" too: showing another data set sets fit and voxel in one batch (one update)
+        self.store.state.param.watch(self._schedule, ["dataset", "fit", "voxel", "log_y"])
         self.update()
 
     def _schedule(self, *events) -> None:
-        """Update now (headless) or once on the next tick (served: triggers coalesce)."""
+        """Update now (headless) or once on the next tick (served: triggers coalesce).
+
+        A change of the selected voxel alone touches only the per-voxel panels (no
+        profile table, no profile panel), at once and in one message: it needs no
+        coalescing, and the fits it shows are the published ones.
+        """
         doc = pn.state.curdoc
-        if doc is None or doc.session_context is None:
+        served = doc is not None and doc.session_context is not None
+        if events and all(e.name == "voxel" for e in events):
+            if not served:
+                self._timed_voxel()
+            elif not self._pending:  # else the scheduled full update shows this voxel too
+                with pn.io.hold(doc):
+                    self._timed_voxel()
+            return
+        if not served:
             self.update()
         elif not self._pending:
             self._pending = True
             doc.add_next_tick_callback(lambda: self._held_update(doc))
+
+    def _timed_voxel(self) -> None:
+        start = time.perf_counter()
+        self._update_voxel()
+        self.last_profiles_s, self.last_render_s = 0.0, time.perf_counter() - start
 
     def _held_update(self, doc) -> None:
         self._pending = False
@@ -153,10 +167,11 @@ class Plots(pn.viewable.Viewer):
             self._heat_key, self._heat = key, s.heatmap()
         v = s.voxel_data()
         self.heatmap.push(self._heat)
-        self.marker.push(v["position_mm"] if v else math.nan)
-        self.signal.push((v, s.fit_of().fit_on == "real"))
-        self.phase.push(v)
-        self.scan.push(s.scan_data())
+        new = (v, s.fit_of().fit_on == "real", s.scan_data())
+        sig = signature(new)
+        if sig != self._voxel_signature:
+            self._voxel_signature = sig
+            self.voxel.update(*new)
         self.summary.object = voxel_summary(v)
 
     def _update_profiles(self) -> None:
@@ -221,21 +236,22 @@ class Plots(pn.viewable.Viewer):
         if ds is None or y is None:
             return
         pos = ds.signal.position * 1e3
-        self.store.state.voxel = int(np.argmin(np.abs(pos - y)))
+        with pn.io.hold():  # the voxel's panels and the window note: one message
+            self.store.state.voxel = int(np.argmin(np.abs(pos - y)))
 
     def __panel__(self):
         slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX,
                     styles={"flex": f"1 1 {_SLOT_MIN_PX}px"})
 
-        def pane(live):
-            return pn.pane.HoloViews(live.dmap, linked_axes=False, **slot)
+        def pane(fig):
+            return pn.pane.Bokeh(fig, **slot)
 
         for profile in self.profiles:
             profile.param.update(**slot)
-        heat = pn.pane.HoloViews(self.heatmap.dmap * self.marker.dmap, linked_axes=False, **slot)
+        heat = pn.pane.HoloViews(self.heatmap.dmap, linked_axes=False, **slot)
         # one wrapping box: as many columns as the window fits, results first
-        box = pn.FlexBox(heat, pane(self.signal), self.profiles[1], self.profiles[0],
-                         self.profiles[2], pane(self.phase), pane(self.scan),
+        box = pn.FlexBox(heat, pane(self.voxel.signal), self.profiles[1], self.profiles[0],
+                         self.profiles[2], pane(self.voxel.phase), pane(self.voxel.scan),
                          self.profiles[KURTOSIS_PANEL], self.profiles[WINDOW_PANEL],
                          flex_wrap="wrap", sizing_mode="stretch_width")
         return pn.Column(self.summary, box, sizing_mode="stretch_width")

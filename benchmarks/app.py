@@ -33,6 +33,8 @@ __all__ = ["run"]
 
 N_VOXEL, N_P = 512, 64
 TARGET_S = 0.150
+#: Issue 16: a voxel click, click to the last data-source update (browser), 4 signals + DEM.
+VOXEL_TARGET_S = 0.200
 RADIUS = 0.22e-3
 
 
@@ -138,6 +140,111 @@ def _core_time(app) -> float:
     return time.perf_counter() - start
 
 
+def _voxel_app():
+    """The first page's shape: an experiment, its three simulated cases, a DEM profile."""
+    import panel as pn
+    from bokeh.document import Document
+
+    from granmri_app.data import CASE_ROLES, DataSet
+    from granmri_app.main import create_app
+
+    app = create_app([])
+    store = app.store
+    for name, role in (("experiment", "experiment"), *((r, r) for r in CASE_ROLES.values())):
+        store.add(DataSet(name=name, kind="signal", role=role, signal=_signal()))
+    store.add(DataSet(name="dem", kind="profile", role="DEM average", frame=_dem()))
+    store.state.fits["experiment"].translational = "dem"
+    store.state.dataset = "experiment"
+    doc = Document()
+    pn.panel(app).get_root(doc)
+    return app, doc
+
+
+def _old_voxel_path(app, doc):
+    """What a voxel change did before issue 16's fix, rebuilt here as the baseline: the
+    whole profile table and every profile panel's data recomputed (no panel changes),
+    and the four per-voxel HoloViews overlays (heat-map marker, signal, phase, window
+    scan) rebuilt and re-rendered through their DynamicMaps."""
+    import math
+
+    import panel as pn
+
+    from granmri_app import plotdata
+    from granmri_app.elements import (
+        PROFILE_PANELS,
+        profile_data,
+        scan_element,
+        voxel_marker,
+        voxel_phase_element,
+        voxel_signal_element,
+    )
+    from granmri_app.views import _Live
+
+    store = app.store
+    lives = [_Live(lambda d: voxel_marker(math.nan if d is None else d)),
+             _Live(lambda d: voxel_signal_element(*(d or (None, True)))),
+             _Live(voxel_phase_element), _Live(scan_element)]
+    pn.Column(*(pn.pane.HoloViews(x.dmap, linked_axes=False) for x in lives)).get_root(doc)
+
+    def change():
+        table = plotdata.profile_table(store.datasets, store.results,
+                                       lambda n: store.fit_of(n).radius_mm * 1e-3)
+        names = list(dict.fromkeys(table["dataset"]))
+        for col, err, _ in PROFILE_PANELS:
+            profile_data(table, names, col, err, store.state.dataset, store.state.log_y)
+        v = store.voxel_data()
+        for live, data in zip(lives, (v["position_mm"], (v, True), v, store.scan_data()),
+                              strict=True):
+            live.push(data)
+    return change
+
+
+def _voxel_rows(n: int):
+    """Voxel clicks on 4 signals + a DEM profile: the old path and today's, same run."""
+    import granmri_app.plotdata as plotdata_module
+    import granmri_app.store as store_module
+
+    app, doc = _voxel_app()
+    store = app.store
+    counts = {"fit": 0, "table": 0}
+    real_fit, real_table = store_module.compute_profile, plotdata_module.profile_table
+
+    def fit(*a, **k):
+        counts["fit"] += 1
+        return real_fit(*a, **k)
+
+    def table(*a, **k):
+        counts["table"] += 1
+        return real_table(*a, **k)
+
+    store_module.compute_profile, plotdata_module.profile_table = fit, table
+    try:
+        old = _old_voxel_path(app, doc)
+        rows = []
+        for label, step in (("before: profile table + panels rebuilt, HoloViews voxel panels",
+                             old),
+                            ("now: per-voxel Bokeh sources only", None)):
+            samples = []
+            counts.update(fit=0, table=0)
+            for i in range(n):
+                if step is None:
+                    start = time.perf_counter()
+                    store.state.voxel = 40 + 13 * i
+                else:  # the store's voxel moves (untimed), then the old page update
+                    store.state.voxel = 40 + 13 * i
+                    start = time.perf_counter()
+                    step()
+                samples.append(time.perf_counter() - start)
+            rows.append((label, fmt(1e3 * statistics.median(samples)),
+                         fmt(1e3 * min(samples)), f"{counts['fit'] / n:g}",
+                         f"{counts['table'] / n:g}",
+                         "yes" if statistics.median(samples) <= VOXEL_TARGET_S else "no"))
+    finally:
+        store_module.compute_profile, plotdata_module.profile_table = real_fit, real_table
+        store.close()
+    return rows
+
+
 def run(quick: bool = False) -> str:
     """Time every kind of setting change; print and return the table, write the PNG."""
     n = 3 if quick else 9
@@ -173,13 +280,19 @@ def run(quick: bool = False) -> str:
                  "yes" if med[1] + med[2] <= TARGET_S else "no"))
     bars.append(("revisit cached window", med[1], med[2], max(med[0] - med[1] - med[2], 0.0)))
     app.store.close()
+    voxel_rows = _voxel_rows(n)
 
     headers = ["change (512 voxels × 64 p)", "total median (ms)", "total best (ms)",
                "re-fit (ms)", "profile panels (ms)", "voxel panels (ms)", "core alone (ms)",
                "profiles ≤ 150 ms"]
     table = markdown_table(headers, rows, align="lrrrrrrl")
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    voxel_table = markdown_table(
+        [f"voxel click, 4 signals + DEM ({N_VOXEL} voxels × {N_P} p)", "median (ms)",
+         "best (ms)", "fits per click", "profile tables per click", "≤ 200 ms"],
+        voxel_rows, align="lrrrrl")
     print(table)
+    print(voxel_table)
     print(f"load average (1 min) during the run: {load:.2f}")
 
     plt = pyplot()
@@ -209,7 +322,11 @@ def run(quick: bool = False) -> str:
         "covers (re-fit + profile panels); the per-voxel panels follow one tick later in a "
         "served session. 'core alone' is `process()` with the same settings. Load average "
         f"during the run: {load:.2f} on {os.cpu_count()} CPUs.\n\n"
-        f"{table}\n\n![app latency](app.png)\n")
+        f"{table}\n\n"
+        "A voxel click (issue 16) on the first page's shape - an experiment, its three "
+        "simulated cases and a DEM profile - server-side, the old page update (rebuilt "
+        "here as the baseline) against today's, medians of "
+        f"{n} clicks in the same run:\n\n{voxel_table}\n\n![app latency](app.png)\n")
 
 
 if __name__ == "__main__":

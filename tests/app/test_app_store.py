@@ -260,7 +260,61 @@ def test_served_session_sends_one_update_per_change(tmp_path, monkeypatch):
             assert len(ticks) == 1
             ticks.pop()()
             assert len(updates) == 2 and "150" in app.plots.summary.object
+            # a voxel click: the voxel's panels at once, in one held message, no tick
+            holds = []
+            real_hold = pn.io.hold
+            monkeypatch.setattr(pn.io, "hold", lambda *a, **k: holds.append(1)
+                                or real_hold(*a, **k))
+            app.state.voxel = 3
+            assert ticks == [] and len(updates) == 2 and holds
+            assert app.plots.summary.object.startswith("**Voxel 3**")
         finally:
             pn.state.curdoc = None
+    finally:
+        app.close()
+
+
+def test_voxel_change_recomputes_no_fit_and_no_profile_table(tmp_path, monkeypatch):
+    """Issue 16 (voxel-click latency): a voxel change reuses the published fits and the
+    cached profile table, touches no profile panel and moves only the per-voxel panels."""
+    pytest.importorskip("panel")
+    import panel as pn
+    from bokeh.document import Document
+
+    import granmri_app.plotdata as plotdata_module
+    from granmri_app.main import create_app
+
+    sig = scene_signal(rng=11)
+    write_signal(tmp_path / "a.h5", sig)
+    write_signal(tmp_path / "b.h5", scene_signal(rng=12))
+    dem_frame().to_csv(tmp_path / "dem.csv", index=False)
+    app = create_app([tmp_path / "a.h5", tmp_path / "b.h5", tmp_path / "dem.csv"])
+    try:
+        pn.panel(app).get_root(Document())
+        app.state.fits["a"].translational = "dem"
+        fits, tables, profile_panels = [], [], []
+        real_fit, real_table = store_module.compute_profile, plotdata_module.profile_table
+        monkeypatch.setattr(store_module, "compute_profile",
+                            lambda *a, **k: fits.append(1) or real_fit(*a, **k))
+        monkeypatch.setattr(plotdata_module, "profile_table",
+                            lambda *a, **k: tables.append(1) or real_table(*a, **k))
+        real_panels = app.plots._update_profiles
+        monkeypatch.setattr(app.plots, "_update_profiles",
+                            lambda: profile_panels.append(1) or real_panels())
+        panels = app.plots.voxel
+        for voxel in (3, 17, sig.n_voxel - 1, 0):
+            app.state.voxel = voxel
+            # the marker sits on the voxel's position, the panels say which voxel
+            assert panels.marker.location == pytest.approx(sig.position[voxel] * 1e3)
+            assert panels.signal.title.text.startswith(f"Voxel {voxel}:")
+            assert app.plots.summary.object.startswith(f"**Voxel {voxel}**")
+            np.testing.assert_array_equal(np.sort(panels.signal_points.data["x"]),
+                                          np.sort(sig.p))
+        assert fits == [] and tables == [] and profile_panels == []
+        # a setting change still re-fits and rebuilds the table, once
+        app.state.fit.p_max = 150.0
+        assert len(fits) == 1 and len(tables) == 1 and len(profile_panels) == 1
+        app.state.voxel = 5
+        assert len(fits) == 1 and len(tables) == 1 and len(profile_panels) == 1
     finally:
         app.close()
