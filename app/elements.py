@@ -99,12 +99,14 @@ def heatmap_element(data: dict | None) -> hv.QuadMesh:
     mag = np.nan_to_num(data["magnitude"], nan=0.0, posinf=0.0, neginf=0.0)
     mesh = hv.QuadMesh((data["p"], data["position_mm"], mag),
                        kdims=[DIMS["p"], DIMS["position_mm"]], vdims=[DIMS["magnitude"]])
-    # tapping selects a quad: keep every quad opaque (a selection would dim the map)
+    # No tap *tool*: the plot's tap event reaches the Tap stream without one, and a tool
+    # would select a quad, which re-renders all n_voxel x n_p quads in the browser
+    # (~0.2 s of a voxel click, issue 16). Selection styles stay opaque all the same.
     return mesh.opts(cmap="viridis", colorbar=True, clim=(0.0, 1.0), framewise=True,
                      nonselection_fill_alpha=1.0, selection_fill_alpha=1.0, line_alpha=0.0,
                      nonselection_line_alpha=0.0, selection_line_alpha=0.0,
                      title="|S/S0| across the gap (click a voxel)",
-                     **dict(_PLOT, tools=["hover", "tap"]))
+                     **dict(_PLOT, tools=["hover"]))
 
 
 def voxel_marker(position_mm: float) -> hv.HLine:

@@ -2,7 +2,10 @@
 
 Plots are HoloViews ``DynamicMap`` objects fed from the store's plot data: a
 setting change updates the Bokeh data sources in place, and a panel whose data
-did not change is not touched at all. Widgets are made from the parameters of
+did not change is not touched at all. The per-voxel panels are plain Bokeh figures
+(:class:`app.elements.VoxelPanels`): a voxel click only replaces their sources'
+data, with the published fits and the cached profile table (no re-fit, no profile
+panel touched). Widgets are made from the parameters of
 :class:`app.state.SessionState` and of the shown data set's
 :class:`app.state.FitSettings` (``from_param``). The elements themselves come
 from :mod:`app.elements`.
@@ -99,7 +102,7 @@ class Plots(pn.viewable.Viewer):
         self.voxel = VoxelPanels()
         self._voxel_signature = None
         self.heatmap = _Live(lambda d: heatmap_element(d).opts(hooks=[self.voxel.add_marker]))
-        self.tap = hv.streams.Tap(source=self.heatmap.dmap, x=None, y=None)
+        self.tap = hv.streams.SingleTap(source=self.heatmap.dmap, x=None, y=None)
         self.tap.add_subscriber(self._on_tap)
         self._inventory = None
         self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
