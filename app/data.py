@@ -32,6 +32,7 @@ from granmri_core.units import MIB
 __all__ = [
     "DATA_SUFFIXES",
     "LAB_SUFFIXES",
+    "is_instrument_folder",
     "DEFAULT_MAX_UPLOAD_BYTES",
     "CASE_ROLES",
     "ROLES",
@@ -141,6 +142,11 @@ class FileCatalog:
         for label, root in self.roots.items():
             found = []
             for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+                if Path(dirpath) != root and is_instrument_folder(dirpath):
+                    if _inside(Path(dirpath), root):  # a scan folder is one entry
+                        found.append(f"{label}/{Path(dirpath).relative_to(root).as_posix()}")
+                    dirnames[:] = []
+                    continue
                 dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
                 for fname in sorted(filenames):
                     if fname.startswith(".") or Path(fname).suffix.lower() not in DATA_SUFFIXES:
@@ -184,11 +190,26 @@ class FileCatalog:
         if not _inside(candidate, root):
             raise InputError("file", key, f"{expected} (a link points outside)")
         real = candidate.resolve()
+        if real.is_dir() and is_instrument_folder(real):
+            return real
         if not real.is_file():
-            raise InputError("file", key, "an existing file")
+            raise InputError("file", key, "an existing file or instrument scan folder")
         if real.suffix.lower() not in DATA_SUFFIXES:
             raise InputError("file", key, f"a {'/'.join(DATA_SUFFIXES)} file")
         return real
+
+
+def is_instrument_folder(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is itself an instrument scan folder the core reads: a Bruker
+    ParaVision scan (``acqp``, ``method``) or a TopSpin experiment (``acqus``, ``ser``)."""
+    path = Path(path)
+    if not path.is_dir():
+        return False
+    from granmri_core.formats.paravision import is_scan_folder
+    from granmri_core.formats.topspin import is_topspin_folder
+
+    return ((path / "acqp").is_file() and is_scan_folder(path)) or (
+        (path / "acqus").is_file() and is_topspin_folder(path))
 
 
 def _inside(path: Path, root: Path) -> bool:
@@ -257,8 +278,13 @@ def signal_role(signal: gio.PFGSignal) -> str:
     return "experiment"
 
 
-def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
-    """Read a signal file, a trajectory file or a profile CSV.
+def load_dataset(path: str | os.PathLike, name: str | None = None,
+                 instrument: dict[str, Any] | None = None) -> DataSet:
+    """Read a signal file, a trajectory file, a profile CSV or an instrument scan folder.
+
+    ``instrument``: keyword arguments of the core's instrument reader
+    (:func:`granmri_core.formats.lab_exports.read_lab_signal`, e.g. ``grad_param``,
+    ``grad_units``, ``delta_param``, ``Delta_param``) for a scan folder.
 
     Raises
     ------
@@ -269,6 +295,17 @@ def load_dataset(path: str | os.PathLike, name: str | None = None) -> DataSet:
     src = str(path)
     name = name or path.stem
     suffix = path.suffix.lower()
+    if path.is_dir():
+        from granmri_core.formats.lab_exports import read_lab_signal
+
+        if not is_instrument_folder(path):
+            raise FileFormatError("folder", path.name, "a ParaVision scan folder (acqp, method, "
+                                  "fid or rawdata.job0) or a TopSpin folder (acqus, ser)",
+                                  source=src)
+        sig = read_lab_signal(path, attrs={"source": "experiment",
+                                           "description": f"instrument folder {path.name}"},
+                              **(instrument or {}))
+        return DataSet(name=name, kind="signal", role="experiment", path=path, signal=sig)
     if suffix in (".h5", ".hdf5"):
         kind = _hdf5_kind(path)
         if kind == gio.SIGNAL_KIND:

@@ -30,6 +30,8 @@ __all__ = [
     "LOG_COLUMNS",
     "SHARED_FIT_PARAMETERS",
     "FitSettings",
+    "InstrumentOptions",
+    "GRAD_UNITS",
     "SessionState",
 ]
 
@@ -113,6 +115,33 @@ class FitSettings(param.Parameterized):
         return f"model {s['model']}, window {window}, fit on {s['fit_on']}{radius}{ref}"
 
 
+#: Units of a custom method's gradient list (:func:`granmri_core.formats.read_paravision`).
+GRAD_UNITS = ("", "T/m", "mT/m", "G/cm", "%", "fraction", "s/m")
+
+
+class InstrumentOptions(param.Parameterized):
+    """How to read an instrument scan folder (served or uploaded as a ``.zip``).
+
+    The keyword arguments of the core's readers that the folder's own parameters may not
+    settle (``granmri import-signal --grad-param ... --grad-units ... --delta-param ...
+    --Delta-param ... --particle-radius-mm ...``); empty: the reader's default.
+    """
+
+    grad_param = param.String(default="", label="Gradient list parameter (custom method)")
+    grad_units = param.Selector(default="", objects=list(GRAD_UNITS), label="Gradient units")
+    delta_param = param.String(default="", label="δ parameter (ms)")
+    Delta_param = param.String(default="", label="Δ parameter (ms)")
+    radius_mm = param.Number(default=0.0, bounds=(0.0, 10.0), step=0.01,
+                             label="Particle radius R (mm, 0: unknown)")
+
+    def reader_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`granmri_core.formats.lab_exports.read_lab_signal`
+        (only those set)."""
+        out = {k: getattr(self, k) for k in ("grad_param", "grad_units", "delta_param",
+                                             "Delta_param")}
+        return {k: v.strip() for k, v in out.items() if v and v.strip()}
+
+
 class SessionState(param.Parameterized):
     """One session's choices and status texts; the data live in :class:`app.store.DataStore`.
 
@@ -125,6 +154,8 @@ class SessionState(param.Parameterized):
     fit = param.ClassSelector(class_=FitSettings, instantiate=False,
                               doc="Fit settings of the data set shown (an entry of fits).")
     fits = param.Dict(default={}, doc="Signal data set name -> its FitSettings.")
+    instrument = param.ClassSelector(class_=InstrumentOptions, instantiate=False,
+                                     doc="How to read an instrument scan folder.")
     voxel = param.Integer(default=0, bounds=(0, 1), label="Voxel")
     log_y = param.Boolean(default=False, label="Log y axis (κ₂ and ⟨ω²⟩ profiles)",
                           doc="Variances span decades across the gap; non-positive values "
@@ -138,6 +169,7 @@ class SessionState(param.Parameterized):
 
     def __init__(self, **params):
         params.setdefault("fit", FitSettings(name="no data set"))
+        params.setdefault("instrument", InstrumentOptions(name="instrument"))
         super().__init__(**params)
 
     def report(self, fraction: float | None, text: str) -> None:

@@ -22,6 +22,7 @@ import functools
 import hashlib
 import math
 import os
+import re
 import shutil
 import tempfile
 import threading
@@ -67,10 +68,14 @@ __all__ = [
     "simulate_cases",
     "average_trajectories",
     "profile_csv_bytes",
+    "extract_scan_zip",
+    "MAX_ZIP_MEMBERS",
 ]
 
 SIM_CASES = ("translation", "rotation", "both")
 _CACHE_SIZE = 64
+#: Most files a zipped scan folder may hold (a ParaVision scan has a handful).
+MAX_ZIP_MEMBERS = 500
 
 Progress = Callable[[float, str], None]
 
@@ -219,14 +224,37 @@ class DataStore(param.Parameterized):
             return known
 
         def work():
-            ds = load_dataset(self.catalog.resolve(key), name=Path(key).stem)
+            path = self.catalog.resolve(key)
+            ds = self._load(path, Path(key).stem if not path.is_dir() else _folder_name(key))
             ds.scene, ds.key = scene_of(key), key
             return self.add(ds)
         return self._guarded(work, f"Cannot load {key}")
 
+    def is_folder(self, key: str | None = None) -> bool:
+        """Whether served key ``key`` (default: the picked one) is an instrument scan folder
+        (its reading needs :attr:`~app.state.SessionState.instrument`)."""
+        key = self.state.file if key is None else key
+        try:
+            return key is not None and self.catalog.resolve(key).is_dir()
+        except GranmriError:
+            return False
+
+    def _load(self, path: Path, name: str) -> DataSet:
+        """:func:`app.data.load_dataset`; a scan folder read with the instrument options."""
+        if not path.is_dir():
+            return load_dataset(path, name=name)
+        opts = self.state.instrument
+        ds = load_dataset(path, name=name, instrument=opts.reader_kwargs())
+        if opts.radius_mm > 0:
+            ds.signal.attrs["particle_radius_m"] = opts.radius_mm * 1e-3
+        return ds
+
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
         base = Path(str(filename).replace("\\", "/")).name
+        if base.lower().endswith(".zip"):
+            return self._guarded(lambda: self._upload_zip(base, data),
+                                 f"Upload of {base!r} refused")
         raw = data.encode("utf-8") if isinstance(data, str) else data
         digest = hashlib.blake2b(bytes(raw), digest_size=16).hexdigest() \
             if isinstance(raw, (bytes, bytearray, memoryview)) else None
@@ -249,6 +277,23 @@ class DataStore(param.Parameterized):
                 path.unlink(missing_ok=True)
                 raise
         return self._guarded(work, f"Upload of {Path(str(filename)).name!r} refused")
+
+    def _upload_zip(self, base: str, data: bytes | str) -> DataSet:
+        """A zipped instrument scan folder: extracted safely into a private folder, read
+        with the instrument options; nothing is kept if it is refused."""
+        folder = Path(tempfile.mkdtemp(prefix="zip-", dir=self._upload_root()))
+        try:
+            scan = extract_scan_zip(data, folder, max_bytes=self.max_upload_bytes, source=base)
+            ds = self._load(scan, safe_name(Path(base).stem, "scan"))
+        except BaseException:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise
+        ds.key = base
+        return self.add(ds)
+
+    def _upload_root(self) -> Path:
+        self.upload_dir.mkdir(parents=True, exist_ok=True)
+        return self.upload_dir
 
     def _guarded(self, func: Callable[[], Any], what: str):
         try:
@@ -760,6 +805,82 @@ class DataStore(param.Parameterized):
 
 
 # --------------------------------------------------------------------------- helpers
+def extract_scan_zip(data: bytes | str, folder: str | os.PathLike, *, max_bytes: int,
+                     source: str = "upload") -> Path:
+    """Extract a zipped instrument scan folder into ``folder``; return the scan folder.
+
+    Every member is checked before anything is written: no absolute path, no ``..``, no
+    link, at most :data:`MAX_ZIP_MEMBERS` members and ``max_bytes`` uncompressed in all
+    (the sizes are re-counted while extracting, whatever the archive claims).
+
+    Raises
+    ------
+    InputError
+        Not a zip archive, an unsafe or over-size member, or no single ParaVision / TopSpin
+        scan folder inside.
+    """
+    import io
+    import stat
+    import zipfile
+
+    from .data import is_instrument_folder
+
+    raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(raw))
+        members = archive.infolist()
+    except (zipfile.BadZipFile, ValueError):
+        raise InputError("upload", source, "a .zip archive of a scan folder") from None
+    if len(members) > MAX_ZIP_MEMBERS:
+        raise InputError("zip members", len(members), f"at most {MAX_ZIP_MEMBERS}",
+                         source=source)
+    if sum(m.file_size for m in members) > max_bytes:
+        raise InputError("zip size", f"{sum(m.file_size for m in members)} bytes unpacked",
+                         f"at most {max_bytes} bytes", source=source)
+    root = Path(folder).resolve()
+    for m in members:
+        name = m.filename.replace("\\", "/")
+        parts = [p for p in name.split("/") if p not in ("", ".")]
+        mode = m.external_attr >> 16
+        if name.startswith("/") or re.match(r"^[A-Za-z]:", name) or ".." in parts \
+                or stat.S_ISLNK(mode) or "\x00" in name:
+            raise InputError("zip member", m.filename, "a relative path inside the archive "
+                             "(no '..', absolute path or link)", source=source)
+    total = 0
+    for m in members:
+        parts = [p for p in m.filename.replace("\\", "/").split("/") if p not in ("", ".")]
+        if not parts or parts[0] == "__MACOSX" or m.is_dir():
+            continue
+        target = root.joinpath(*parts)
+        if not target.resolve().is_relative_to(root):
+            raise InputError("zip member", m.filename, "a path inside the archive",
+                             source=source)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with archive.open(m) as src, open(target, "wb") as out:
+            while chunk := src.read(1 << 20):
+                total += len(chunk)
+                if total > max_bytes:
+                    raise InputError("zip size", "over the limit unpacked",
+                                     f"at most {max_bytes} bytes", source=source)
+                out.write(chunk)
+    scans = [root] if is_instrument_folder(root) else []
+    for dirpath, dirnames, _ in os.walk(root):
+        dirnames[:] = sorted(dirnames)
+        if Path(dirpath) != root and is_instrument_folder(dirpath):
+            scans.append(Path(dirpath))
+            dirnames[:] = []
+    if len(scans) != 1:
+        raise InputError("zip content", f"{len(scans)} scan folders",
+                         "exactly one ParaVision scan folder (acqp, method, fid or "
+                         "rawdata.job0) or TopSpin folder (acqus, ser)", source=source)
+    return scans[0]
+
+
+def _folder_name(key: str) -> str:
+    """Data set name of a served scan folder: the folder's name (its scene is kept apart)."""
+    return Path(key).name
+
+
 def _new_fit(ds: DataSet, template: FitSettings) -> FitSettings:
     """Settings of a new signal data set.
 

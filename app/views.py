@@ -270,6 +270,22 @@ class DataControls(pn.viewable.Viewer):
         s = self.store
         self.picker = pn.widgets.Select.from_param(s.state.param.file,
                                                    sizing_mode="stretch_width")
+        opts = s.state.instrument.param
+        wide = dict(sizing_mode="stretch_width")
+        # a scan folder's reading options: shown while a folder is picked (and for uploads
+        # of a zipped folder, in the upload hint)
+        self.instrument = pn.Card(
+            pn.pane.Markdown("How to read a scan folder (as `granmri import-signal`; "
+                             "empty: the folder's own parameters)"),
+            pn.widgets.TextInput.from_param(opts.grad_param, **wide),
+            pn.widgets.Select.from_param(opts.grad_units, **wide),
+            pn.widgets.TextInput.from_param(opts.delta_param, **wide),
+            pn.widgets.TextInput.from_param(opts.Delta_param, **wide),
+            pn.widgets.FloatInput.from_param(opts.radius_mm, **wide),
+            title="Instrument scan folder", collapsed=not s.is_folder(),
+            css_classes=["granmri-instrument"], **wide)
+        s.state.param.watch(lambda e: setattr(self.instrument, "collapsed", not s.is_folder()),
+                            ["file"])
         self.load_button = pn.widgets.Button(label="Load", color="primary", width=80)
         self.load_button.on_click(lambda e: s.load_file())
         self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
@@ -405,9 +421,12 @@ class DataControls(pn.viewable.Viewer):
         return pn.Column(
             pn.pane.Markdown("### Data"),
             self.picker,
+            self.instrument,
             pn.Row(self.load_button, self.rescan_button),
             pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, a lab export `.npz` / "
-                             f"`.mat` or a profile `.csv` (≤ {cap}):"),
+                             f"`.mat`, a profile `.csv` or a zipped instrument scan folder "
+                             f"`.zip` (≤ {cap}; read with the options above, under "
+                             "*Instrument scan folder*):"),
             self.upload_box, self.upload_status,
             self.inventory,
             pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),

@@ -318,3 +318,113 @@ def test_voxel_change_recomputes_no_fit_and_no_profile_table(tmp_path, monkeypat
         assert len(fits) == 1 and len(tables) == 1 and len(profile_panels) == 1
     finally:
         app.close()
+
+
+# --------------------------------------------------------------------------- issue 17
+PV_OPTIONS = {"grad_param": "GranEncGrad", "grad_units": "mT/m", "delta_param": "GranDelta",
+              "Delta_param": "GranDELTA"}
+
+
+@pytest.fixture
+def scan_folder(tmp_path):
+    """The bundled ParaVision-style scan (custom method) in a served folder of its own."""
+    import shutil
+
+    from conftest import REPO
+
+    served = tmp_path / "served"
+    shutil.copytree(REPO / "example_experiments" / "d060_U41_mu05" / "paravision_scan",
+                    served / "run1" / "paravision_scan")
+    return served
+
+
+def _zip(entries: dict[str, bytes], links=()) -> bytes:
+    import io
+    import stat
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+        for name, target in links:
+            info = zipfile.ZipInfo(name)
+            info.external_attr = (stat.S_IFLNK | 0o777) << 16
+            zf.writestr(info, target)
+    return buf.getvalue()
+
+
+def _scan_zip(folder, prefix="scan/") -> bytes:
+    return _zip({prefix + p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()})
+
+
+def test_picker_lists_scan_folder_and_loads_it_with_instrument_options(scan_folder, tmp_path):
+    from granmri_core.formats import read_paravision
+
+    store = DataStore([scan_folder], upload_dir=tmp_path / "up")
+    try:
+        key = "served/run1/paravision_scan"
+        keys = store.refresh_files()
+        assert key in keys and not any(k.startswith(key + "/") for k in keys)  # one entry
+        assert store.is_folder(key) and not store.is_folder("nonsense")
+        # custom method, no gradient list named: the core's one line, no server path
+        assert store.load_file(key) is None and not store.datasets
+        err = store.state.error
+        assert "GranPFG" in err and "--grad-param" in err and "\n" not in err
+        assert str(tmp_path) not in err and key in err
+        store.state.instrument.param.update(radius_mm=0.3, **PV_OPTIONS)
+        ds = store.load_file(key)
+        assert store.state.error == "" and ds.kind == "signal" and ds.radius_m == 0.3e-3
+        want = read_paravision(scan_folder / "run1" / "paravision_scan", **PV_OPTIONS)
+        np.testing.assert_array_equal(ds.signal.signal, want.signal)
+        np.testing.assert_array_equal(ds.signal.p, want.p)
+        assert ds.name in store.results  # fitted like any signal
+    finally:
+        store.close()
+
+
+def test_zip_upload_of_a_scan_folder(scan_folder, tmp_path):
+    from granmri_core.formats import read_paravision
+
+    folder = scan_folder / "run1" / "paravision_scan"
+    store = DataStore([], upload_dir=tmp_path / "up")
+    try:
+        store.state.instrument.param.update(**PV_OPTIONS)
+        ds = store.upload("my scan.zip", _scan_zip(folder))
+        assert store.state.error == "" and ds is not None and ds.kind == "signal"
+        want = read_paravision(folder, **PV_OPTIONS)
+        np.testing.assert_array_equal(ds.signal.signal, want.signal)
+        # the files at the archive's top level work too
+        assert store.upload("flat.zip", _scan_zip(folder, prefix="")) is not None
+    finally:
+        store.close()
+
+
+@pytest.mark.parametrize("entries, links, match", [
+    ({"../evil/acqp": b"x"}, (), "no '..'"),
+    ({"/abs/acqp": b"x"}, (), "no '..', absolute path"),
+    ({"scan/acqp": b"x"}, [("scan/method", "/etc/passwd")], "or link"),
+    ({"scan/readme.txt": b"hello"}, (), "0 scan folders"),
+    ({"scan/fid": b"\0" * 5000}, (), "zip size"),
+])
+def test_unsafe_or_wrong_zip_refused(tmp_path, entries, links, match):
+    store = DataStore([], upload_dir=tmp_path / "up", max_upload_bytes=4096)
+    try:
+        assert store.upload("bad.zip", _zip(entries, links)) is None
+        err = store.state.error
+        assert err.startswith("Upload of 'bad.zip' refused") and match in err
+        assert str(tmp_path) not in err and "\n" not in err
+        assert not store.datasets
+        assert not (tmp_path / "evil").exists()
+        assert list((tmp_path / "up").iterdir()) == []  # nothing kept
+    finally:
+        store.close()
+
+
+def test_not_a_zip_refused(tmp_path):
+    store = DataStore([], upload_dir=tmp_path / "up")
+    try:
+        assert store.upload("x.zip", b"not a zip at all") is None
+        assert "a .zip archive of a scan folder" in store.state.error
+    finally:
+        store.close()
