@@ -295,3 +295,29 @@ def test_download_csv_equals_granmri_process(app_page, served, tmp_path):
 
 def _browser_signal(n_voxel=48, n_p=48, p_max=330.0, rng=7):
     return scene_signal(n_voxel=n_voxel, n_p=n_p, p_max=p_max, noise=0.002, rng=rng, phase=0.3)
+
+
+def test_zipped_scan_folder_upload_with_instrument_options(app_page):
+    """Issue 17: a zipped ParaVision-style scan, read with the options the page asks for."""
+    import io
+    import zipfile
+
+    from conftest import REPO
+
+    folder = REPO / "example_experiments" / "d060_U41_mu05" / "paravision_scan"
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for p in folder.iterdir():
+            zf.writestr(f"paravision_scan/{p.name}", p.read_bytes())
+    app_page.get_by_role("button", name="Instrument scan folder").click()  # expand the card
+    app_page.get_by_label("Gradient list parameter (custom method)").fill("GranEncGrad")
+    app_page.get_by_label("Gradient list parameter (custom method)").press("Enter")
+    app_page.get_by_label("Gradient units").select_option("mT/m")
+    for label, value in (("δ parameter (ms)", "GranDelta"), ("Δ parameter (ms)", "GranDELTA")):
+        app_page.get_by_label(label, exact=True).fill(value)
+        app_page.get_by_label(label, exact=True).press("Enter")
+    time.sleep(0.5)  # the text inputs reach the server on Enter / blur
+    app_page.locator("input[type=file]").first.set_input_files(files=[{
+        "name": "scan.zip", "mimeType": "application/zip", "buffer": buf.getvalue()}])
+    app_page.get_by_text("scan.zip: loaded as scan", exact=False).wait_for()
+    app_page.screenshot(path=app_page.shots / "zip_upload.png", full_page=True)
