@@ -173,6 +173,53 @@ def test_figure_html_draws_offline_and_refused_upload_says_so(browser, server, t
         offline.close()
 
 
+#: JS: ms from the last pointerup to the signal panel's title naming another voxel (the
+#: per-voxel sources change in the same message), polled once per frame.
+_CLICK_LATENCY = """
+() => { new Promise(resolve => {
+  const titles = [];
+  for (const doc of window.Bokeh.documents) for (const m of doc._all_models.values())
+    if (m.type === "Title" && typeof m.text === "string" && m.text.startsWith("Voxel "))
+      titles.push(m);
+  const before = titles.map(t => t.text);
+  const start = performance.now();
+  const check = () => {
+    if (titles.some((t, i) => t.text !== before[i])) resolve(performance.now() - window.__up);
+    else if (performance.now() - start > 20000) resolve(-1);
+    else requestAnimationFrame(check);
+  };
+  window.__latency = null;
+  check();
+}).then(ms => { window.__latency = ms; }); return 0; }
+"""
+
+
+def test_voxel_click_latency(browser, server):
+    """Issue 16: click on the heat map -> the voxel's panels updated (median of 7 clicks;
+    reported, not asserted: the test machine is shared)."""
+    import statistics
+
+    ctx, pg = open_page(browser, server, 1600, 1000)
+    try:
+        _settle(pg)
+        pg.evaluate("() => document.addEventListener('pointerup', "
+                    "() => { window.__up = performance.now(); }, true)")
+        box = pg.locator(".bk-Canvas").first.bounding_box()
+        samples = []
+        for i in range(8):
+            pg.evaluate(_CLICK_LATENCY)
+            pg.mouse.click(box["x"] + box["width"] * 0.4,
+                           box["y"] + box["height"] * (0.2 + 0.07 * i))
+            pg.wait_for_function("window.__latency !== null")
+            samples.append(pg.evaluate("window.__latency"))
+            time.sleep(0.3)
+        assert all(ms > 0 for ms in samples)  # every click selected another voxel
+        TIMINGS["voxel click -> panels updated, median of 7 (ms)"] = statistics.median(
+            samples[1:])
+    finally:
+        ctx.close()
+
+
 def test_report_timings():
     """Print what the browser measured (pytest -s shows it; the report quotes it)."""
     for name, value in TIMINGS.items():
