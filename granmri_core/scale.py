@@ -423,15 +423,8 @@ def run_simulation(path: str | os.PathLike, options: SimulationOptions | None = 
         As :func:`simulate_file`. Every argument is checked (once) before the file is opened,
         the ROI against the file's geometry before any chunk is read.
     """
-    src = _source(path)
-    chunking = _record("chunking", chunking, ChunkOptions).checked()
-    options = _record("options", options, SimulationOptions).checked()
-    info = trajectory_info(src)
-    grid = chunking.grid(info)
-    options.region(info["geometry"], (0.0, 0.0))  # stand-in z extent: the ROI is built later
-    with _session(chunking.scheduler, chunking.client, chunking.connect_timeout) as (on, cl):
-        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
-                                n_workers=chunking.n_workers, progress=chunking.progress)
+    with _prepared(path, options, SimulationOptions, chunking) as (src, options, chunking,
+                                                                   info, grid, run):
         scan = _scan(grid, not isinstance(options.roi, ROI), run)
         gen = np.random.default_rng(rng)
         plan = plan_simulation(info["geometry"], scan["radius"], info["n_sample"], options, gen,
@@ -442,6 +435,22 @@ def run_simulation(path: str | os.PathLike, options: SimulationOptions | None = 
         sig.attrs["trajectory_file"] = src
         sig.attrs["computation"] = _describe(grid, chunking.scheduler, chunking.client)
     return result
+
+
+@contextlib.contextmanager
+def _prepared(path, options, options_type, chunking):
+    """Check the records (once, before the file is opened), read the file's layout, open the
+    scheduler session: yields (source, options, chunking, info, grid, run)."""
+    src = _source(path)
+    chunking = _record("chunking", chunking, ChunkOptions).checked()
+    options = _record("options", options, options_type).checked()
+    info = trajectory_info(src)
+    grid = chunking.grid(info)
+    options.region(info["geometry"], (0.0, 0.0))  # stand-in z extent: the ROI is built later
+    with _session(chunking.scheduler, chunking.client, chunking.connect_timeout) as (on, cl):
+        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
+                                n_workers=chunking.n_workers, progress=chunking.progress)
+        yield src, options, chunking, info, grid, run
 
 
 def run_average(path: str | os.PathLike, options: AverageOptions | None = None,
@@ -468,15 +477,8 @@ def run_average(path: str | os.PathLike, options: AverageOptions | None = None,
         As :func:`average_file`. Every argument is checked (once) before the file is opened,
         the ROI against the file's geometry before any chunk is read.
     """
-    src = _source(path)
-    chunking = _record("chunking", chunking, ChunkOptions).checked()
-    options = _record("options", options, AverageOptions).checked()
-    info = trajectory_info(src)
-    grid = chunking.grid(info)
-    options.region(info["geometry"], (0.0, 0.0))  # stand-in z extent: the ROI is built later
-    with _session(chunking.scheduler, chunking.client, chunking.connect_timeout) as (on, cl):
-        run = functools.partial(_run, _task_path(src), scheduler=on, client=cl,
-                                n_workers=chunking.n_workers, progress=chunking.progress)
+    with _prepared(path, options, AverageOptions, chunking) as (src, options, chunking,
+                                                                info, grid, run):
         # the default paper-bar centre: all samples and frames, as simulate_file
         scan = _scan(grid, needs_z_span(info["geometry"], options.roi, options.z_center), run)
         plan = plan_average(info["geometry"], scan["radius"], scan["z_end0"], options,
