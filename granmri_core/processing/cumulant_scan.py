@@ -159,11 +159,18 @@ def _linear_fits_from(fits_a, wm, y, basis, s):
         b = basis[:, :k]
         theta = fits_a[order]["theta"]                                  # (n, n_w, k)
         with np.errstate(invalid="ignore", over="ignore"):
-            f = np.exp(np.clip(np.einsum("nwk,uk->nwu", theta, b), -50.0, 50.0))
-            wf = wm * f * f
+            # ln f is the clipped linear predictor itself (no log of the exp)
+            eta = np.matmul(theta, b.T)
+            np.clip(eta, -50.0, 50.0, out=eta)
+            f = np.exp(eta)
+            wf = f * f
+            wf *= wm
             good = np.isfinite(wf) & (wf > 0)
-            wf = np.where(good, wf, 0.0)
-            z = np.where(good, np.log(np.where(good, f, 1.0)) + (y - f) / f, 0.0)
+            wf[~good] = 0.0
+            z = y - f
+            z /= f
+            z += eta
+            z[~good] = 0.0
         m, g, zz, n_pts = _window_moments(wf, z, b)
         pad = 4 - k
         res = _linear_fits(np.pad(m, ((0, 0), (0, 0), (0, pad), (0, pad))),
@@ -264,6 +271,44 @@ def _odd_all(p, phase, phase_w, masks, s):
     return out
 
 
+#: Voxels per block of the window passes: (block, n_window, n_p) arrays stay in cache.
+BLOCK_VOXELS = 256
+
+
+def _window_fits(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s, magnitude):
+    """Attenuation (n, n_w, n_u) and linearised fits of every window and order of some voxels."""
+    odd = _odd_all(p, phase, phase_weight, masks, s)
+    # every window's attenuation is the real part after removing that window's own phase
+    # polynomial (cubic where it can be fitted): (n, n_w, n_u)
+    y = _real_windows(data, inv_s0, odd, p, magnitude)
+    # pass A: the classical weighted log fit (ln y, weights w y^2)
+    wm = weight[:, None, :] * masks[None]
+    use = (wm > 0) & (y * np.sqrt(wm) > 3.0)
+    w_a = np.where(use, wm * y * y, 0.0)
+    z_a = np.log(np.where(use, y, 1.0))
+    fits = _linear_fits(*_window_moments(w_a, z_a, basis), s)
+    # pass B: one Gauss-Newton step of every (window, order) from its own pass-A fit, which
+    # removes the log-transform bias (the normal equations of all windows are one matrix
+    # product whatever their weights)
+    return y, _linear_fits_from(fits, wm, y, basis, s)
+
+
+def _window_fits_chunked(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s,
+                         magnitude):
+    """:func:`_window_fits` in blocks of ``BLOCK_VOXELS`` voxels (voxel-local, memory-bound)."""
+    n = len(data)
+    if n <= BLOCK_VOXELS:
+        return _window_fits(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s,
+                            magnitude)
+    parts = [_window_fits(p, data[sl], inv_s0[sl], weight[sl], phase[sl], phase_weight[sl],
+                          masks, basis, s, magnitude)
+             for sl in (slice(i, i + BLOCK_VOXELS) for i in range(0, n, BLOCK_VOXELS))]
+    y = np.concatenate([part[0] for part in parts])
+    fits = {o: {key: np.concatenate([part[1][o][key] for part in parts])
+                for key in parts[0][1][o]} for o in parts[0][1]}
+    return y, fits
+
+
 def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: float = 3.0,
                    rel_tol: float = 1e-3, fixed_index: int | None = None,
                    magnitude: bool = False, pool: int = DEFAULT_POOL) -> CumulantScan:
@@ -307,21 +352,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     basis = u[:, None] ** np.arange(4)[None, :]                       # (n_u, 4)
     rows = np.arange(n)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        inv_s0 = 1.0 / s0
-        odd = _odd_all(p, phase, phase_weight, masks, s)
-        # every window's attenuation is the real part after removing that window's own phase
-        # polynomial (cubic where it can be fitted): (n, n_w, n_u)
-        y = _real_windows(data, inv_s0, odd, p, magnitude)
-        # pass A: the classical weighted log fit (ln y, weights w y^2)
-        wm = weight[:, None, :] * masks[None]
-        use = (wm > 0) & (y * np.sqrt(wm) > 3.0)
-        w_a = np.where(use, wm * y * y, 0.0)
-        z_a = np.log(np.where(use, y, 1.0))
-        fits = _linear_fits(*_window_moments(w_a, z_a, basis), s)
-        # pass B: one Gauss-Newton step of every (window, order) from its own pass-A fit, which
-        # removes the log-transform bias (the normal equations of all windows are one matrix
-        # product whatever their weights)
-        fits = _linear_fits_from(fits, wm, y, basis, s)
+        y, fits = _window_fits_chunked(p, data, 1.0 / s0, weight, phase, phase_weight, masks,
+                                       basis, s, magnitude)
         order, index, admissible, (kwin, shift4), total, pooled_t2 = _select(
             fits, n_sigma, rel_tol, fixed_index, pool)
         # the chosen window, fitted exactly (data domain), with the next order for its

@@ -32,6 +32,8 @@ __all__ = ["EvenFit", "OddFit", "fit_even", "fit_odd", "excess_kurtosis", "solve
 #: Signal-to-noise ratio below which a point does not enter the log-linear starting value.
 _START_SNR = 3.0
 _ITERATIONS = 12
+#: Gauss-Newton steps below this (scaled coefficients) end a curve's iterations.
+STEP_TOL = 1e-11
 
 
 @dataclass(frozen=True)
@@ -104,8 +106,40 @@ def _normal(w, jac, r):
                                                             r[..., None])[..., 0]
 
 
+def _spd_inverse(ms):
+    """Inverse and determinant of a batch of symmetric positive definite (B, k, k) matrices.
+
+    Cholesky written out over the (tiny) k with the batch as the last, contiguous axis: for
+    k <= 5 this is ~4x faster than LAPACK's per-matrix ``inv`` + ``det`` on large batches.
+    Pivots <= 0 (singular or indefinite) give det 0 and a garbage inverse (masked by the caller).
+    """
+    k = ms.shape[-1]
+    a = np.ascontiguousarray(np.moveaxis(ms, (-2, -1), (0, 1)))     # (k, k, B)
+    low = np.zeros_like(a)
+    det = np.ones(a.shape[2:])
+    for j in range(k):
+        piv = a[j, j] - np.sum(low[j, :j] ** 2, axis=0)
+        det = det * np.where(piv > 0, piv, 0.0)
+        d = np.sqrt(np.where(piv > 0, piv, 1.0))
+        low[j, j] = d
+        for i in range(j + 1, k):
+            low[i, j] = (a[i, j] - np.sum(low[i, :j] * low[j, :j], axis=0)) / d
+    li = np.zeros_like(low)
+    for i in range(k):
+        li[i, i] = 1.0 / low[i, i]
+        for j in range(i):
+            li[i, j] = -np.sum(low[i, j:i] * li[j:i, j], axis=0) / low[i, i]
+    inv = np.einsum("ki...,kj...->...ij", li, li)
+    return inv, det
+
+
 def solve_normal(m, g):
-    """Batched solve of m x = g with Jacobi scaling; singular systems give NaN."""
+    """Batched solve of the normal equations m x = g with Jacobi scaling.
+
+    ``m`` (B, k, k) must be symmetric positive semi-definite (a J^T W J with W >= 0);
+    singular systems (determinant of the unit-diagonal scaled matrix <= 1e-14) give NaN.
+    Returns x (B, k) and m^-1 (B, k, k).
+    """
     d = np.sqrt(np.abs(np.diagonal(m, axis1=1, axis2=2)))
     good = np.all((d > 0) & np.isfinite(d), axis=1)
     d = np.where(good[:, None], d, 1.0)
@@ -113,9 +147,8 @@ def solve_normal(m, g):
     gs = g / d
     ms = np.where(good[:, None, None] & np.isfinite(ms), ms, np.eye(m.shape[-1]))
     gs = np.where(good[:, None] & np.isfinite(gs), gs, 0.0)
-    cond_ok = np.abs(np.linalg.det(ms)) > 1e-14
-    ms = np.where(cond_ok[:, None, None], ms, np.eye(m.shape[-1]))
-    inv = np.linalg.inv(ms)
+    inv, det = _spd_inverse(ms)
+    cond_ok = det > 1e-14
     x = np.matmul(inv, gs[..., None])[..., 0] / d
     inv = inv / (d[:, :, None] * d[:, None, :])
     ok = good & cond_ok
@@ -164,7 +197,9 @@ def fit_even(p, y, w, order: int, *, start=None, scale=None,
     k = order + 1
     s = _scale(p, w) if scale is None else np.broadcast_to(np.asarray(scale, float), (n,))
     u = (p[None, :] / s[:, None]) ** 2
-    basis = u[..., None] ** np.arange(k)                       # (n, n_p, k)
+    basis = np.ones((n, n_p, k))                               # (n, n_p, k): u^0..u^order
+    for j in range(1, k):
+        basis[..., j] = basis[..., j - 1] * u
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if start is None:
             use = (w > 0) & (y * np.sqrt(w) > _START_SNR)
@@ -177,21 +212,28 @@ def fit_even(p, y, w, order: int, *, start=None, scale=None,
         lam = np.full(n, 1e-3)
         f = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, theta), -700, 700))
         cost = np.sum(w * (y - f) ** 2, axis=1)
+        # only curves still moving are iterated: a step below STEP_TOL (coefficients are O(1)
+        # in the scaled basis) changes k2 by less than ~1e-11 relative
+        active = np.ones(n, bool)
         for _ in range(iterations):
-            jac = f[..., None] * basis
-            m, g = _normal(w, jac, y - f)
-            damp = m + lam[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] \
+            a = np.flatnonzero(active)
+            if a.size == 0:
+                break
+            ba, wa, ya, fa, tha, la = basis[a], w[a], y[a], f[a], theta[a], lam[a]
+            m, g = _normal(wa, fa[..., None] * ba, ya - fa)
+            damp = m + la[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] \
                 * np.eye(k)
             step, _ = solve_normal(damp, g)
             step = np.where(np.isfinite(step), step, 0.0)
-            trial = theta + step
-            f_new = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, trial), -700, 700))
-            c_new = np.sum(w * (y - f_new) ** 2, axis=1)
-            better = np.isfinite(c_new) & (c_new <= cost)
-            theta = np.where(better[:, None], trial, theta)
-            f = np.where(better[:, None], f_new, f)
-            cost = np.where(better, c_new, cost)
-            lam = np.where(better, lam * 0.3, lam * 10.0)
+            trial = tha + step
+            f_new = np.exp(np.clip(np.einsum("bjk,bk->bj", ba, trial), -700, 700))
+            c_new = np.sum(wa * (ya - f_new) ** 2, axis=1)
+            better = np.isfinite(c_new) & (c_new <= cost[a])
+            theta[a] = np.where(better[:, None], trial, tha)
+            f[a] = np.where(better[:, None], f_new, fa)
+            cost[a] = np.where(better, c_new, cost[a])
+            lam[a] = np.where(better, la * 0.3, la * 10.0)
+            active[a[np.all(np.abs(step) <= STEP_TOL, axis=1)]] = False
         m, _ = _normal(w, f[..., None] * basis, y)
         _, cov = solve_normal(m, np.zeros((n, k)))
         n_pts = np.count_nonzero(w > 0, axis=1)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from granmri_core.signal.cumulants import excess_kurtosis, fit_even, fit_odd
+from granmri_core.signal.cumulants import excess_kurtosis, fit_even, fit_odd, solve_normal
 from granmri_core.signal.models import heterogeneous_signal, rotation_attenuation
 
 P = np.linspace(-318.0, 318.0, 64)
@@ -97,3 +97,20 @@ def test_excess_kurtosis_error_matches_numerical_propagation():
     grad = np.array([((k4 / (k2 + h2) ** 2) - (k4 / (k2 - h2) ** 2)) / (2 * h2),
                      (((k4 + h4) / k2**2) - ((k4 - h4) / k2**2)) / (2 * h4)])
     assert err[0] == pytest.approx(np.sqrt(grad @ cov @ grad), rel=1e-5)
+
+
+@pytest.mark.parametrize("k", [2, 3, 4, 5])
+def test_solve_normal_matches_lapack_and_refuses_singular(k):
+    rng = np.random.default_rng(k)
+    a = rng.normal(size=(200, 3 * k, k)) * np.exp(rng.normal(size=(200, 1, k)))
+    m = np.einsum("bik,bil->bkl", a, a)
+    g = rng.normal(size=(200, k))
+    # singular (rank k-1) and non-finite systems must come back NaN, not as garbage
+    m[0, :, -1] = m[0, :, 0]
+    m[0, -1, :] = m[0, 0, :]
+    m[1, 0, 0] = np.nan
+    x, inv = solve_normal(m, g)
+    assert np.all(np.isnan(x[:2])) and np.all(np.isnan(inv[:2]))
+    np.testing.assert_allclose(x[2:], np.linalg.solve(m[2:], g[2:][..., None])[..., 0],
+                               rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(inv[2:], np.linalg.inv(m[2:]), rtol=1e-8, atol=1e-12)
