@@ -398,7 +398,14 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
                                 [pooled_t2[o][rows, index] for o in ORDERS], np.nan)
             shift2 = np.fmax(pool_t2, own)
         trunc_e = np.where(nxt_ok, np.sqrt(shift2), 0.0)
-    k2, stat_e, trunc_e, tail = _aitken(fits_exact, order, k2, stat_e, trunc_e, n_sigma)
+    k2_own = _aitken(fits_exact, order, k2, stat_e, trunc_e, n_sigma)
+    if pool and fixed_index is None:
+        k2p = _aitken_pooled(fits, order, index, rows, k2, stat_e, trunc_e, n_sigma, pool)
+        k2, stat_e, trunc_e, tail = (np.where(k2p[3], a, b) for a, b in zip(k2p, k2_own,
+                                                                               strict=True))
+        tail = k2p[3] | k2_own[3]
+    else:
+        k2, stat_e, trunc_e, tail = k2_own
     tot_e = np.sqrt(stat_e**2 + trunc_e**2)
     ok = np.isfinite(k2) & np.isfinite(tot_e)
 
@@ -511,6 +518,44 @@ def _aitken(fe, order, k2, stat_e, trunc_e, n_sigma):
         new_t = np.abs(tail)
     return (np.where(use, new, k2), np.where(use, e3, stat_e), np.where(use, new_t, trunc_e),
             use)
+
+
+def _aitken_pooled(fits, order, index, rows, k2, stat_e, trunc_e, n_sigma, pool):
+    """Geometric tail from the neighbourhood's mean order shifts in each voxel's window.
+
+    The shifts d1 = k2[2] - k2[1] and d2 = k2[3] - k2[2] of one voxel are mostly noise where
+    they matter (low SNR, strong heterogeneity); their systematic part, relative to k2, varies
+    smoothly across the gap. The means of the relative shifts over the voxels within ``pool``
+    positions, in the voxel's own window (linearised fits), give the ratio r and the
+    correction k2 (d2 + d2 r / (1 - r)) added to the voxel's own order-2 k2 — where the voxel's
+    own shifts agree with its neighbourhood's within ``n_sigma`` of their noise (a wall voxel
+    unlike its neighbours keeps its own tail, :func:`_aitken`). The mean's noise enters the
+    statistical error; the whole correction is the truncation part (the geometric tail
+    under-estimates a heavy, lognormal-like one).
+    """
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k_1, k_2, k_3 = (fits[o]["k2"] for o in (1, 2, 3))
+        e_1, e_2, e_3 = (fits[o]["k2_err"] for o in (1, 2, 3))
+        ok3 = fits[3]["ok"] & (fits[3]["dof"] >= 1) & fits[2]["ok"] & fits[1]["ok"] & (k_2 > 0)
+        scale = np.where(ok3, k_2, np.nan)
+        r1 = (k_2 - k_1) / scale
+        r2 = (k_3 - k_2) / scale
+        w1 = np.maximum(e_2**2 - e_1**2, 0.0) / scale**2
+        w2 = np.maximum(e_3**2 - e_2**2, 0.0) / scale**2
+        d1, v1 = _pooled(r1, w1, pool)
+        d2, v2 = _pooled(r2, w2, pool)
+        own1, own2, o1, o2 = (a[rows, index] for a in (r1, r2, w1, w2))
+        d1, v1, d2, v2 = (a[rows, index] for a in (d1, v1, d2, v2))
+        like = ((np.abs(own1 - d1) <= n_sigma * np.sqrt(o1 + v1))
+                & (np.abs(own2 - d2) <= n_sigma * np.sqrt(o2 + v2)))
+        r = d2 / d1
+        use = ((order == 2) & np.isfinite(k2) & (k2 > 0) & np.isfinite(r) & (r > 0)
+               & (r < AITKEN_MAX_RATIO) & (np.abs(d1) > n_sigma * np.sqrt(v1)) & like)
+        corr = k2 * (d2 + d2 * r / (1.0 - r))
+        new = k2 + corr
+        new_stat = np.sqrt(stat_e**2 + k2**2 * v2)
+    return (np.where(use, new, k2), np.where(use, new_stat, stat_e),
+            np.where(use, np.abs(corr), trunc_e), use)
 
 
 def _pooled(d, var, half):
