@@ -121,7 +121,9 @@ def build_scene(runs: Path, scene: str, out_root: Path, seed: int,
     timings["average_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    cases = simulate(traj, case="all", roi=ROI_KIND)
+    # per-sample sums stored (as `granmri simulate` does by default): the simulated profiles
+    # then carry their finite-ensemble error (jackknife over samples in process)
+    cases = simulate(traj, case="all", roi=ROI_KIND, store_samples=traj.n_sample >= 2)
     timings["simulate_3_cases_s"] = time.perf_counter() - t0
     for case, sig in cases.items():
         sig.attrs["description"] = (f"simulated MRI signal, case {case}, of LAMMPS scene {scene} "
