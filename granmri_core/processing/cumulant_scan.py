@@ -613,6 +613,6 @@ def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, po
         # a significant mean shift corrects the value (its noise in the error); one within
         # the noise is the size of the truncation error of the order-2 value
         value = np.where(significant, kurt + shift_bar, kurt)
-        err = np.where(significant, np.sqrt(kurt_e**2 + var_bar),
+        err = np.where(significant, np.sqrt(kurt_e**2 + var_bar + shift_bar**2),
                        np.where(use, np.sqrt(kurt_e**2 + shift_bar**2), kurt_e))
         return value, err

@@ -218,13 +218,24 @@ def test_simulated_signals_carry_their_ensemble_error():
 
 
 # --------------------------------------------------------------------------- spin-resolved DEM
-SPIN_SCENE = EXAMPLES / "d060_U41_mu05_mur005"   # the scene shipped with its full-run average
+def _spin_resolved_scenes():
+    """Bundled scenes whose DEM average has the spin-resolved columns (full-run averages)."""
+    out = []
+    for folder in sorted(p for p in EXAMPLES.iterdir() if (p / "dem_profile.csv").is_file()):
+        with open(folder / "dem_profile.csv") as fh:
+            if "kappa2_mm2_per_s2" in fh.readline().split(","):
+                out.append(folder)
+    return out
 
 
+SPIN_SCENES = _spin_resolved_scenes()
+
+
+@pytest.mark.parametrize("scene", SPIN_SCENES, ids=lambda p: p.name)
 @pytest.mark.parametrize("case,column", [("translation", "kappa2_translational"),
                                          ("rotation", "kappa2_rotational"),
                                          ("both", "kappa2")])
-def test_simulated_kappa2_equals_the_spin_resolved_dem_kappa2(case, column):
+def test_simulated_kappa2_equals_the_spin_resolved_dem_kappa2(scene, case, column):
     """Issue evidence (an exact identity at small rotation angles, so a failure is a bug): the
     k2 of each simulated case equals the spin-resolved DEM k2 of the same part (computed from
     the trajectories without simulating a signal) within 2 combined standard errors or 3 % in
@@ -232,8 +243,8 @@ def test_simulated_kappa2_equals_the_spin_resolved_dem_kappa2(case, column):
     median differences +0.2 / +0.7 / +0.4 %."""
     from granmri_core.dem.average import read_dem_profile
 
-    dem = read_dem_profile(SPIN_SCENE / "dem_profile.csv")
-    prof = process(SPIN_SCENE / f"simulated_{case}.h5")
+    dem = read_dem_profile(scene / "dem_profile.csv")
+    prof = process(scene / f"simulated_{case}.h5")
     good = (np.asarray(dem.flag) == "ok") & (dem.n_eff >= 1000)
     assert good.sum() >= 40
     ref, ref_e = getattr(dem, column), getattr(dem, column + "_err")
@@ -242,18 +253,19 @@ def test_simulated_kappa2_equals_the_spin_resolved_dem_kappa2(case, column):
     assert np.mean(agree[good]) >= 0.9
 
 
+@pytest.mark.parametrize("scene", SPIN_SCENES, ids=lambda p: p.name)
 @pytest.mark.parametrize("route", ["simulated_translation.h5", "dem_profile.csv"])
-def test_every_route_gives_the_dem_omega_variance(route):
+def test_every_route_gives_the_dem_omega_variance(scene, route):
     """Issue evidence: the ratio route (translational signal) and the DEM route (spin-resolved
     kappa2_translational and the DEM's cross term) give <omega^2> within 2 combined standard
     errors or 10 % of the DEM's kappa2_rotational / (0.4 R^2) in >= 90 % of well-populated
     voxels. Measured: 94 % (ratio, median -2.3 %) and 100 % (DEM, +1.2 %)."""
     from granmri_core.dem.average import read_dem_profile
 
-    dem = read_dem_profile(SPIN_SCENE / "dem_profile.csv")
-    both = read_signal(SPIN_SCENE / "simulated_both.h5")
+    dem = read_dem_profile(scene / "dem_profile.csv")
+    both = read_signal(scene / "simulated_both.h5")
     scale = 0.4 * float(both.attrs["particle_radius_m"]) ** 2
-    prof = process(both, translational=SPIN_SCENE / route)
+    prof = process(both, translational=scene / route)
     good = (np.asarray(dem.flag) == "ok") & (dem.n_eff >= 1000)
     ref, ref_e = dem.kappa2_rotational / scale, dem.kappa2_rotational_err / scale
     comb = np.sqrt(prof.omega_variance_err**2 + ref_e**2)
