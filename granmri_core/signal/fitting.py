@@ -21,6 +21,7 @@ its error enter a rotational fit.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,9 +44,21 @@ MODELS = ("parabola", "gaussian", "rotation")
 PARAMS = ("amplitude", "variance", "omega_variance")
 
 _SERIES_LIMIT = 0.5   # |c| below which the Taylor series of Rot is used (no cancellation)
-_SERIES_TERMS = 18  # |c| < 0.5: the last term is < 1e-21
 _C_MIN = -50.0        # Rot(c) grows like e^|c| for c < 0: clamp unphysical trial steps
 _EXP_MAX = 600.0
+# Taylor coefficients of G(c) = (1 - F(c)) / c = 2/5 - 4c/35 + ..., F = 1F1(1; 5/2; -c):
+# F = sum_n a_n c^n with a_n = (-1)^n / prod_{k<n} (k + 5/2), so G = -sum_m a_{m+1} c^m.
+# F = 1 - c G and F' = 3G/2 - F then both come from one series (no cancellation: F' ~ -2/5).
+_G_COEFFS = tuple(-((-1.0) ** (m + 1)) / math.prod(k + 2.5 for k in range(m + 1))
+                  for m in range(30))
+
+
+def _g_terms(c_max: float) -> int:
+    """Terms of the G series whose remainder is below 1e-17 G(0) for |c| <= c_max."""
+    n = 1
+    while n < len(_G_COEFFS) - 1 and abs(_G_COEFFS[n]) * c_max**n >= 4e-18:
+        n += 1
+    return n
 
 
 # --------------------------------------------------------------------------- models
@@ -55,53 +68,93 @@ def rotation_factor(c, derivative: bool = False):
     Parameters
     ----------
     c : array_like
-        x^2 = p^2 R^2 <omega^2> / 2 (dimensionless). Negative values (the
-        analytic continuation, reached by unconstrained fits of voxels without
-        rotation) are allowed down to -50.
+        x^2 = p^2 R^2 <omega^2> / 2 (dimensionless), any shape. Negative values
+        (the analytic continuation, reached by unconstrained fits of voxels
+        without rotation) are allowed down to -50 (clamped below).
     derivative : bool
         Also return dF/dc.
 
+    Returns
+    -------
+    f : ndarray, shape of ``c``
+    df : ndarray, shape of ``c``, only if ``derivative``
+
     Notes
     -----
-    F = 3/(2x^2) (1 - D(x)/x) with Dawson's D for c > 0 (``models.rotation_attenuation``)
-    and F = 3 (G - 1) / (2|c|), G = sqrt(pi) e^|c| erf(sqrt|c|) / (2 sqrt|c|) for c < 0;
-    with H = 1F1(1; 3/2; -c) (= D(x)/x or G), dH/dc = 1/(2c) - H - H/(2c) and
-    dF/dc = -F/c - 3 dH/dc / (2c). |c| < 0.5 uses the Taylor series of both.
+    With H = 1F1(1; 3/2; -c) (= D(x)/x with Dawson's D, x = sqrt(c), for c > 0, and
+    sqrt(pi) e^|c| erf(sqrt|c|) / (2 sqrt|c|) for c < 0), F = 3 (1 - H) / (2c) and
+    dF/dc = 3 (H - F) / (2c) (Kummer's contiguous relations; no cancellation at
+    large c, where F ~ 3/(2c) and H ~ 1/(2c)). For |c| < 0.5 both come from one
+    Taylor series of G = (1 - F)/c: F = 1 - cG, dF/dc = 3G/2 - F, with only as many
+    terms as the largest |c| needs. Relative error ~1e-15 against mpmath
+    (tests/signal/test_fitting.py).
     """
     c = np.maximum(np.asarray(c, dtype=np.float64), _C_MIN)
+    if c.ndim == 0:
+        out = rotation_factor(c.reshape(1), derivative)
+        return tuple(o.reshape(()) for o in out) if derivative else out.reshape(())
+    small = np.abs(c) < _SERIES_LIMIT
+    n_small = int(np.count_nonzero(small))
+    if n_small == c.size:
+        return _rot_series(c, derivative)
+    if n_small == 0:
+        return _rot_closed(c, derivative)
+    # mixed: gather each branch, evaluate, scatter back
     f = np.empty_like(c)
     df = np.empty_like(c) if derivative else None
-    small = np.abs(c) < _SERIES_LIMIT
-    if np.any(small):
-        cs = c[small]
-        acc = np.ones_like(cs)
-        for n in range(_SERIES_TERMS - 1, -1, -1):
-            acc = 1.0 - cs * acc / (n + 2.5)
-        f[small] = acc
-        if derivative:
-            # dF/dc = -(2/5) 1F1(2; 7/2; -c); term ratio -c (n+2) / ((n+1)(n+7/2)).
-            term = np.ones_like(cs)
-            tot = np.ones_like(cs)
-            for n in range(_SERIES_TERMS):
-                term = term * (-cs) * (n + 2) / ((n + 1) * (n + 3.5))
-                tot = tot + term
-            df[small] = -0.4 * tot
     big = ~small
-    if np.any(big):
-        cb = c[big]
-        h = np.empty_like(cb)
-        pos = cb > 0
-        xp = np.sqrt(cb[pos])
+    rs = _rot_series(c[small], derivative)
+    rb = _rot_closed(c[big], derivative)
+    if derivative:
+        f[small], df[small] = rs
+        f[big], df[big] = rb
+        return f, df
+    f[small] = rs
+    f[big] = rb
+    return f
+
+
+def _rot_series(c, derivative):
+    """F (and dF/dc) from the Taylor series of G = (1 - F)/c, |c| < 0.5 (new arrays)."""
+    if c.size == 0:
+        return (c.copy(), c.copy()) if derivative else c.copy()
+    n = _g_terms(float(np.max(np.abs(c))))
+    g = np.full_like(c, _G_COEFFS[n - 1])
+    for m in range(n - 2, -1, -1):          # Horner, in place
+        g *= c
+        g += _G_COEFFS[m]
+    f = c * g
+    np.subtract(1.0, f, out=f)
+    if not derivative:
+        return f
+    g *= 1.5
+    g -= f
+    return f, g
+
+
+def _rot_closed(c, derivative):
+    """F (and dF/dc) through H = 1F1(1; 3/2; -c), |c| >= 0.5 (new arrays)."""
+    pos = c > 0
+    if np.all(pos):
+        x = np.sqrt(c)
+        h = special.dawsn(x)
+        h /= x
+    else:
+        h = np.empty_like(c)
+        xp = np.sqrt(c[pos])
         h[pos] = special.dawsn(xp) / xp
-        yn = -cb[~pos]
+        yn = -c[~pos]
         sn = np.sqrt(yn)
         h[~pos] = np.sqrt(np.pi) * np.exp(yn) * special.erf(sn) / (2.0 * sn)
-        fb = 1.5 * (1.0 - h) / cb
-        f[big] = fb
-        if derivative:
-            dh = 0.5 / cb - h - 0.5 * h / cb
-            df[big] = -fb / cb - 1.5 * dh / cb
-    return (f, df) if derivative else f
+    f = 1.0 - h
+    f *= 1.5
+    f /= c
+    if not derivative:
+        return f
+    h -= f
+    h *= 1.5
+    h /= c
+    return f, h
 
 
 def model_curve(model: str, p, amplitude, variance, omega_variance=0.0, radius=0.0,
@@ -358,9 +411,21 @@ def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False
                     dof=np.zeros(n_b, dtype=int), n_points=np.zeros(n_b, dtype=int),
                     ok=np.zeros(n_b, dtype=bool), resolved=np.zeros(n_b, dtype=bool),
                     converged=np.zeros(n_b, dtype=bool))
+    # Curves are independent: blocks of curves with the same number of weighted points
+    # (the nested fit windows of one scan) drop the p columns none of them uses, so a
+    # window of n points costs n, not n_p. A column is kept wherever a weight is non-zero
+    # or a value is not finite (0 * nan must still poison that curve, as on the full grid).
+    n_used = np.count_nonzero(w != 0, axis=1)
+    order = np.argsort(n_used, kind="stable")
+    sorted_already = bool(np.all(order == np.arange(n_b)))
     for lo in range(0, n_b, chunk):
-        sl = slice(lo, min(lo + chunk, n_b))
-        _lm_chunk(model, p, y[sl], w[sl], radius[sl], free_idx, theta[sl],
+        sl = slice(lo, min(lo + chunk, n_b)) if sorted_already else order[lo:lo + chunk]
+        ys, ws = y[sl], w[sl]
+        cols = np.flatnonzero(np.any((ws != 0) | ~np.isfinite(ys), axis=0))
+        if len(cols) < len(p):
+            ys, ws = ys[:, cols], ws[:, cols]
+        th = theta[sl]
+        _lm_chunk(model, p[cols], ys, ws, radius[sl], free_idx, th,
                   prec[sl][:, free_idx], mu[sl][:, free_idx], max_iter, tol, out, sl, total)
     return out
 
@@ -373,11 +438,30 @@ def _lm_chunk(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, 
     n_pts = np.count_nonzero(w > 0, axis=1)
     dof = n_pts + np.count_nonzero(prec > 0, axis=1) - k
 
+    fused = model in ("gaussian", "rotation")
+    p2 = p * p
+    # Columns 1, p^2, p^4 of the normal-equation sums: every Jacobian column of the
+    # gaussian and rotation models is (per-curve scalar) x p^(2m) x (one of two
+    # per-point bases), so all of J^T W J and J^T W r are a few matrix products.
+    pmat = np.asfortranarray(np.stack([np.ones_like(p2), p2, p2 * p2], axis=1))
+
     def evaluate(th, sel):
         ys, ws = (y, w) if sel is None else (y[sel], w[sel])
         pr, mus = (prec, mu) if sel is None else (prec[sel], mu[sel])
         rad = radius if sel is None else radius[sel]
         with np.errstate(over="ignore", invalid="ignore"):
+            if fused:
+                cost, m_all, g_all = _normal_sums(model, p2, pmat, ys, ws, th, rad, total,
+                                                  2 in free_idx)
+                fi = np.asarray(free_idx)
+                m = m_all[:, fi[:, None], fi[None, :]]
+                g = g_all[:, fi]
+                th_f = th[:, free_idx]
+                cost = cost + np.einsum("ij,ij->i", pr, (th_f - mus) ** 2)
+                cost = np.where(np.isfinite(cost), cost, np.inf)
+                g += pr * (mus - th_f)
+                m[:, np.arange(k), np.arange(k)] += pr
+                return cost, m, g
             f, jac = model_curve(model, p, th[:, 0], th[:, 1], th[:, 2], rad, jacobian=True,
                                  total=total)
             r = ys - f
@@ -466,6 +550,97 @@ def _lm_chunk(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, 
     out.resolved[sl] = resolved
     out.converged[sl] = converged
     out.ok[sl] = finite & (dof >= 0) & converged & np.isfinite(cost)
+
+
+def _normal_sums(model, p2, pmat, y, w, th, radius, total, with_w):
+    """Cost and full normal equations of the gaussian / rotation models on a batch.
+
+    Parameters
+    ----------
+    model : {"gaussian", "rotation"}
+    p2 : ndarray, shape (n_p,)
+        p^2, s^2/m^2.
+    pmat : ndarray, shape (n_p, 3)
+        Columns 1, p^2, p^4.
+    y, w : ndarray, shape (n, n_p)
+        Data and weights.
+    th : ndarray, shape (n, 3)
+        (a, V or T, W).
+    radius : ndarray, shape (n,)
+        m.
+    total, with_w : bool
+        T-parametrisation (see :func:`model_curve`); W column wanted.
+
+    Returns
+    -------
+    cost : ndarray, shape (n,)
+        Weighted residual sum of squares (no priors).
+    m : ndarray, shape (n, 3, 3)
+        J^T W J over (a, V, W) (W row/column zero unless ``with_w``).
+    g : ndarray, shape (n, 3)
+        J^T W r.
+
+    Notes
+    -----
+    With t = exp(-p^2 V/2), F = Rot and f = a t F: J_a = tF, J_V = -a p^2 tF / 2 and
+    J_W = a R^2 p^2 E with E = t F'/2 (or t (F/5 + F'/2) at fixed T), the same columns
+    as :func:`model_curve` (one elementwise pass per product instead of per column pair).
+    """
+    n = len(th)
+    a = th[:, 0]
+    arg = (-0.5 * th[:, 1])[:, None] * p2
+    rot = model == "rotation"
+    if rot:
+        r2 = radius**2
+        kc = (0.5 * r2 * th[:, 2])[:, None]
+        if total:
+            arg += kc * (0.4 * p2)      # V = T - (2/5) R^2 W: -p^2 V/2 = -p^2 T/2 + p^2 R^2 W/5
+    np.minimum(arg, _EXP_MAX, out=arg)
+    t = np.exp(arg, out=arg)
+    e = None
+    if rot:
+        rf, drf = rotation_factor(kc * p2, derivative=True)
+        if with_w:
+            if total:
+                drf *= 0.5
+                drf += 0.2 * rf
+            else:
+                drf *= 0.5
+            e = drf
+            e *= t
+        t *= rf          # t is now tF
+    tr = t
+    res = y - a[:, None] * tr
+    wr = w * res
+    cost = np.einsum("ij,ij->i", wr, res)
+    n_prod = 5 if e is not None else 3
+    buf = np.empty((n_prod, n, len(p2)))
+    np.multiply(w, tr, out=buf[0])
+    np.multiply(wr, tr, out=buf[1])
+    if e is not None:
+        np.multiply(buf[0], e, out=buf[2])
+        np.multiply(wr, e, out=buf[3])
+        np.multiply(w, e, out=buf[4])
+        buf[4] *= e
+    buf[0] *= tr
+    # matrix-vector products: a (many x n_p) @ (n_p x 3) matrix product goes to a
+    # multithreaded GEMM that is 30x slower than three GEMVs on a loaded machine
+    flat = buf.reshape(n_prod * n, -1)
+    s = np.stack([flat @ pmat[:, q] for q in range(3)], axis=-1).reshape(n_prod, n, 3)
+    m = np.zeros((n, 3, 3))
+    g = np.zeros((n, 3))
+    m[:, 0, 0] = s[0, :, 0]
+    m[:, 0, 1] = m[:, 1, 0] = -0.5 * a * s[0, :, 1]
+    m[:, 1, 1] = 0.25 * a * a * s[0, :, 2]
+    g[:, 0] = s[1, :, 0]
+    g[:, 1] = -0.5 * a * s[1, :, 1]
+    if e is not None:
+        ar2 = a * r2
+        m[:, 0, 2] = m[:, 2, 0] = ar2 * s[2, :, 1]
+        m[:, 1, 2] = m[:, 2, 1] = -0.5 * a * ar2 * s[2, :, 2]
+        m[:, 2, 2] = ar2 * ar2 * s[4, :, 2]
+        g[:, 2] = ar2 * s[3, :, 1]
+    return cost, m, g
 
 
 def _inverse_small(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
