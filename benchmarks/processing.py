@@ -13,12 +13,26 @@ and the signal-to-noise ratio S0/sigma, for the phase-corrected real part and fo
 |S| (Rician bias), Gaussian model on Gaussian data (<u^2> = 20 mm^2/s^2), and
 the z-score calibration of process() with its automatic window.
 
-Run alone with ``python -m benchmarks.processing [--quick]``.
+Rotation fits (issue 14): voxels/s of the rotation-model fits, joint (<u^2> and <omega^2>,
+T-parametrised) and rotation-only (<u^2> = 0), for ``fit_curves`` on one window and for the
+whole ``process(model="rotation", joint=True)`` scan (16 windows x 512 voxels), this tree
+against a baseline tree (default ``main``, ``git archive`` into a temporary folder) timed in
+the same run by a subprocess, with the largest parameter differences in standard errors.
+Wall and CPU time are both given: on a shared machine CPU time is the steadier.
+
+Run alone with ``python -m benchmarks.processing [--quick] [--baseline REF]``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
 
 import numpy as np
 
@@ -29,7 +43,10 @@ from granmri_core.signal.lmfit_models import reference_fit
 
 from ._common import best_time, best_times, fmt, markdown_table, pyplot, save_figure
 
-__all__ = ["run"]
+__all__ = ["run", "baseline_tree", "run_in_tree"]
+
+ROT_RADIUS = 2.2e-4
+ROT_RATE_TARGET = 1e4
 
 P64 = np.linspace(-318.0, 318.0, 64)
 VARIANCE = 2e-5
@@ -66,6 +83,141 @@ def _speed(quick: bool) -> dict:
     return {"rate_vec": n_vec / t_vec, "rate_vec_small": n_ref / t_small,
             "rate_ref": n_ref / t_ref, "n_vec": n_vec, "n_ref": n_ref, "dv": dv, "de": de,
             "t_app": t_app, "t_rot": t_rot}
+
+
+def baseline_tree(ref: str) -> Path | None:
+    """Extract ``granmri_core`` of git revision ``ref`` into a temporary folder.
+
+    Returns the folder (put it first on PYTHONPATH to import that revision), or None if
+    this is not a git checkout or ``ref`` does not exist. The folder lives until exit.
+    """
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        blob = subprocess.run(["git", "archive", "--format=tar", ref, "granmri_core"],
+                              cwd=repo, capture_output=True, check=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    tmp = tempfile.TemporaryDirectory(prefix=f"granmri-{ref.replace('/', '_')}-")
+    baseline_tree._keep = getattr(baseline_tree, "_keep", []) + [tmp]   # removed at exit
+    with tempfile.TemporaryFile() as fh:
+        fh.write(blob)
+        fh.seek(0)
+        with tarfile.open(fileobj=fh) as tar:
+            tar.extractall(tmp.name, filter="data")
+    return Path(tmp.name)
+
+
+def run_in_tree(tree: Path, func: str, *args) -> None:
+    """Call ``benchmarks.<module>.<func>(*args)`` in a subprocess importing ``tree``'s
+    granmri_core (this checkout's benchmarks package; ``args`` are str/int/float)."""
+    repo = Path(__file__).resolve().parent.parent
+    module, name = func.rsplit(".", 1)
+    code = (f"import granmri_core, {module} as m; "
+            f"assert granmri_core.__file__.startswith({str(tree)!r}), granmri_core.__file__; "
+            f"m.{name}(*{args!r})")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(repo)]))
+    # cwd = tree: "python -c" puts the working directory first on sys.path
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=tree)
+
+
+def _best_wall_cpu(func, repeat):
+    """Best wall and best CPU time of ``repeat`` calls (seconds) and the last result."""
+    wall, cpu, out = np.inf, np.inf, None
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = func()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu, out
+
+
+def rotation_timings(path: str, quick: int = 0) -> None:
+    """Time the rotation fits of the current granmri_core; save times and results to ``path``.
+
+    Importable by a subprocess of another tree (see :func:`run_in_tree`): only APIs that
+    exist on main are used.
+    """
+    rng = np.random.default_rng(3)
+    repeat = 2 if quick else 3
+    n = 1024 if quick else 4096
+    w_true = rng.uniform(200.0, 1500.0, n)
+    v_true = rng.uniform(2e-6, 2e-5, n)
+    y = models.signal(P64, 0.0, v_true[:, None], ROT_RADIUS, w_true[:, None]).real
+    y = y + rng.normal(0, 0.01, y.shape)
+    w = np.full(y.shape, 1e4)
+    out = {}
+    for name, kw in (("joint", dict(free=(True, True, True), total=True, max_iter=80)),
+                     ("rotation", dict(free=(True, False, True)))):
+        fit = lambda kw=kw: fitting.fit_curves("rotation", P64, y, w, radius=ROT_RADIUS, **kw)
+        wall, cpu, res = _best_wall_cpu(fit, repeat)
+        out.update({f"fit_{name}_wall": wall / n, f"fit_{name}_cpu": cpu / n,
+                    f"fit_{name}_params": res.params, f"fit_{name}_errors": res.errors,
+                    f"fit_{name}_ok": res.ok})
+    n_vox = 512
+    sig = PFGSignal(signal=models.signal(P64, np.linspace(0, 0.041, n_vox)[:, None],
+                                         np.linspace(1e-6, 4e-5, n_vox)[:, None]) * 50
+                    + rng.normal(size=(n_vox, 64)) + 1j * rng.normal(size=(n_vox, 64)),
+                    p=P64, position=np.arange(n_vox) * 1.5e-5)
+    wall, cpu, prof = _best_wall_cpu(
+        lambda: process(sig, model="rotation", radius=ROT_RADIUS, joint=True), repeat)
+    out.update({"process_wall": wall / n_vox, "process_cpu": cpu / n_vox})
+    for key in ("variance", "omega_variance", "variance_err", "omega_variance_err"):
+        out[f"process_{key}"] = np.asarray(getattr(prof, key), dtype=float)
+    np.savez(path, **out)
+
+
+def _rotation_speed(quick: bool, baseline: str | None) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
+        tree = baseline_tree(baseline) if baseline else None
+        if tree is not None:
+            run_in_tree(tree, "benchmarks.processing.rotation_timings", old_path, int(quick))
+        rotation_timings(new_path, int(quick))
+        new = dict(np.load(new_path))
+        old = dict(np.load(old_path)) if tree is not None else None
+    out = {"new": new, "old": old, "baseline": baseline if tree is not None else None}
+    if old is not None:
+        diffs = {}
+        for name in ("joint", "rotation"):
+            err = old[f"fit_{name}_errors"]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                d = np.abs(new[f"fit_{name}_params"] - old[f"fit_{name}_params"]) / err
+            diffs[name] = float(np.nanmax(np.where(err > 0, d, 0.0)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            diffs["process"] = float(np.nanmax(
+                [np.abs(new[f"process_{k}"] - old[f"process_{k}"]) / old[f"process_{k}_err"]
+                 for k in ("variance", "omega_variance")]))
+        out["diff_se"] = diffs
+    return out
+
+
+def _rotation_table(rs: dict) -> tuple[str, str]:
+    new, old = rs["new"], rs["old"]
+    rows = []
+    for label, key in (("fit_curves joint (a, T, W), 1 window", "fit_joint"),
+                       ("fit_curves rotation-only (a, W), 1 window", "fit_rotation"),
+                       ("process(rotation, joint), 512 x 16 windows", "process")):
+        cells = []
+        for src in (old, new):
+            if src is None:
+                cells.append("-")
+                continue
+            cells.append(f"{fmt(1 / src[key + '_wall'])} / {fmt(1 / src[key + '_cpu'])}")
+        rate = 1 / new[key + "_cpu"]
+        rows.append([label, *cells, f">= {ROT_RATE_TARGET:.0e}/s",
+                     "yes" if rate >= ROT_RATE_TARGET else "no"])
+    base = rs["baseline"] or "none"
+    table = markdown_table(["rotation fit (64 p)", f"baseline `{base}` voxels/s (wall / CPU)",
+                            "this tree voxels/s (wall / CPU)", "target", "meets (CPU)"],
+                           rows, align="lrrrc")
+    if old is None:
+        note = "No baseline tree (not a git checkout, or the ref does not exist)."
+    else:
+        d = rs["diff_se"]
+        note = (f"Largest |Δparameter| against `{base}`, in `{base}`'s standard errors: "
+                f"joint fit {fmt(d['joint'])}, rotation-only fit {fmt(d['rotation'])}, "
+                f"process() ⟨u²⟩ and ⟨ω²⟩ {fmt(d['process'])}.")
+    return table, note
 
 
 def _accuracy(quick: bool) -> list[dict]:
@@ -124,9 +276,13 @@ def _plot(rows):
     return save_figure(fig, "processing.png")
 
 
-def run(quick: bool = False) -> str:
-    """Measure, print the tables, write ``results/processing.png``; return Markdown."""
+def run(quick: bool = False, baseline: str | None = "main") -> str:
+    """Measure, print the tables, write ``results/processing.png``; return Markdown.
+
+    ``baseline``: git revision whose rotation fits are timed in the same run (None: skip).
+    """
     sp = _speed(quick)
+    rot_table, rot_note = _rotation_table(_rotation_speed(quick, baseline))
     acc = _accuracy(quick)
     cal = _calibration(quick)
     image = _plot(acc)
@@ -158,11 +314,14 @@ def run(quick: bool = False) -> str:
                f"{r['zvar'][0]:+.3f} / {r['zvar'][1]:.3f}", f"{100 * r['ok']:.1f} %"] for r in cal]
     z_table = markdown_table(["S0/σ", "voxels", "velocity z mean / std",
                               "variance z mean / std", "flag ok"], z_rows, align="lrrrr")
-    print(speed_table, agree, "", acc_table, "", z_table, sep="\n")
+    print(speed_table, agree, "", rot_table, rot_note, "", acc_table, "", z_table, sep="\n")
     return "\n\n".join([
         "## Processing",
         "Gaussian-model fits of 64-point curves; baselines measured in the same run.",
         speed_table, agree,
+        "Rotation-model fits, this tree against a baseline tree timed in the same run "
+        "(best of 2-3 calls each):",
+        rot_table, rot_note,
         "Variance bias / scatter (% of the true 20 mm²/s²) against the fit window and "
         "S0/σ (noise per component), Gaussian data and model, fixed windows:",
         acc_table,
@@ -174,4 +333,7 @@ def run(quick: bool = False) -> str:
 if __name__ == "__main__":  # pragma: no cover
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
-    run(quick=parser.parse_args().quick)
+    parser.add_argument("--baseline", default="main",
+                        help="git revision timed alongside for the rotation fits ('' to skip)")
+    args = parser.parse_args()
+    run(quick=args.quick, baseline=args.baseline or None)

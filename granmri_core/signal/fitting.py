@@ -411,44 +411,61 @@ def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False
                     dof=np.zeros(n_b, dtype=int), n_points=np.zeros(n_b, dtype=int),
                     ok=np.zeros(n_b, dtype=bool), resolved=np.zeros(n_b, dtype=bool),
                     converged=np.zeros(n_b, dtype=bool))
-    # Curves are independent: blocks of curves with the same number of weighted points
-    # (the nested fit windows of one scan) drop the p columns none of them uses, so a
-    # window of n points costs n, not n_p. A column is kept wherever a weight is non-zero
-    # or a value is not finite (0 * nan must still poison that curve, as on the full grid).
+    # Curves are independent, so they are ordered by their number of weighted points:
+    # the blocks evaluated together then share a fit window (the nested windows of one
+    # scan) and drop the p columns none of them uses (see _lm_batch).
     n_used = np.count_nonzero(w != 0, axis=1)
     order = np.argsort(n_used, kind="stable")
-    sorted_already = bool(np.all(order == np.arange(n_b)))
-    for lo in range(0, n_b, chunk):
-        sl = slice(lo, min(lo + chunk, n_b)) if sorted_already else order[lo:lo + chunk]
-        ys, ws = y[sl], w[sl]
-        cols = np.flatnonzero(np.any((ws != 0) | ~np.isfinite(ys), axis=0))
-        if len(cols) < len(p):
-            ys, ws = ys[:, cols], ws[:, cols]
-        th = theta[sl]
-        _lm_chunk(model, p[cols], ys, ws, radius[sl], free_idx, th,
-                  prec[sl][:, free_idx], mu[sl][:, free_idx], max_iter, tol, out, sl, total)
+    if np.all(order[1:] > order[:-1]):
+        order = slice(None)
+    th = theta[order]
+    _lm_batch(model, p, y[order], w[order], radius[order], free_idx, th,
+              prec[order][:, free_idx], mu[order][:, free_idx], max_iter, tol, out, order,
+              total, chunk)
     return out
 
 
-def _lm_chunk(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, out, sl,
-              total=False):
-    """Levenberg-Marquardt on one block; writes into ``out[sl]`` (``theta`` in place)."""
+def _lm_batch(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, out, sl,
+              total=False, chunk=1024):
+    """Levenberg-Marquardt on a batch; writes into ``out[sl]`` (``theta`` in place).
+
+    One iteration loop serves the whole batch (its bookkeeping is a few small arrays
+    per curve), while the model is evaluated in blocks of at most ``chunk`` active
+    curves: cache-sized blocks are faster than one huge batch, and the stragglers of
+    the last iterations of all blocks share one evaluation instead of one each. A
+    block drops the p columns where all its weights are zero and all its data finite
+    (0 * nan must still poison a curve, as on the full grid): with the curves ordered
+    by window, a window of n points then costs n, not n_p.
+    """
     n_b = y.shape[0]
     k = len(free_idx)
     n_pts = np.count_nonzero(w > 0, axis=1)
     dof = n_pts + np.count_nonzero(prec > 0, axis=1) - k
 
+    # Gaussian and rotation: every Jacobian column is (per-curve scalar) x p^(2m) x (one of
+    # two per-point bases), so J^T W J and J^T W r are a few sums against 1, p^2, p^4.
     fused = model in ("gaussian", "rotation")
-    p2 = p * p
-    # Columns 1, p^2, p^4 of the normal-equation sums: every Jacobian column of the
-    # gaussian and rotation models is (per-curve scalar) x p^(2m) x (one of two
-    # per-point bases), so all of J^T W J and J^T W r are a few matrix products.
-    pmat = np.asfortranarray(np.stack([np.ones_like(p2), p2, p2 * p2], axis=1))
+
+    needed = (w != 0) | ~np.isfinite(y)
 
     def evaluate(th, sel):
-        ys, ws = (y, w) if sel is None else (y[sel], w[sel])
-        pr, mus = (prec, mu) if sel is None else (prec[sel], mu[sel])
-        rad = radius if sel is None else radius[sel]
+        rows = np.arange(n_b) if sel is None else sel
+        if len(rows) <= chunk:
+            return evaluate_block(th, rows)
+        parts = [evaluate_block(th[lo:lo + chunk], rows[lo:lo + chunk])
+                 for lo in range(0, len(rows), chunk)]
+        return tuple(np.concatenate(q) for q in zip(*parts, strict=True))
+
+    def evaluate_block(th, rows):
+        cols = np.flatnonzero(np.any(needed[rows], axis=0))
+        if len(cols) == len(p):
+            ys, ws, pb = y[rows], w[rows], p
+        else:
+            ix = np.ix_(rows, cols)
+            ys, ws, pb = y[ix], w[ix], p[cols]
+        pr, mus, rad = prec[rows], mu[rows], radius[rows]
+        p2 = pb * pb
+        pmat = np.asfortranarray(np.stack([np.ones_like(p2), p2, p2 * p2], axis=1))
         with np.errstate(over="ignore", invalid="ignore"):
             if fused:
                 cost, m_all, g_all = _normal_sums(model, p2, pmat, ys, ws, th, rad, total,
@@ -462,7 +479,7 @@ def _lm_chunk(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, 
                 g += pr * (mus - th_f)
                 m[:, np.arange(k), np.arange(k)] += pr
                 return cost, m, g
-            f, jac = model_curve(model, p, th[:, 0], th[:, 1], th[:, 2], rad, jacobian=True,
+            f, jac = model_curve(model, pb, th[:, 0], th[:, 1], th[:, 2], rad, jacobian=True,
                                  total=total)
             r = ys - f
             wr = ws * r

@@ -165,7 +165,7 @@ _MODELS = {"gaussian": GaussianModel, "parabola": ParabolaModel, "rotation": Rot
 
 
 def reference_fit(model: str, p, y, weights, *, radius=2.2e-4, free=(True, True, False),
-                  fixed=(1.0, 0.0, 0.0), start=None) -> dict:
+                  fixed=(1.0, 0.0, 0.0), start=None, fit_kws=None) -> dict:
     """Per-voxel lmfit fits (a Python loop): the reference for the vectorised path.
 
     Parameters
@@ -180,6 +180,9 @@ def reference_fit(model: str, p, y, weights, *, radius=2.2e-4, free=(True, True,
         Which of (amplitude, variance, omega_variance) vary; values of the others.
     start : ndarray, shape (n_voxel, 3), optional
         Start values (default: each model's ``guess``).
+    fit_kws : dict, optional
+        Passed to the least-squares solver (e.g. ``{"xtol": 1e-14, "ftol": 1e-14}`` for a
+        reference converged well below the vectorised fit's tolerance).
 
     Returns
     -------
@@ -212,7 +215,7 @@ def reference_fit(model: str, p, y, weights, *, radius=2.2e-4, free=(True, True,
                 pars[name].set(vary=True)
             if name == "variance" and free[j]:
                 pars[name].set(vary=True)
-        res = lm.fit(yi, pars, p=pi, weights=si, scale_covar=False)
+        res = lm.fit(yi, pars, p=pi, weights=si, scale_covar=False, fit_kws=fit_kws)
         for j, name in enumerate(names):
             if name in res.params:
                 params_out[i, j] = res.params[name].value

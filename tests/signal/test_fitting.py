@@ -204,3 +204,62 @@ def test_merge_p_sorts_and_averages_duplicates():
     assert pu[1] == 0.0
     assert mult.tolist() == [1, 2, 2, 2]
     assert np.allclose(merged[0], [2, 5, 5, 3])
+
+
+def test_rotation_factor_dense_grid_matches_mpmath():
+    """F and dF/dc within 1e-10 relative of mpmath over the whole range the fits reach."""
+    c = np.r_[-np.logspace(np.log10(50), -6, 40), 0.0, np.logspace(-8, 8, 120),
+              np.linspace(0.45, 0.55, 11)]
+    f, df = fitting.rotation_factor(c, derivative=True)
+    with mp.workdps(40):
+        ref = np.array([float(mp.hyp1f1(1, mp.mpf(5) / 2, -mp.mpf(x))) for x in c])
+        dref = np.array([float(-mp.mpf(2) / 5 * mp.hyp1f1(2, mp.mpf(7) / 2, -mp.mpf(x)))
+                         for x in c])
+    assert np.max(np.abs(f / ref - 1)) < 1e-10
+    assert np.max(np.abs(df / dref - 1)) < 1e-10
+
+
+@pytest.mark.parametrize("model,total", [("gaussian", False), ("rotation", False),
+                                         ("rotation", True)])
+def test_fused_normal_equations_equal_the_jacobian_products(model, total):
+    """_normal_sums gives J^T W J, J^T W r and the cost of model_curve's Jacobian."""
+    rng = np.random.default_rng(5)
+    n = 7
+    th = np.c_[rng.uniform(0.8, 1.2, n), rng.uniform(1e-6, 3e-5, n), rng.uniform(0, 2000, n)]
+    rad = np.full(n, R)
+    y = rng.normal(0.5, 0.3, (n, 64))
+    w = rng.uniform(0, 1e4, (n, 64))
+    p2 = P64**2
+    pmat = np.stack([np.ones_like(p2), p2, p2 * p2], axis=1)
+    cost, m, g = fitting._normal_sums(model, p2, pmat, y, w, th, rad, total, True)
+    f, jac = fitting.model_curve(model, P64, *th.T, rad, jacobian=True, total=total)
+    k = 3 if model == "rotation" else 2
+    r = y - f
+    assert np.allclose(cost, np.sum(w * r * r, axis=1), rtol=1e-12, atol=0)
+    for i in range(k):
+        assert np.allclose(g[:, i], np.sum(w * jac[i] * r, axis=1), rtol=1e-10,
+                           atol=1e-12 * np.max(np.abs(g[:, i])))
+        for j in range(k):
+            ref = np.sum(w * jac[i] * jac[j], axis=1)
+            assert np.allclose(m[:, i, j], ref, rtol=1e-11, atol=1e-13 * np.max(np.abs(ref)))
+
+
+def test_window_ordering_and_column_blocks_do_not_change_fits():
+    """Nested windows in a scrambled order, fitted together in small blocks, give each
+    curve's own full-grid fit (curves are independent; dropped columns only held zeros)."""
+    rng = np.random.default_rng(8)
+    n_vox, grid = 6, np.array([80.0, 150.0, 230.0, 318.0])
+    y0 = models.signal(P64, 0, 1e-5, R, np.linspace(300, 1500, n_vox)[:, None]).real
+    y0 = y0 + rng.normal(0, 0.01, y0.shape)
+    masks = np.abs(P64)[None, :] <= grid[:, None]
+    y = np.repeat(y0, len(grid), axis=0)
+    w = (np.full((n_vox, 1, 64), 1e4) * masks[None]).reshape(-1, 64)
+    perm = rng.permutation(len(y))
+    kw = dict(radius=R, free=(True, True, True), total=True, max_iter=80)
+    batch = fitting.fit_curves("rotation", P64, y[perm], w[perm], chunk=5, **kw)
+    for i, j in enumerate(perm):
+        one = fitting.fit_curves("rotation", P64, y[j:j + 1], w[j:j + 1], **kw)
+        err = one.errors[0]
+        assert np.all(np.abs(batch.params[i] - one.params[0]) <= 1e-9 * err)
+        assert np.allclose(batch.errors[i], err, rtol=1e-9)
+        assert batch.n_points[i] == one.n_points[0] and batch.ok[i] == one.ok[0]

@@ -78,3 +78,32 @@ def test_reference_agrees_with_vectorised_path(model, free, truth):
                            atol=1e-6 * np.abs(ref["errors"][:, k]).max())
         assert np.allclose(vec.errors[:, k], ref["errors"][:, k], rtol=1e-4)
     assert np.allclose(vec.chi2, ref["chi2"], rtol=1e-8)
+
+
+@pytest.mark.parametrize("free,truth", [((True, False, True), (1.0, 0.0, 900.0)),
+                                        ((True, True, True), (1.0, 1.5e-5, 1200.0))])
+def test_rotation_fits_agree_with_lmfit_at_tight_tolerance(free, truth):
+    """Rotation-only and joint fits (the T-parametrised one included) against per-voxel
+    lmfit, both converged tightly: the same minimum to 1e-5 standard errors, and never a
+    worse chi-square. (lmfit's MINPACK stops ~3e-6 standard errors from the minimum: a
+    chi-square change of 1e-11 in 64, near float64 resolution of the cost; the vectorised
+    fit is the closer one, its chi-square the lower.)"""
+    rng = np.random.default_rng(23)
+    n, sigma = 10, 0.005
+    a, v, w = truth
+    y = a * models.signal(P64, 0, v, R, w).real + rng.normal(0, sigma, (n, 64))
+    weights = np.full(y.shape, sigma**-2)
+    ref = reference_fit("rotation", P64, y, weights, radius=R, free=free,
+                        fit_kws={"xtol": 1e-15, "ftol": 1e-15, "gtol": 1e-15})
+    for total in ((False, True) if free[1] else (False,)):
+        vec = fitting.fit_curves("rotation", P64, y, weights, radius=R, free=free,
+                                 fixed=(1, 0, 0), tol=1e-7, max_iter=400, total=total)
+        par = vec.params.copy()
+        if total:
+            par[:, 1] -= 0.4 * R**2 * par[:, 2]
+        for k in np.flatnonzero(free):
+            assert np.all(np.abs(par[:, k] - ref["params"][:, k]) <= 1e-5 * ref["errors"][:, k])
+        if not total:
+            assert np.allclose(vec.errors[:, free], ref["errors"][:, free], rtol=1e-4)
+        assert np.allclose(vec.chi2, ref["chi2"], rtol=1e-9)
+        assert np.all(vec.chi2 <= ref["chi2"] * (1 + 1e-14))
