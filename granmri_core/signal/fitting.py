@@ -61,6 +61,9 @@ def _g_terms(c_max: float) -> int:
     return n
 
 
+_G_TERMS = _g_terms(_SERIES_LIMIT)
+
+
 # --------------------------------------------------------------------------- models
 def rotation_factor(c, derivative: bool = False):
     """Isotropic rotational factor F(c) = 1F1(1; 5/2; -c) and optionally dF/dc.
@@ -86,7 +89,7 @@ def rotation_factor(c, derivative: bool = False):
     dF/dc = 3 (H - F) / (2c) (Kummer's contiguous relations; no cancellation at
     large c, where F ~ 3/(2c) and H ~ 1/(2c)). For |c| < 0.5 both come from one
     Taylor series of G = (1 - F)/c: F = 1 - cG, dF/dc = 3G/2 - F, with only as many
-    terms as the largest |c| needs. Relative error ~1e-15 against mpmath
+    terms as |c| = 0.5 needs. Relative error ~1e-15 against mpmath
     (tests/signal/test_fitting.py).
     """
     c = np.maximum(np.asarray(c, dtype=np.float64), _C_MIN)
@@ -118,7 +121,9 @@ def _rot_series(c, derivative):
     """F (and dF/dc) from the Taylor series of G = (1 - F)/c, |c| < 0.5 (new arrays)."""
     if c.size == 0:
         return (c.copy(), c.copy()) if derivative else c.copy()
-    n = _g_terms(float(np.max(np.abs(c))))
+    # A fixed term count (the one |c| = 0.5 needs): a curve's values must not depend on
+    # which other curves share its block (the fits are compared across block layouts).
+    n = _G_TERMS
     g = np.full_like(c, _G_COEFFS[n - 1])
     for m in range(n - 2, -1, -1):          # Horner, in place
         g *= c

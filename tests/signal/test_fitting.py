@@ -209,7 +209,7 @@ def test_merge_p_sorts_and_averages_duplicates():
 def test_rotation_factor_dense_grid_matches_mpmath():
     """F and dF/dc within 1e-10 relative of mpmath over the whole range the fits reach."""
     c = np.r_[-np.logspace(np.log10(50), -6, 40), 0.0, np.logspace(-8, 8, 120),
-              np.linspace(0.45, 0.55, 11)]
+              np.linspace(-4.05, 4.05, 163)]
     f, df = fitting.rotation_factor(c, derivative=True)
     with mp.workdps(40):
         ref = np.array([float(mp.hyp1f1(1, mp.mpf(5) / 2, -mp.mpf(x))) for x in c])
