@@ -65,6 +65,24 @@ def face_nodes(n_nodes) -> np.ndarray:
     return ladder[np.minimum(np.searchsorted(ladder, n_nodes), ladder.size - 1)]
 
 
+# Largest rows x inner x columns of one matrix product. OpenBLAS hands bigger products
+# to all its threads, which on a machine whose cores are busy (the simulations run next
+# to DEM jobs) costs more in waiting than it saves; row blocks below this size stay on
+# the calling thread and give the same dot products.
+_GEMM_BLOCK = 200_000
+
+
+def _matmul_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` for 2-D ``a`` (rows, K) and ``b`` (K, N), in single-threaded row blocks."""
+    step = max(1, _GEMM_BLOCK // max(1, a.shape[1] * b.shape[1]))
+    if a.shape[0] <= step:
+        return a @ b
+    out = np.empty((a.shape[0], b.shape[1]), dtype=np.result_type(a, b))
+    for lo in range(0, a.shape[0], step):
+        np.matmul(a[lo:lo + step], b, out=out[lo:lo + step])
+    return out
+
+
 # --------------------------------------------------------------------------- requests
 def _requests(faces: np.ndarray):
     """Terms of D ∩ bar - D as (coefficient, row, kind, parameters), all distances >= 0.
@@ -152,7 +170,7 @@ def _psi_weights(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int) -> np.nd
     inner = np.abs(lim) < 1.0
     if inner.any():
         s_lim = np.arcsin(lim[inner]) * (2.0 / math.pi)
-        q[inner] = _legendre_integrals(s_lim, n_nodes).T @ _rule(n_nodes)[2]
+        q[inner] = _matmul_rows(_legendre_integrals(s_lim, n_nodes).T, _rule(n_nodes)[2])
     return q[:, 1:] - q[:, :-1]
 
 
