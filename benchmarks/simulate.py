@@ -19,13 +19,19 @@ The paper bar's x/z faces (the one approximate part of the exact method) are
 measured on a Couette scene: exact against 20000 satellites, with the satellites'
 own Monte Carlo spread (two seeds) removed, and the annulus ROI as a control.
 
-Run alone with ``python -m benchmarks.simulate [--quick]``.
+The exact faces are also timed against a baseline tree (default ``main``, see
+:func:`benchmarks.processing.baseline_tree`) in the same run, on the same 30-sample Couette
+scene, with wall and CPU time and the largest difference of the signals.
+
+Run alone with ``python -m benchmarks.simulate [--quick] [--baseline REF]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
+import tempfile
 import time
 
 import numpy as np
@@ -36,7 +42,7 @@ from granmri_core.simulation.simulate import simulate
 
 from ._common import best_time, fmt, markdown_table, pyplot, save_figure
 
-__all__ = ["run", "shear_scene", "couette_scene"]
+__all__ = ["run", "shear_scene", "couette_scene", "face_timings"]
 
 RADIUS = 0.22e-3
 N_SAMPLES, N_PARTICLES = 30, 1000
@@ -157,6 +163,60 @@ def _face_rows(quick: bool):
     return out
 
 
+def face_timings(path: str, quick: int = 0) -> None:
+    """Time the paper ROI with exact faces on the Couette scene; save times and signals.
+
+    Importable by a subprocess of another tree (:func:`benchmarks.processing.run_in_tree`).
+    """
+    full = couette_scene(3 if quick else N_SAMPLES, N_PARTICLES, seed=2)
+    wall = cpu = math.inf
+    sig = None
+    for _ in range(2):
+        t0, c0 = time.perf_counter(), time.process_time()
+        sig = simulate(full, case="all", roi="paper", faces="exact")
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    np.savez(path, wall=wall, cpu=cpu, n_sample=full.n_sample,
+             **{f"signal_{c}": sig[c].signal for c in sig})
+
+
+def _face_baseline(quick: bool, baseline: str | None) -> dict:
+    """Exact faces of this tree against ``baseline``'s, timed in the same run."""
+    from .processing import baseline_tree, run_in_tree
+
+    with tempfile.TemporaryDirectory() as tmp:
+        new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
+        tree = baseline_tree(baseline) if baseline else None
+        if tree is not None:
+            run_in_tree(tree, "benchmarks.simulate.face_timings", old_path, int(quick))
+        face_timings(new_path, int(quick))
+        new = dict(np.load(new_path))
+        old = dict(np.load(old_path)) if tree is not None else None
+    out = {"baseline": baseline if old is not None else None, "new": new, "old": old,
+           "scale": N_SAMPLES / float(new["n_sample"])}
+    if old is not None:
+        keys = [k for k in new if k.startswith("signal_")]
+        out["diff"] = max(float(np.max(np.abs(new[k] - old[k])) / np.max(np.abs(old[k])))
+                          for k in keys)
+    return out
+
+
+def _face_baseline_table(fb: dict) -> str:
+    rows = []
+    for label, src in ((f"baseline `{fb['baseline']}`", fb["old"]), ("this tree", fb["new"])):
+        if src is None:
+            continue
+        wall, cpu = float(src["wall"]) * fb["scale"], float(src["cpu"]) * fb["scale"]
+        rows.append([label, fmt(wall), fmt(cpu),
+                     "yes" if wall <= FACE_TARGET else "no"])
+    table = markdown_table(["paper ROI, exact faces, 30 x 1000 Couette scene", "wall (s)",
+                            "CPU (s)", f"<= {FACE_TARGET:g} s (wall)"], rows, align="lrrc")
+    if "diff" in fb:
+        table += (f"\n\nLargest |ΔS| against the baseline, relative to its largest |S|: "
+                  f"{fmt(fb['diff'])}.")
+    return table
+
+
 def _plot(sat_rows, exact_err, bias, exact_time):
     plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
@@ -181,8 +241,11 @@ def _plot(sat_rows, exact_err, bias, exact_time):
     return save_figure(fig, "simulate.png")
 
 
-def run(quick: bool = False) -> str:
-    """Measure, print the tables, write ``results/simulate.png``; return a Markdown section."""
+def run(quick: bool = False, baseline: str | None = "main") -> str:
+    """Measure, print the tables, write ``results/simulate.png``; return a Markdown section.
+
+    ``baseline``: git revision whose exact faces are timed in the same run (None: skip).
+    """
     n_s = 3 if quick else N_SAMPLES
     traj = shear_scene(n_s)
     ref = simulate(traj, case="all", quad_tol=1e-14)
@@ -229,9 +292,12 @@ def run(quick: bool = False) -> str:
                      f"{t_volume:.2f} s with error "
                      f"{fmt(by[('paper', 'volume')]['excess_full'])} on the 30-sample scene")
     image = _plot(sat_rows, exact_err, bias, exact_time)
+    face_base = _face_baseline_table(_face_baseline(quick, baseline))
     print(table)
     print()
     print(face_table)
+    print()
+    print(face_base)
     print()
     print(verdict)
     print(verdict_faces)
@@ -266,6 +332,11 @@ def run(quick: bool = False) -> str:
         "",
         verdict_faces + ".",
         "",
+        "Exact faces against the baseline tree, timed in the same run (best of 2; in quick "
+        "mode measured on 3 samples and scaled):",
+        "",
+        face_base,
+        "",
         f"![error against N and time]({image})",
         "",
     ])
@@ -274,4 +345,7 @@ def run(quick: bool = False) -> str:
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(prog="python -m benchmarks.simulate")
     parser.add_argument("--quick", action="store_true")
-    run(parser.parse_args().quick)
+    parser.add_argument("--baseline", default="main",
+                        help="git revision timed alongside for the exact faces ('' to skip)")
+    args = parser.parse_args()
+    run(args.quick, baseline=args.baseline or None)
