@@ -148,7 +148,8 @@ def rotation_timings(path: str, quick: int = 0) -> None:
     out = {}
     for name, kw in (("joint", dict(free=(True, True, True), total=True, max_iter=80)),
                      ("rotation", dict(free=(True, False, True)))):
-        fit = lambda kw=kw: fitting.fit_curves("rotation", P64, y, w, radius=ROT_RADIUS, **kw)
+        def fit(kw=kw):
+            return fitting.fit_curves("rotation", P64, y, w, radius=ROT_RADIUS, **kw)
         wall, cpu, res = _best_wall_cpu(fit, repeat)
         out.update({f"fit_{name}_wall": wall / n, f"fit_{name}_cpu": cpu / n,
                     f"fit_{name}_params": res.params, f"fit_{name}_errors": res.errors,
