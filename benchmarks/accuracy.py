@@ -231,7 +231,7 @@ def _kurt_rows(het):
             z = (est[fin] - truth) / err[fin]
             rows.append([f"{sd:g}", f"{snr:g}", f"{truth:.2f}", f"{np.median(est[fin]):.2f}",
                          f"{np.median(err[fin]):.2f}", f"{np.mean(z):+.2f}", f"{np.std(z):.2f}",
-                         f"{100 * np.mean(k['order'][sel] == 2):.0f} %"])
+                         f"{100 * np.mean(k['order'][sel] >= 2):.0f} %"])
     return rows
 
 
@@ -381,7 +381,7 @@ def run(quick: bool = False) -> str:
          "NaN", "⟨u²⟩ bias", "ok / ok if homog.", "voxels/s"], rows, align="lllrrrrrrrrr")
     kurt_table = markdown_table(
         ["log-sd", "S0/σ", "true excess kurtosis", "median recovered", "median error", "z mean",
-         "z sd", "order 2 chosen"], _kurt_rows(het), align="llrrrrrr")
+         "z sd", "order ≥ 2 chosen"], _kurt_rows(het), align="llrrrrrr")
     omega_table = markdown_table(
         ["scene", "signal", "route", "⟨ω²⟩ vs rotation-only κ₂/(0.4R²)", "⟨ω²⟩ vs DEM average",
          "ok"], dem["omega"], align="llllll")

@@ -54,6 +54,13 @@ AITKEN_MAX_RATIO = 0.6
 OWN_SHIFT_SIGMA = 2.0
 #: Default half-width (voxels) of the neighbourhood whose mean shift estimates the truncation.
 DEFAULT_POOL = 4
+#: Fraction of the neighbourhood mean shift's own noise variance taken off its square in the
+#: truncation error: none. The noise part pays for the choice of the (order, window) whose
+#: shift happened to be small. Measured: removing 25 % of it narrows the Gaussian-data error
+#: bars from +6...+24 % to +4...+16 % over the Gaussian model's, but Gaussian voxels with unlike
+#: neighbours then under-cover (z sd 1.07 -> 1.14, 300 voxels) and lognormal ones reach z sd
+#: 1.21 with 2.5 % of |z| > 4 (1.09 and 1.1 % without).
+POOL_NOISE_REMOVED = 0.0
 
 
 @dataclass(frozen=True)
@@ -198,9 +205,10 @@ def _select(fits, n_sigma, rel_tol, fixed_index, pool):
             var_d = np.maximum(en**2 - e**2, 0.0)
             passed = np.abs(d) <= n_sigma * np.sqrt(var_d) + rel_tol * np.abs(k)
             if pool:
-                d_bar, _ = _pooled(np.where(testable, d, np.nan), var_d, pool)
+                d_bar, v_bar = _pooled(np.where(testable, d, np.nan), var_d, pool)
                 own = np.maximum(d**2 - OWN_SHIFT_SIGMA**2 * var_d, 0.0)
-                t2 = np.where(testable, np.fmax(np.where(np.isfinite(d_bar), d_bar**2, d**2),
+                sys2 = np.maximum(d_bar**2 - POOL_NOISE_REMOVED * v_bar, 0.0)
+                t2 = np.where(testable, np.fmax(np.where(np.isfinite(d_bar), sys2, d**2),
                                                 own), 0.0)
             else:
                 t2 = np.where(testable, d**2, 0.0)
