@@ -48,6 +48,7 @@ __all__ = [
     "voxel_summary",
     "scan_element",
     "profile_data",
+    "table_routes",
     "profile_element",
     "layer_label",
     "LINE_ROLES",
@@ -55,6 +56,7 @@ __all__ = [
     "figure_html",
     "signature",
     "VoxelPanels",
+    "ProfilePanels",
 ]
 
 DIMS = {
@@ -197,21 +199,32 @@ def scan_element(s: dict | None) -> hv.Overlay:
 
 
 def profile_data(table, names: list[str], column: str, err: str | None,
-                 shown: str | None = None, log_y: bool = False) -> dict:
+                 shown: str | None = None, log_y: bool = False, routes=None,
+                 columns=None) -> dict:
     """One profile panel's data (:func:`app.plotdata.profile_panel`) and its ``title``.
 
     The <omega^2> panel's title names the route that produced the shown data
     set's values (:func:`app.plotdata.omega_title`).
     """
-    out = plotdata.profile_panel(table, names, column, err, log_y and column in LOG_COLUMNS)
+    out = plotdata.profile_panel(table, names, column, err, log_y and column in LOG_COLUMNS,
+                                 columns=columns)
     titles = {c: t for c, _, t in PROFILE_PANELS}
     out["title"] = (plotdata.omega_title(table, shown) if column == PROFILE_PANELS[OMEGA_PANEL][0]
                     else titles.get(column, column))
-    routes = table.drop_duplicates("dataset").set_index("dataset")["route"] \
-        if len(table) else {}
+    if routes is None:
+        routes = table_routes(table)
     for layer in out["layers"]:
-        layer["route"] = str(routes.get(layer["name"], "")) if len(table) else ""
+        layer["route"] = str(routes.get(layer["name"], ""))
     return out
+
+
+def table_routes(table) -> dict[str, str]:
+    """Data set -> how its <omega^2> was obtained (the table's ``route``), for
+    :func:`profile_data` (computed once per table when several panels are made)."""
+    if not len(table):
+        return {}
+    first = table.drop_duplicates("dataset")
+    return dict(zip(first["dataset"], first["route"].astype(str), strict=True))
 
 
 def profile_element(data: dict | None, roles: dict[str, str], panel: int,
@@ -266,7 +279,7 @@ def _profile_layers(d: dict, role: str, color: str, ydim, has_err: bool) -> list
     label = layer_label(name, role, d.get("definition", ""))
     n = len(x)
     tag = np.full(n, name, dtype=object)  # the data set, for hover and tests
-    text = np.array([_pm(a, b) if has_err else f"{a:.4g}" for a, b in zip(y, e, strict=True)],
+    text = np.array(_value_texts(y, e, has_err),
                     dtype=object)
     flag = np.asarray(d["flag"], dtype=object)
     route = np.full(n, d.get("route", ""), dtype=object)
@@ -511,6 +524,11 @@ class VoxelPanels:
         return self.signal, self.phase, self.scan
 
 
+def _value_texts(y, e, has_err: bool) -> list[str]:
+    """Hover texts ``value ± error`` (or the value alone) of a profile layer."""
+    return [_pm(a, b) if has_err else f"{a:.4g}" for a, b in zip(y, e, strict=True)]
+
+
 def _xy(x, y) -> dict:
     x, y = plottable(x, y)
     return {"x": x, "y": y}
@@ -538,3 +556,182 @@ def signature(obj) -> str:
 
     feed(obj)
     return digest.hexdigest()
+
+
+#: Legend of a live profile panel: below the plot frame, never over the data (the
+#: near-wall points sit in every corner of these panels), two entries a row.
+_LEGEND_STYLE = dict(click_policy="mute", label_text_font_size="7.5pt", spacing=0, padding=2,
+                     glyph_height=12, glyph_width=16, label_height=12, ncols=2, margin=2,
+                     orientation="horizontal", border_line_alpha=0.0)
+#: Height of a live profile panel, px: the 290 px of the other plots plus its legend rows.
+_PROFILE_HEIGHT = 290
+_LEGEND_ROW_PX = 15
+
+
+class ProfilePanels:
+    """The profile panels of the live page as Bokeh figures updated in place.
+
+    The same layers, colours, labels, flags and ranges as :func:`profile_element`
+    (which the exports keep using), but a new fit only replaces the data of the
+    ``ColumnDataSource`` objects of the data sets whose values changed, the panel's y
+    range and title: no HoloViews element is rebuilt or re-ranged on the server, and
+    the browser receives only what changed. A HoloViews update of the five overlays
+    (about twenty layers each on the first page) took 0.5-3 s of the server per
+    window or model change.
+
+    The figures are made anew only when their structure changes: the drawn data sets
+    (with their roles) or the log-y switch (a Bokeh axis cannot change its scale in
+    place). :meth:`update` says which happened.
+
+    Column names follow the exports' and HoloViews' (the browser tests read them):
+    the main glyph's source has ``position_mm`` and the panel's column, the error
+    bars' ``position_mm``, the column (low end), ``position_end_mm`` and ``value_end``.
+    """
+
+    def __init__(self):
+        self.figures: list = [None] * len(PROFILE_PANELS)
+        self._key = None
+        #: per panel: data set name -> (signature, [sources])
+        self._layers: list[dict] = [{} for _ in PROFILE_PANELS]
+        self._ranges: list = [None] * len(PROFILE_PANELS)
+
+    @property
+    def key(self):
+        """The structure the figures were made for: (inventory, log_y)."""
+        return self._key
+
+    def update(self, data: list[dict], roles: dict[str, str], log_y: bool) -> bool:
+        """Show ``data`` (one :func:`profile_data` dict per panel); returns True if the
+        figures were made anew (the caller then gives them to the page)."""
+        key = (tuple(roles.items()), bool(log_y))
+        rebuilt = key != self._key
+        if rebuilt:
+            self._key = key
+            colors = dataset_colors(list(roles), roles)
+            for k, panel in enumerate(data):
+                self.figures[k] = self._figure(k, panel, roles, colors, log_y)
+        for k, panel in enumerate(data):
+            self._fill(k, panel, roles)
+        return rebuilt
+
+    # ------------------------------------------------------------------ building
+    def _figure(self, k: int, panel: dict, roles: dict, colors: dict, log_y: bool):
+        from bokeh.models import HoverTool, Legend, LegendItem, Range1d
+        from bokeh.plotting import figure
+
+        col, err, title = PROFILE_PANELS[k]
+        ydim = DIMS[col]
+        n_items = len(panel["layers"])
+        rows = max(1, math.ceil(n_items / 2))
+        self._ranges[k] = Range1d(0.0, 1.0)
+        fig = figure(title=panel.get("title", title), sizing_mode="stretch_width", min_width=300,
+                     height=_PROFILE_HEIGHT + rows * _LEGEND_ROW_PX, toolbar_location="right",
+                     tools="pan,wheel_zoom,box_zoom,reset,save",
+                     y_axis_type="log" if panel.get("log_y") else "linear",
+                     y_range=self._ranges[k],
+                     x_axis_label=f"{DIMS['position_mm'].label} (mm)",
+                     y_axis_label=f"{ydim.label} ({ydim.unit})")
+        fig.title.text_font_size = "11pt"
+        items, layers = [], {}
+        for d in panel["layers"]:
+            name = d["name"]
+            role = roles.get(name, "")
+            color = colors.get(name, "#7f7f7f")
+            label = layer_label(name, role, d.get("definition", ""))
+            renderers, sources = self._layer(fig, d, col, role, color, ydim, err is not None)
+            items.append(LegendItem(label=label, renderers=renderers))
+            layers[name] = (signature(d), sources)
+            hover = [("data set", "@dataset"), (ydim.pprint_label, "@value_text"),
+                     ("flag", "@flag"), ("position (mm)", "@position_mm{0.000}")]
+            if role not in LINE_ROLES and col != "p_max_s_per_m":
+                hover.append(("fit window p_max (s/m)", "@window_s_per_m{0.0}"))
+            if col.startswith("omega_"):
+                hover.append(("⟨ω²⟩ route", "@route"))
+            fig.add_tools(HoverTool(renderers=[renderers[0]], tooltips=hover))
+            if len(renderers) > 2:
+                fig.add_tools(HoverTool(renderers=[renderers[2]], tooltips=hover[:3]))
+        self._layers[k] = layers
+        if items:
+            fig.add_layout(Legend(items=items, **_LEGEND_STYLE), "below")
+        return fig
+
+    @staticmethod
+    def _layer(fig, d: dict, col: str, role: str, color: str, ydim, has_err: bool):
+        from bokeh.models import ColumnDataSource
+
+        main = ColumnDataSource(ProfilePanels._main_data(d, col, color, has_err))
+        bars = ColumnDataSource(ProfilePanels._bar_data(d, col, color))
+        if role in LINE_ROLES:
+            r_main = fig.line("position_mm", col, source=main, color=color, line_width=2,
+                              line_dash=LINE_ROLES[role], muted_alpha=0.05)
+        else:
+            r_main = fig.scatter("position_mm", col, source=main, size=5,
+                                 line_color="marker_line", fill_color="marker_fill",
+                                 muted_alpha=0.05)
+        r_bars = fig.segment("position_mm", col, "position_end_mm", "value_end", source=bars,
+                             color="bar_color", alpha=0.6, muted_alpha=0.05)
+        if role not in LINE_ROLES:
+            return [r_main, r_bars], [main, bars]
+        marks = ColumnDataSource(ProfilePanels._flagged_data(d, has_err))
+        r_marks = fig.scatter("position_mm", "flagged_value", source=marks, size=5,
+                              fill_color=_HOLLOW, line_color=FLAGGED_COLOR, muted_alpha=0.05)
+        return [r_main, r_bars, r_marks], [main, bars, marks]
+
+    # ------------------------------------------------------------------ data
+    @staticmethod
+    def _main_data(d: dict, col: str, color: str, has_err: bool) -> dict:
+        x, y, e, ok = d["x"], d["y"], d["err"], np.asarray(d["ok"], dtype=bool)
+        n = len(x)
+        return {"position_mm": np.asarray(x, dtype=np.float64),
+                col: np.asarray(y, dtype=np.float64),
+                "dataset": [d["name"]] * n,
+                "value_text": _value_texts(y, e, has_err),
+                "flag": [str(f) for f in d["flag"]],
+                "route": [d.get("route", "")] * n,
+                "window_s_per_m": np.asarray(d.get("p_max", np.full(n, np.nan)),
+                                             dtype=np.float64),
+                "marker_line": [color if g else FLAGGED_COLOR for g in ok],
+                "marker_fill": [color if g else _HOLLOW for g in ok]}
+
+    @staticmethod
+    def _bar_data(d: dict, col: str, color: str) -> dict:
+        x, y, e = (np.asarray(d[k], dtype=np.float64) for k in ("x", "y", "err"))
+        ok = np.asarray(d["ok"], dtype=bool)
+        return {"position_mm": x, col: y - e, "position_end_mm": x, "value_end": y + e,
+                "bar_color": [color if g else FLAGGED_COLOR for g in ok]}
+
+    @staticmethod
+    def _flagged_data(d: dict, has_err: bool) -> dict:
+        bad = ~np.asarray(d["ok"], dtype=bool)
+        x, y, e = (np.asarray(d[k], dtype=np.float64)[bad] for k in ("x", "y", "err"))
+        flag = np.asarray(d["flag"], dtype=object)[bad]
+        return {"position_mm": x, "flagged_value": y, "dataset": [d["name"]] * len(x),
+                "value_text": _value_texts(y, e, has_err),
+                "flag": [str(f) for f in flag]}
+
+    def _fill(self, k: int, panel: dict, roles: dict) -> None:
+        """Replace the data of the layers that changed; y range and title in place."""
+        col, err, _ = PROFILE_PANELS[k]
+        fig, layers = self.figures[k], self._layers[k]
+        colors = dataset_colors(list(roles), roles)
+        for d in panel["layers"]:
+            known = layers.get(d["name"])
+            if known is None:
+                continue
+            sig = signature(d)
+            if sig == known[0]:
+                continue  # unchanged: nothing is sent
+            sources = known[1]
+            color = colors.get(d["name"], "#7f7f7f")
+            sources[0].data = self._main_data(d, col, color, err is not None)
+            sources[1].data = self._bar_data(d, col, color)
+            if len(sources) > 2:
+                sources[2].data = self._flagged_data(d, err is not None)
+            layers[d["name"]] = (sig, sources)
+        lo, hi = panel.get("y_range") or ((1.0, 10.0) if panel.get("log_y") else (0.0, 1.0))
+        rng = self._ranges[k]
+        if (rng.start, rng.end) != (float(lo), float(hi)):
+            rng.update(start=float(lo), end=float(hi))
+        title = panel.get("title", PROFILE_PANELS[k][2])
+        if fig.title.text != title:
+            fig.title.text = title

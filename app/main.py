@@ -58,6 +58,8 @@ class Dashboard(pn.viewable.Viewer):
     def __init__(self, **params):
         super().__init__(**params)
         s = self.store
+        # a settings change, its fit and every panel it touches leave in one message
+        s.batch = lambda: pn.io.hold(freeze=True)
         self.data = DataControls(store=s)
         self.fit = FitControls(store=s)
         self.export = ExportControls(store=s)

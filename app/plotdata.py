@@ -8,6 +8,7 @@ them. Units: mm, mm/s, mm^2/s^2, rad^2/s^2, s/m, rad.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Mapping
@@ -252,7 +253,7 @@ def scan_data(ds: DataSet, prof, voxel: int,
 
 
 def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
-                  radius_m: Callable[[str], float]) -> pd.DataFrame:
+                  radius_m: Callable[[str], float], cache: dict | None = None) -> pd.DataFrame:
     """Every profile to overlay, long format, CSV units.
 
     Parameters
@@ -273,61 +274,83 @@ def profile_table(datasets: Mapping[str, DataSet], results: Mapping[str, Any],
         (how its <omega^2> was obtained, :func:`route_label`; "" without one). A
         case-2 (rotation only) signal's apparent variance is all rotational, so its
         <omega^2> column is V / (0.4 R^2) (Eq. 14) with its own radius.
+    cache : dict, optional
+        Kept between calls by the caller: each data set's rows are made once per data
+        set, fit and radius (a change of one data set's settings rebuilds its rows only).
     """
     parts = []
     for name, ds in datasets.items():
-        settings = {}
-        if ds.kind == "signal" and name in results:
-            frame = results[name].to_dataframe()
-            settings = results[name].settings
-        elif ds.kind == "profile":
-            frame = ds.frame
-        else:
+        result = results.get(name) if ds.kind == "signal" else None
+        if ds.kind == "signal" and result is None or ds.kind not in ("signal", "profile"):
             continue
-        part = pd.DataFrame({c: (pd.to_numeric(frame[c], errors="coerce").to_numpy(
-            dtype=np.float64) if c in frame.columns else np.full(len(frame), np.nan))
-            for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
-        flags = (frame["flag"].fillna("ok").astype(str).to_numpy() if "flag" in frame.columns
-                 else np.full(len(frame), "ok"))
-        omega = part["omega_variance_rad2_per_s2"]
-        if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
-            scale = 0.4 * radius_m(name) ** 2
-            part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
-            part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
-                                                      * 1e-6 / scale)
-            route = _CASE2_ROUTE
-        elif ds.kind == "profile":
-            route = "" if omega.isna().all() else (
-                "DEM direct average" if ds.role == "DEM average" else "imported profile")
-        else:
-            route = route_label(settings.get("decomposition"), flags)
-        definition = ""
-        if ds.kind == "profile" and ds.role == "DEM average":
-            # like with like: the signals' variance is the apparent kappa_2 (translation,
-            # rotation and their cross term), so is the DEM's; its <u^2> is drawn beside it
-            k2, k2_err, definition = dem_kappa2(frame)
-            part["variance_mm2_per_s2"], part["variance_err_mm2_per_s2"] = k2, k2_err
-        part.insert(0, "role", ds.role)
-        part.insert(0, "dataset", name)
-        part["flag"] = flags
-        part["route"] = route
-        part["definition"] = definition
-        parts.append(part)
-        if ds.kind == "profile" and ds.role == "DEM average":
-            trans, trans_err, what = dem_translational(frame)
-            extra = pd.DataFrame({c: np.full(len(frame), np.nan)
-                                  for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
-            extra["position_mm"] = part["position_mm"].to_numpy()
-            extra["variance_mm2_per_s2"], extra["variance_err_mm2_per_s2"] = trans, trans_err
-            extra.insert(0, "role", DEM_TRANSLATIONAL)
-            extra.insert(0, "dataset", f"{name} translational")
-            extra["flag"], extra["route"], extra["definition"] = flags, "", what
-            parts.append(extra)
+        radius = radius_m(name) if ds.role == CASE_ROLES["rotation"] else None
+        key = (name, ds.version, ds.role, id(result), radius)
+        made = None if cache is None else cache.get(key)
+        if made is None or made[0] is not result:
+            made = (result, _dataset_rows(name, ds, result, radius_m))
+            if cache is not None:
+                cache[key] = made
+        parts.extend(made[1])
+    if cache is not None and len(cache) > 4 * max(len(datasets), 1) + 16:
+        live = {(n, d.version) for n, d in datasets.items()}
+        for key in [k for k in cache if (k[0], k[1]) not in live]:
+            del cache[key]
     if not parts:
         return pd.DataFrame({c: pd.Series(dtype=object if c in _TEXT_COLUMNS else np.float64)
                              for c in ("dataset", "role", *PROFILE_COLUMNS,
                                        *TABLE_EXTRA_COLUMNS, "flag", "route", "definition")})
     return pd.concat(parts, ignore_index=True)
+
+
+def _dataset_rows(name: str, ds: DataSet, result, radius_m) -> list[pd.DataFrame]:
+    """One data set's rows of :func:`profile_table` (two tables for a DEM average)."""
+    parts = []
+    settings = {}
+    if ds.kind == "signal":
+        frame = result.to_dataframe()
+        settings = result.settings
+    else:
+        frame = ds.frame
+    part = pd.DataFrame({c: (pd.to_numeric(frame[c], errors="coerce").to_numpy(
+        dtype=np.float64) if c in frame.columns else np.full(len(frame), np.nan))
+        for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
+    flags = (frame["flag"].fillna("ok").astype(str).to_numpy() if "flag" in frame.columns
+             else np.full(len(frame), "ok"))
+    omega = part["omega_variance_rad2_per_s2"]
+    if ds.role == CASE_ROLES["rotation"] and omega.isna().all():
+        scale = 0.4 * radius_m(name) ** 2
+        part["omega_variance_rad2_per_s2"] = part["variance_mm2_per_s2"] * 1e-6 / scale
+        part["omega_variance_err_rad2_per_s2"] = (part["variance_err_mm2_per_s2"]
+                                                  * 1e-6 / scale)
+        route = _CASE2_ROUTE
+    elif ds.kind == "profile":
+        route = "" if omega.isna().all() else (
+            "DEM direct average" if ds.role == "DEM average" else "imported profile")
+    else:
+        route = route_label(settings.get("decomposition"), flags)
+    definition = ""
+    if ds.kind == "profile" and ds.role == "DEM average":
+        # like with like: the signals' variance is the apparent kappa_2 (translation,
+        # rotation and their cross term), so is the DEM's; its <u^2> is drawn beside it
+        k2, k2_err, definition = dem_kappa2(frame)
+        part["variance_mm2_per_s2"], part["variance_err_mm2_per_s2"] = k2, k2_err
+    part.insert(0, "role", ds.role)
+    part.insert(0, "dataset", name)
+    part["flag"] = flags
+    part["route"] = route
+    part["definition"] = definition
+    parts.append(part)
+    if ds.kind == "profile" and ds.role == "DEM average":
+        trans, trans_err, what = dem_translational(frame)
+        extra = pd.DataFrame({c: np.full(len(frame), np.nan)
+                              for c in (*PROFILE_COLUMNS, *TABLE_EXTRA_COLUMNS)})
+        extra["position_mm"] = part["position_mm"].to_numpy()
+        extra["variance_mm2_per_s2"], extra["variance_err_mm2_per_s2"] = trans, trans_err
+        extra.insert(0, "role", DEM_TRANSLATIONAL)
+        extra.insert(0, "dataset", f"{name} translational")
+        extra["flag"], extra["route"], extra["definition"] = flags, "", what
+        parts.append(extra)
+    return parts
 
 
 _TEXT_COLUMNS = ("dataset", "role", "flag", "route", "definition")
@@ -476,8 +499,20 @@ def window_text(prof, auto_window: bool, voxel: int | None = None) -> str:
             "for every voxel (starting from this voxel's).")
 
 
+def table_columns(table: pd.DataFrame) -> dict[str, Any]:
+    """The columns of a :func:`profile_table` as numpy arrays and each data set's rows
+    (``"_rows"``), for :func:`profile_panel` (made once when several panels are)."""
+    out: dict[str, Any] = {"_rows": table.groupby("dataset", sort=False).indices
+                           if len(table) else {}}
+    for name in table.columns:
+        out[name] = table[name].to_numpy(dtype=object if name in _TEXT_COLUMNS
+                                         else np.float64)
+    return out
+
+
 def profile_panel(table: pd.DataFrame, names: list[str], column: str,
-                  err: str | None, log_y: bool = False) -> dict[str, Any]:
+                  err: str | None, log_y: bool = False,
+                  columns: dict[str, Any] | None = None) -> dict[str, Any]:
     """What one profile panel draws: per data set its finite rows, trust marks, the range.
 
     Parameters
@@ -491,6 +526,8 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
     log_y : bool
         Logarithmic y axis: rows whose value is not positive are left out (they
         cannot be drawn), and the range is padded by a factor.
+    columns : dict, optional
+        :func:`table_columns` of ``table`` (default: made here).
 
     Returns
     -------
@@ -509,26 +546,37 @@ def profile_panel(table: pd.DataFrame, names: list[str], column: str,
         beyond Tukey's far-out fences (3 interquartile ranges) are left out too.
     """
     layers, kept, every = [], [], []
+    # rows of each data set (one pandas pass, then numpy: this runs on every change)
+    columns = table_columns(table) if columns is None else columns
+    rows = columns["_rows"]
+    n_rows = len(table)
+
+    def col_of(name, default=None, dtype=np.float64):
+        if name is not None and name in columns:
+            return columns[name]
+        return None if default is None else np.full(n_rows, default, dtype=dtype)
+
+    pos_all, y_all = col_of("position_mm"), col_of(column)
+    e_all = col_of(err, 0.0)
+    flag_all = col_of("flag", "ok", dtype=object)
+    window_all = col_of("p_max_s_per_m", np.nan)
+    role_all = col_of("role", "", dtype=object)
+    definition_all = col_of("definition", "", dtype=object)
     for name in names:
-        part = table[table["dataset"] == name]
-        role = str(part["role"].iloc[0]) if "role" in part.columns and len(part) else ""
+        idx = rows.get(name, np.array([], dtype=np.intp))
+        role = str(role_all[idx[0]]) if len(idx) else ""
         if role == DEM_TRANSLATIONAL and column != "variance_mm2_per_s2":
             continue
-        e = part[err] if err is not None and err in part.columns else np.zeros(len(part))
-        flag = part["flag"].to_numpy(dtype=object) if "flag" in part.columns \
-            else np.full(len(part), "ok", dtype=object)
-        window = part["p_max_s_per_m"] if "p_max_s_per_m" in part.columns \
-            else np.full(len(part), np.nan)
-        x, y, e, flag, window = plottable(part["position_mm"], part[column], error_bars(e),
-                                        flag, np.asarray(window, dtype=np.float64))
+        x, y, e, flag, window = plottable(pos_all[idx], y_all[idx], error_bars(e_all[idx]),
+                                        flag_all[idx], window_all[idx])
         flag = panel_flags(flag, column, y, e, role)
         if log_y:
             pos = y > 0
             x, y, e, flag, window = x[pos], y[pos], e[pos], flag[pos], window[pos]
-        ok = np.array([trusted(f, column) for f in flag], dtype=bool)
+        ok = np.array([trusted(str(f), column) for f in flag], dtype=bool)
         definition = ""
-        if column == "variance_mm2_per_s2" and "definition" in part.columns and len(part):
-            definition = str(part["definition"].iloc[0])
+        if column == "variance_mm2_per_s2" and len(idx):
+            definition = str(definition_all[idx[0]])
         layers.append({"name": name, "x": x, "y": y, "err": e, "flag": flag.astype(str),
                        "ok": ok, "p_max": window, "definition": definition})
         good = ok & _determined(y, e, ok)
@@ -582,6 +630,7 @@ def _has_flag(flag: str, name: str) -> bool:
     return name in str(flag).split(";")
 
 
+@functools.lru_cache(maxsize=4096)  # a few distinct flag strings, met on every update
 def trusted(flag: str, column: str) -> bool:
     """Whether a voxel with these flags is drawn as trusted in the panel of ``column``.
 

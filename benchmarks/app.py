@@ -14,6 +14,11 @@ Browser-side drawing is not included (it runs in parallel on the client).
 Every timed change uses settings not seen before (the store caches fits), except the
 "revisit" row, which returns to cached settings. The target is 150 ms per change.
 
+The browser table (:func:`browser_latency`, headless Debian chromium through playwright)
+measures a window and a model change on the first page from the widget to the last
+data-source update the page receives (target 300 ms), against the page with the profile
+panels of before (HoloViews DynamicMaps, :class:`_HoloViewsProfiles`) in the same run.
+
 Run alone with ``python -m benchmarks.app [--quick]``.
 """
 
@@ -245,6 +250,205 @@ def _voxel_rows(n: int):
     return rows
 
 
+# --------------------------------------------------------------------------- in the browser
+#: Window / model change, widget to the last data-source update in the browser (issue 16).
+BROWSER_TARGET_S = 0.300
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run",
+                 "--disable-quic"]
+
+#: JS: record the time of every data-source change the server sends (a source's data, a
+#: renderer's or a pane's model swapped in) and of the user's last key / pointer release.
+_RECORD = """
+() => {
+  window.__changes = [];
+  const watched = new Set(["data", "data_source", "renderers", "object", "objects",
+                           "children"]);
+  for (const doc of window.Bokeh.documents) {
+    doc.on_change((ev) => {
+      const events = ev.events ?? [ev];  // a batch of events or one
+      for (const e of events) {
+        const kind = e.constructor?.name ?? "";
+        const model = e.model?.type ?? "";
+        if (model === "ColumnDataSource" || kind.startsWith("Column")
+            || watched.has(e.attr)) {
+          window.__changes.push(performance.now());
+          return;
+        }
+      }
+    }, true);
+  }
+  const mark = () => { window.__start = performance.now(); };
+  document.addEventListener("keydown", (e) => { if (e.key === "Enter") mark(); }, true);
+  document.addEventListener("pointerup", mark, true);
+  return 0;
+}
+"""
+
+#: JS: ms from the user's action to the last recorded change, once none came for a while.
+_SETTLED = """
+(quiet) => {
+  const c = window.__changes.filter(t => t >= window.__start);
+  if (!c.length) return null;
+  const last = c[c.length - 1];
+  return performance.now() - last > quiet ? last - window.__start : null;
+}
+"""
+
+
+class _HoloViewsProfiles:
+    """Before: the profile panels as HoloViews DynamicMaps re-rendered on every change (the
+    page's code until the Bokeh sources were updated in place), kept as the baseline."""
+
+    @staticmethod
+    def install(plots) -> None:
+        import types
+
+        import panel as pn
+
+        from granmri_app.elements import profile_element
+        from granmri_app.views import _Live
+
+        plots.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in plots.profiles]
+        plots._legacy_key = None
+
+        def _update_profiles(self):
+            from granmri_app.elements import KURTOSIS_PANEL, PROFILE_PANELS, WINDOW_PANEL
+            from granmri_app.elements import profile_data as pdata
+
+            s = self.store
+            table = s.profile_table()
+            inventory = tuple(dict(zip(table["dataset"], table["role"], strict=True)).items())
+            key = (inventory, s.state.log_y)
+            names = [n for n, _ in inventory]
+            data = [pdata(table, names, col, err, s.state.dataset, s.state.log_y)
+                    for col, err, _ in PROFILE_PANELS]
+            fit = s.fit_of()
+            self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
+            self.profiles[WINDOW_PANEL].visible = fit.auto_window
+            self._inventory = key
+            if key == self._legacy_key:
+                for live, d in zip(self._legacy_live, data, strict=True):
+                    live.push(d)
+                return
+            self._legacy_key = key
+            roles, cache = dict(inventory), {}
+            self._legacy_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
+                                       data=d) for k, d in enumerate(data)]
+            for pane, live in zip(self.profiles, self._legacy_live, strict=True):
+                pane.object = live.dmap
+
+        plots._update_profiles = types.MethodType(_update_profiles, plots)
+        plots._update_profiles()
+
+
+def _serve(legacy: bool):
+    """A threaded server of the first page (bundled examples); legacy: the old panels."""
+    import socket
+
+    import panel as pn
+
+    from granmri_app.main import create_app
+
+    def session():
+        app = create_app()
+        if legacy:
+            _HoloViewsProfiles.install(app.plots)
+        return app
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    server = pn.serve({"/": session}, port=port, address="127.0.0.1", show=False,
+                      threaded=True, allow_websocket_origin=[f"127.0.0.1:{port}"])
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.1)
+    return server, f"http://127.0.0.1:{port}/"
+
+
+def browser_latency(browser, url: str, n: int = 5, quiet_s: float = 1.5,
+                    timeout_s: float = 180.0) -> dict[str, list[float]]:
+    """Window and model changes on the first page in ``browser`` (playwright), ms each.
+
+    Returns ``{"window": [...], "model": [...]}``: from the Enter in the p_max box or the
+    click on a model button to the last data-source update the page received (no further
+    one for ``quiet_s``). Each window is one not fitted before (the fit is computed).
+    """
+    ctx = browser.new_context(viewport={"width": 1600, "height": 1000})
+    pg = ctx.new_page()
+    pg.set_default_timeout(timeout_s * 1000)
+    out: dict[str, list[float]] = {"window": [], "model": []}
+    try:
+        pg.goto(url)
+        pg.wait_for_function("window.Bokeh !== undefined && Bokeh.documents.length > 0")
+        pg.get_by_text("Showing experiment (scene d060_U41_mu05)").wait_for()
+        pg.locator(".bk-Canvas").nth(8).wait_for()
+        time.sleep(3.0)  # the first draw settles
+        pg.get_by_role("checkbox").first.uncheck()  # fixed window: the p_max box appears
+        box = pg.get_by_label("p_max (s/m)")
+        box.wait_for()
+        time.sleep(2.0)
+        pg.evaluate(_RECORD)
+
+        def measure() -> float:
+            deadline = time.monotonic() + timeout_s
+            while time.monotonic() < deadline:
+                got = pg.evaluate(_SETTLED, 1e3 * quiet_s)
+                if got is not None:
+                    return float(got)
+                time.sleep(0.1)
+            raise TimeoutError("no data-source update reached the page")
+
+        models = ["gaussian", "parabola", "cumulant"]
+        for i in range(n + 1):  # the first of each is a warm-up
+            box.fill(f"{110 + 7 * i}")
+            box.press("Enter")
+            ms = measure()
+            if i:
+                out["window"].append(ms)
+            pg.get_by_role("button", name=models[i % 3], exact=True).click()
+            ms = measure()
+            if i:
+                out["model"].append(ms)
+    finally:
+        ctx.close()
+    return out
+
+
+def _browser_rows(n: int) -> list[tuple]:
+    """Before (HoloViews panels) and now, in the same run; [] without chromium."""
+    if not os.access(CHROMIUM, os.X_OK):
+        return []
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        return []
+    rows = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            for label, legacy in (("before: HoloViews profile panels re-rendered", True),
+                                  ("now: Bokeh sources updated in place", False)):
+                server, url = _serve(legacy)
+                try:
+                    got = browser_latency(browser, url, n)
+                finally:
+                    server.stop()
+                for what, samples in got.items():
+                    med = statistics.median(samples)
+                    rows.append((f"{what} change — {label}", fmt(med), fmt(min(samples)),
+                                 fmt(max(samples)), "yes" if med <= 1e3 * BROWSER_TARGET_S
+                                 else "no"))
+        finally:
+            browser.close()
+    return rows
+
+
 def run(quick: bool = False) -> str:
     """Time every kind of setting change; print and return the table, write the PNG."""
     n = 3 if quick else 9
@@ -281,6 +485,7 @@ def run(quick: bool = False) -> str:
     bars.append(("revisit cached window", med[1], med[2], max(med[0] - med[1] - med[2], 0.0)))
     app.store.close()
     voxel_rows = _voxel_rows(n)
+    browser_rows = _browser_rows(max(n, 5))
 
     headers = ["change (512 voxels × 64 p)", "total median (ms)", "total best (ms)",
                "re-fit (ms)", "profile panels (ms)", "voxel panels (ms)", "core alone (ms)",
@@ -291,8 +496,13 @@ def run(quick: bool = False) -> str:
         [f"voxel click, 4 signals + DEM ({N_VOXEL} voxels × {N_P} p)", "median (ms)",
          "best (ms)", "fits per click", "profile tables per click", "≤ 200 ms"],
         voxel_rows, align="lrrrrl")
+    browser_table = markdown_table(
+        ["first page (d060 scene, 5 data sets), chromium", "median (ms)", "best (ms)",
+         "worst (ms)", "≤ 300 ms"], browser_rows, align="lrrrl") if browser_rows \
+        else "(no /usr/bin/chromium or playwright: not measured)"
     print(table)
     print(voxel_table)
+    print(browser_table)
     print(f"load average (1 min) during the run: {load:.2f}")
 
     plt = pyplot()
@@ -326,7 +536,13 @@ def run(quick: bool = False) -> str:
         "A voxel click (issue 16) on the first page's shape - an experiment, its three "
         "simulated cases and a DEM profile - server-side, the old page update (rebuilt "
         "here as the baseline) against today's, medians of "
-        f"{n} clicks in the same run:\n\n{voxel_table}\n\n![app latency](app.png)\n")
+        f"{n} clicks in the same run:\n\n{voxel_table}\n\n"
+        "In the browser (issue 16), on the first page: from the Enter in the p_max box or the "
+        "click on a model button to the last data-source update the page receives, medians of "
+        f"{max(n, 5)} changes to windows not fitted before; 'before' serves the same page with "
+        "the profile panels as HoloViews DynamicMaps re-rendered on each change (the page's "
+        "code before the in-place Bokeh sources), in the same run:\n\n"
+        f"{browser_table}\n\n![app latency](app.png)\n")
 
 
 if __name__ == "__main__":

@@ -220,6 +220,25 @@ def test_voxel_click_latency(browser, server):
         ctx.close()
 
 
+def test_window_and_model_change_latency(browser, server):
+    """Issue 16: a window or model change on the first page -> the last data-source update
+    in the browser (medians of 5 each, :func:`benchmarks.app.browser_latency`; reported
+    with the page timings; asserted only far above the 300 ms target, the machine being
+    shared: the HoloViews panels this replaced took 3-7 s here)."""
+    import statistics
+    import sys
+
+    sys.path.insert(0, str(REPO))
+    from benchmarks.app import browser_latency
+
+    got = browser_latency(browser, server, n=5)
+    for what, samples in got.items():
+        assert len(samples) == 5 and all(ms > 0 for ms in samples), (what, samples)
+        median = statistics.median(samples)
+        TIMINGS[f"{what} change -> last data-source update, median of 5 (ms)"] = median
+        assert median < 2000.0, (what, samples)
+
+
 def test_report_timings():
     """Print what the browser measured (pytest -s shows it; the report quotes it)."""
     for name, value in TIMINGS.items():

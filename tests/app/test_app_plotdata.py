@@ -372,24 +372,34 @@ def test_dashboard_shows_kurtosis_and_window_panels_when_they_apply(tmp_path):
         app.store.add(DataSet(name="mix", kind="signal", role="experiment", signal=sig))
         pn.panel(app).get_root(Document())
         plots = app.plots
-        assert plots.profiles[KURTOSIS_PANEL].visible and plots.profiles[WINDOW_PANEL].visible
+        kurt, window = plots.panels.figures[KURTOSIS_PANEL], plots.panels.figures[WINDOW_PANEL]
+
+        def drawn(fig):  # points drawn in a live profile panel
+            return sum(len(r.data_source.data.get("position_mm", [])) for r in fig.renderers
+                       if "value_end" not in r.data_source.data)
+
+        assert plots.applies(KURTOSIS_PANEL) and plots.applies(WINDOW_PANEL)
+        assert drawn(kurt) and drawn(window)
         assert "Automatic window, chosen per voxel" in app.fit.window_note.object
         assert "excess kurtosis" in plots.summary.object and "κ₂ = " in plots.summary.object
-        live = plots._profile_live[KURTOSIS_PANEL]
-        np.testing.assert_array_equal(live.data["layers"][0]["y"],
+        np.testing.assert_array_equal(plots._profile_data[KURTOSIS_PANEL]["layers"][0]["y"],
                                       app.store.results["mix"].kurtosis)
+        # a panel that does not apply stays in place (no page re-layout), empty, saying so
         app.state.fit.model = "gaussian"
-        assert not plots.profiles[KURTOSIS_PANEL].visible
+        assert not plots.applies(KURTOSIS_PANEL) and drawn(kurt) == 0
+        assert "cumulant model only" in kurt.title.text
+        assert plots.panels.figures[KURTOSIS_PANEL] is kurt  # updated in place
         app.state.fit.p_max = 150.0
-        assert not plots.profiles[WINDOW_PANEL].visible
+        assert not plots.applies(WINDOW_PANEL) and drawn(window) == 0
+        assert "automatic window only" in window.title.text
         assert app.fit.window_note.object.startswith("Fixed window")
-        # a hidden panel is not rendered: new data sets give it a new map only once shown
         app.store.add(DataSet(name="other", kind="signal", role="experiment",
                               signal=scene_signal(n_voxel=6, rng=13)))
-        kurt = plots.profiles[KURTOSIS_PANEL]
-        assert kurt.object is not plots._profile_live[KURTOSIS_PANEL].dmap
+        app.state.dataset = "mix"
         app.state.fit.model = "cumulant"
-        assert kurt.visible and kurt.object is plots._profile_live[KURTOSIS_PANEL].dmap
+        kurt = plots.panels.figures[KURTOSIS_PANEL]
+        assert plots.applies(KURTOSIS_PANEL) and drawn(kurt)
+        assert plots.profiles[KURTOSIS_PANEL].object is kurt
         assert app.store.state.error == ""
     finally:
         app.close()

@@ -118,19 +118,19 @@ def test_log_y_switch_for_the_variance_panels(tmp_path):
     try:
         app.store.add(DataSet(name="s", kind="signal", role="experiment",
                               signal=scene_signal(n_voxel=8, rng=3)))
-        root = pn.panel(app).get_root(Document())
+        pn.panel(app).get_root(Document())
         variance = [c for c, _, _ in PROFILE_PANELS].index("variance_mm2_per_s2")
 
         def log_scaled(k):
-            plot, _ = app.plots.profiles[k]._plots[root.ref["id"]]
-            return isinstance(plot.state.y_scale, LogScale)
+            return isinstance(app.plots.panels.figures[k].y_scale, LogScale)
 
         assert not log_scaled(variance)
         app.state.log_y = True
         assert log_scaled(variance) and log_scaled(OMEGA_PANEL)
         assert not log_scaled(0)  # the velocity keeps its linear axis
-        live = app.plots._profile_live[variance]
-        assert live.data["log_y"] and (live.data["layers"][0]["y"] > 0).all()
+        data = app.plots._profile_data[variance]
+        assert data["log_y"] and (data["layers"][0]["y"] > 0).all()
+        assert app.plots.profiles[variance].object is app.plots.panels.figures[variance]
     finally:
         app.close()
 
@@ -258,9 +258,9 @@ def dashboard_legends(app, root) -> dict[str, dict[str, str]]:
 
     out = {}
     for k in visible_panels(app.store.fit_of()):
-        plot, _ = app.plots.profiles[k]._plots[root.ref["id"]]
+        fig = app.plots.panels.figures[k]
         entries = {}
-        for legend in plot.state.legend:
+        for legend in fig.legend:
             for item in legend.items:
                 glyph, source = item.renderers[0].glyph, item.renderers[0].data_source
                 color = glyph.line_color
