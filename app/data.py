@@ -32,6 +32,8 @@ from granmri_core.units import MIB
 __all__ = [
     "DATA_SUFFIXES",
     "LAB_SUFFIXES",
+    "HDF5_SUFFIXES",
+    "is_mrd",
     "is_instrument_folder",
     "DEFAULT_MAX_UPLOAD_BYTES",
     "CASE_ROLES",
@@ -50,7 +52,10 @@ __all__ = [
 
 #: Suffixes of the files the dashboard can load: granmri HDF5 (signals, trajectories),
 #: profile CSVs, and lab exports of measured signals (:mod:`granmri_core.formats.lab_exports`).
-DATA_SUFFIXES = (".h5", ".hdf5", ".csv", ".npz", ".mat")
+DATA_SUFFIXES = (".h5", ".hdf5", ".mrd", ".csv", ".npz", ".mat")
+#: HDF5 suffixes: granmri signal / trajectory files, or ISMRMRD raw data (read with
+#: :func:`granmri_core.formats.mrd.read_mrd`).
+HDF5_SUFFIXES = (".h5", ".hdf5", ".mrd")
 #: Lab-export suffixes (read with :func:`granmri_core.formats.lab_exports.read_signal_export`).
 LAB_SUFFIXES = (".npz", ".mat")
 #: Default upload cap, bytes (200 MiB).
@@ -279,12 +284,16 @@ def signal_role(signal: gio.PFGSignal) -> str:
 
 
 def load_dataset(path: str | os.PathLike, name: str | None = None,
-                 instrument: dict[str, Any] | None = None) -> DataSet:
-    """Read a signal file, a trajectory file, a profile CSV or an instrument scan folder.
+                 instrument: dict[str, Any] | None = None,
+                 mrd: dict[str, Any] | None = None) -> DataSet:
+    """Read a signal file, a trajectory file, a profile CSV, an ISMRMRD file or an
+    instrument scan folder.
 
     ``instrument``: keyword arguments of the core's instrument reader
     (:func:`granmri_core.formats.lab_exports.read_lab_signal`, e.g. ``grad_param``,
-    ``grad_units``, ``delta_param``, ``Delta_param``) for a scan folder.
+    ``grad_units``, ``delta_param``, ``Delta_param``) for a scan folder; ``mrd``: those
+    of :func:`granmri_core.formats.mrd.read_mrd` (``counter``, ``p_user_float`` or
+    ``p_list``) for an ISMRMRD file (an HDF5 file without granmri's ``granmri_kind``).
 
     Raises
     ------
@@ -306,7 +315,14 @@ def load_dataset(path: str | os.PathLike, name: str | None = None,
                                            "description": f"instrument folder {path.name}"},
                               **(instrument or {}))
         return DataSet(name=name, kind="signal", role="experiment", path=path, signal=sig)
-    if suffix in (".h5", ".hdf5"):
+    if suffix in HDF5_SUFFIXES:
+        if is_mrd(path):
+            from granmri_core.formats.lab_exports import read_lab_signal
+
+            sig = read_lab_signal(path, fmt="mrd", attrs={
+                "source": "experiment", "description": f"ISMRMRD file {path.name}"},
+                **(mrd if mrd is not None else {"p_user_float": 0}))
+            return DataSet(name=name, kind="signal", role="experiment", path=path, signal=sig)
         kind = _hdf5_kind(path)
         if kind == gio.SIGNAL_KIND:
             sig = gio.read_signal(path)
@@ -323,6 +339,23 @@ def load_dataset(path: str | os.PathLike, name: str | None = None,
         frame = read_profile_table(path)
         return DataSet(name=name, kind="profile", role=_profile_role(frame), path=path, frame=frame)
     raise FileFormatError("file", path.name, f"a {'/'.join(DATA_SUFFIXES)} file", source=src)
+
+
+def is_mrd(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is an ISMRMRD file (an HDF5 file with a ``dataset`` group holding
+    ``xml`` and ``data``, and no granmri ``granmri_kind``)."""
+    path = Path(path)
+    if path.suffix.lower() not in HDF5_SUFFIXES or not path.is_file():
+        return False
+    from granmri_core.formats.mrd import is_mrd_file
+
+    try:
+        with h5py.File(path, "r") as h5:
+            if h5.attrs.get("granmri_kind") is not None:
+                return False
+    except OSError:
+        return False
+    return is_mrd_file(path)
 
 
 def _hdf5_kind(path: Path) -> str:
@@ -416,9 +449,9 @@ def save_upload(filename: str, data: bytes | str, directory: str | os.PathLike, 
     if suffix not in DATA_SUFFIXES:
         raise InputError("upload name", base or filename,
                          f"a {'/'.join(DATA_SUFFIXES)} file", source=filename)
-    if suffix in (".h5", ".hdf5") and not _has_hdf5_signature(data):
-        raise FileFormatError("file", "no HDF5 signature", "an HDF5 file (signal or trajectories)",
-                              source=base)
+    if suffix in HDF5_SUFFIXES and not _has_hdf5_signature(data):
+        raise FileFormatError("file", "no HDF5 signature",
+                              "an HDF5 file (signal, trajectories or ISMRMRD)", source=base)
     if suffix == ".npz" and not data.startswith(b"PK"):
         raise FileFormatError("file", "not a zip archive", "a numpy .npz export (numpy.savez)",
                               source=base)

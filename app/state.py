@@ -19,7 +19,9 @@ from typing import Any
 
 import param
 
+from granmri_core.errors import InputError
 from granmri_core.examples import bundled_examples
+from granmri_core.formats.mrd import COUNTERS
 
 __all__ = [
     "EXAMPLE_DIR",
@@ -32,6 +34,7 @@ __all__ = [
     "FitSettings",
     "InstrumentOptions",
     "GRAD_UNITS",
+    "MRD_COUNTERS",
     "SessionState",
 ]
 
@@ -117,6 +120,8 @@ class FitSettings(param.Parameterized):
 
 #: Units of a custom method's gradient list (:func:`granmri_core.formats.read_paravision`).
 GRAD_UNITS = ("", "T/m", "mT/m", "G/cm", "%", "fraction", "s/m")
+#: Encoding counters an ISMRMRD file may hold the gradient-step index in (the core's).
+MRD_COUNTERS = tuple(COUNTERS)
 
 
 class InstrumentOptions(param.Parameterized):
@@ -133,13 +138,50 @@ class InstrumentOptions(param.Parameterized):
     Delta_param = param.String(default="", label="Δ parameter (ms)")
     radius_mm = param.Number(default=0.0, bounds=(0.0, 10.0), step=0.01,
                              label="Particle radius R (mm, 0: unknown)")
+    mrd_counter = param.Selector(default="repetition", objects=list(MRD_COUNTERS),
+                                 label="ISMRMRD: step index counter")
+    mrd_p_user_float = param.Integer(default=0, bounds=(0, 7),
+                                     label="ISMRMRD: p (s/m) in user_float[k], k")
+    p_list = param.String(default="", label="ISMRMRD: p list (s/m, instead of the user float)",
+                          doc="p of each gradient step in step order, separated by spaces or "
+                              "commas (granmri import-signal --p-list).")
 
     def reader_kwargs(self) -> dict[str, Any]:
         """Keyword arguments of :func:`granmri_core.formats.lab_exports.read_lab_signal`
-        (only those set)."""
+        for a scan folder (only those set)."""
         out = {k: getattr(self, k) for k in ("grad_param", "grad_units", "delta_param",
                                              "Delta_param")}
         return {k: v.strip() for k, v in out.items() if v and v.strip()}
+
+    def mrd_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of :func:`granmri_core.formats.mrd.read_mrd`: the counter and
+        either the p list (when given) or the user float holding p.
+
+        Raises
+        ------
+        InputError
+            A p list entry that is not a number (the store shows it as the file's error).
+        """
+        out: dict[str, Any] = {"counter": self.mrd_counter}
+        text = self.p_list.replace(",", " ").replace(";", " ").split()
+        if text:
+            try:
+                out["p_list"] = [float(v) for v in text]
+            except ValueError:
+                bad = next(v for v in text if not _is_number(v))
+                raise InputError("ISMRMRD p list", bad, "numbers in s/m, separated by "
+                                 "spaces or commas") from None
+        else:
+            out["p_user_float"] = int(self.mrd_p_user_float)
+        return out
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 class SessionState(param.Parameterized):

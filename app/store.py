@@ -18,6 +18,7 @@ shows up as a message in the page, never as a dead dashboard.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import math
@@ -46,6 +47,7 @@ from .data import (
     DEFAULT_MAX_UPLOAD_BYTES,
     DataSet,
     FileCatalog,
+    is_mrd,
     load_dataset,
     safe_name,
     save_upload,
@@ -195,6 +197,10 @@ class DataStore(param.Parameterized):
         self._lock = threading.RLock()
         self._syncing = False
         self._table: tuple | None = None  # (key, profile table): a voxel change reuses it
+        self._table_rows: dict = {}  # each data set's rows of the table, per fit
+        #: Context manager factory around a settings change and everything it triggers (the
+        #: page installs Panel's ``hold``: one message to the browser); here a no-op.
+        self.batch: Callable[[], Any] = contextlib.nullcontext
         self.state.param.watch(self._on_shown, ["dataset"])
         self.refresh_files()
 
@@ -240,14 +246,28 @@ class DataStore(param.Parameterized):
             return False
 
     def _load(self, path: Path, name: str) -> DataSet:
-        """:func:`app.data.load_dataset`; a scan folder read with the instrument options."""
-        if not path.is_dir():
-            return load_dataset(path, name=name)
+        """:func:`app.data.load_dataset`; a scan folder or an ISMRMRD file read with the
+        instrument options (:class:`~app.state.InstrumentOptions`)."""
         opts = self.state.instrument
-        ds = load_dataset(path, name=name, instrument=opts.reader_kwargs())
+        if not path.is_dir() and not is_mrd(path):
+            return load_dataset(path, name=name)
+        if path.is_dir():
+            ds = load_dataset(path, name=name, instrument=opts.reader_kwargs())
+        else:
+            ds = load_dataset(path, name=name, mrd=opts.mrd_kwargs())
         if opts.radius_mm > 0:
             ds.signal.attrs["particle_radius_m"] = opts.radius_mm * 1e-3
         return ds
+
+    def needs_instrument(self, key: str | None = None) -> bool:
+        """Whether served key ``key`` (default: the picked one) is read with the instrument
+        options: a scan folder or an ISMRMRD file."""
+        key = self.state.file if key is None else key
+        try:
+            path = None if key is None else self.catalog.resolve(key)
+        except GranmriError:
+            return False
+        return path is not None and (path.is_dir() or is_mrd(path))
 
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
@@ -268,7 +288,7 @@ class DataStore(param.Parameterized):
         def work():
             path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
             try:
-                ds = load_dataset(path, name=Path(base).stem)
+                ds = self._load(path, Path(base).stem)
                 ds.key = base
                 added = self.add(ds)
                 self._uploads[added.name] = digest
@@ -474,9 +494,10 @@ class DataStore(param.Parameterized):
         names = {e.name for e in events}
         fit = self.state.fits[name]
         leaving_auto = "auto_window" in names and not fit.auto_window
-        if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
-            self._fix_window_here(name)
-        self.refit([name])
+        with self.batch():  # the new fit and everything that follows it: one push
+            if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
+                self._fix_window_here(name)
+            self.refit([name])
 
     def _fix_window_here(self, name: str) -> None:
         """Leaving the automatic window: the fixed window starts at the one the core chose
@@ -624,17 +645,18 @@ class DataStore(param.Parameterized):
         """
         source_fit = self.fit_of(source)
         values = {k: getattr(source_fit, k) for k in parameters}
-        self._syncing = True
-        try:
-            for fit in self.state.fits.values():
-                if fit is not source_fit:
-                    own = dict(values)
-                    if "p_max" in own:  # inside this data set's p range
-                        own["p_max"] = min(own["p_max"], fit.param.p_max.bounds[1])
-                    fit.param.update(**own)
-        finally:
-            self._syncing = False
-        self.refit()
+        with self.batch():
+            self._syncing = True
+            try:
+                for fit in self.state.fits.values():
+                    if fit is not source_fit:
+                        own = dict(values)
+                        if "p_max" in own:  # inside this data set's p range
+                            own["p_max"] = min(own["p_max"], fit.param.p_max.bounds[1])
+                        fit.param.update(**own)
+            finally:
+                self._syncing = False
+            self.refit()
 
     # ---------------------------------------------------------------- trajectories
     def simulate_products(self, name: str, progress: Progress | None = None,
@@ -763,7 +785,8 @@ class DataStore(param.Parameterized):
         key = self._table_key()
         if self._table is None or self._table[0] != key:
             self._table = (key, plotdata.profile_table(
-                self.datasets, self.results, lambda name: self.fit_of(name).radius_mm * 1e-3))
+                self.datasets, self.results, lambda name: self.fit_of(name).radius_mm * 1e-3,
+                cache=self._table_rows))
         return self._table[1].copy()
 
     def _table_key(self) -> tuple:

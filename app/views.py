@@ -28,18 +28,21 @@ import numpy as np
 import panel as pn
 import param
 
+from . import plotdata
 from .elements import (
     KURTOSIS_PANEL,
     PROFILE_PANELS,
     WINDOW_PANEL,
+    ProfilePanels,
     VoxelPanels,
     figure_html,
     heatmap_element,
     profile_data,
-    profile_element,
     signature,
+    table_routes,
     voxel_summary,
 )
+from .plotdata import visible_panels
 from .state import FitSettings
 from .store import DataStore
 
@@ -47,8 +50,19 @@ __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"
 
 #: Narrowest slot of one plot in the page, px (two columns beside the sidebar at 1366 px).
 _SLOT_MIN_PX = 400
-#: Profile panels shown only for some settings (rendered only when shown).
-_OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
+
+
+#: What an optional profile panel says while it does not apply to the data set shown.
+_NOT_APPLICABLE = {KURTOSIS_PANEL: "excess kurtosis κ₄/κ₂²: cumulant model only",
+                   WINDOW_PANEL: "fit window p_max per voxel: automatic window only"}
+
+
+def _blank(panel: dict, title: str) -> dict:
+    """A profile panel's data with every layer empty (its structure kept) and ``title``."""
+    empty = np.array([])
+    layers = [{**layer, "x": empty, "y": empty, "err": empty, "ok": np.array([], dtype=bool),
+               "flag": np.array([], dtype=str), "p_max": empty} for layer in panel["layers"]]
+    return {**panel, "layers": layers, "y_range": None, "title": title}
 
 
 # --------------------------------------------------------------------------- viewers
@@ -105,10 +119,12 @@ class Plots(pn.viewable.Viewer):
         self.tap = hv.streams.SingleTap(source=self.heatmap.dmap, x=None, y=None)
         self.tap.add_subscriber(self._on_tap)
         self._inventory = None
-        self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
+        # profile panels: Bokeh figures whose sources are updated in place (app.elements)
+        self.panels = ProfilePanels()
+        self._profile_data: list[dict] = []
+        self.profiles = [pn.pane.Bokeh() for _ in PROFILE_PANELS]
         self._heat_key, self._heat = None, None
         self._pending = False
-        self._tick_doc = None  # the served document while a scheduled update runs
         self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
                                         css_classes=["granmri-voxel"])
         self.last_profiles_s = self.last_render_s = 0.0
@@ -119,7 +135,8 @@ class Plots(pn.viewable.Viewer):
         self.update()
 
     def _schedule(self, *events) -> None:
-        """Update now (headless) or once on the next tick (served: triggers coalesce).
+        """Update now (headless, or served after a new fit alone) or once on the next tick
+        (served: the triggers of one action, e.g. showing another data set, coalesce).
 
         A change of the selected voxel alone touches only the per-voxel panels (no
         profile table, no profile panel), at once and in one message: it needs no
@@ -136,7 +153,14 @@ class Plots(pn.viewable.Viewer):
             return
         if not served:
             self.update()
-        elif not self._pending:
+        elif self._pending:
+            return  # the scheduled update shows this change too
+        elif events and all(e.name == "revision" for e in events):
+            # a new fit alone (window, model, ... of one data set): the store publishes it
+            # once, so there is nothing to coalesce; updating now saves a trip through the
+            # event loop, and the fit's texts and plots leave in one message
+            self._held_update(doc)
+        else:
             self._pending = True
             doc.add_next_tick_callback(lambda: self._held_update(doc))
 
@@ -147,12 +171,8 @@ class Plots(pn.viewable.Viewer):
 
     def _held_update(self, doc) -> None:
         self._pending = False
-        self._tick_doc = doc
-        try:
-            with pn.io.hold(doc):  # every changed model in one message
-                self.update()
-        finally:
-            self._tick_doc = None
+        with pn.io.hold(doc):  # every changed model in one message
+            self.update()
 
     def update(self, *events) -> None:
         """Push the store's current plot data to every panel (changed ones re-render)."""
@@ -168,8 +188,8 @@ class Plots(pn.viewable.Viewer):
         key = None if ds is None else (ds.version, prof is None)
         if key != self._heat_key:  # |S/S0| depends on the data set only, not the fit
             self._heat_key, self._heat = key, s.heatmap()
+            self.heatmap.push(self._heat)
         v = s.voxel_data()
-        self.heatmap.push(self._heat)
         new = (v, s.fit_of().fit_on == "real", s.scan_data())
         sig = signature(new)
         if sig != self._voxel_signature:
@@ -182,57 +202,28 @@ class Plots(pn.viewable.Viewer):
         table = s.profile_table()
         # every drawn layer: fitted signals, tables, the DEM's translational parts
         inventory = tuple(dict(zip(table["dataset"], table["role"], strict=True)).items())
-        # a Bokeh axis cannot change its scale in place: a log switch makes new maps
-        key = (inventory, s.state.log_y)
         names = [n for n, _ in inventory]
         log_y = s.state.log_y
-        data = [profile_data(table, names, col, err, s.state.dataset, log_y)
+        routes, columns = table_routes(table), plotdata.table_columns(table)
+        data = [profile_data(table, names, col, err, s.state.dataset, log_y, routes, columns)
                 for col, err, _ in PROFILE_PANELS]
-        # panels that apply only to some settings of the data set shown
-        fit = s.fit_of()
-        self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
-        self.profiles[WINDOW_PANEL].visible = fit.auto_window
-        if key == self._inventory:
-            for live, panel_data in zip(self._profile_live, data, strict=True):
-                live.push(panel_data)
-        else:
-            # New layers: new DynamicMaps, born with their data so that the first
-            # render already has the final structure (legend included).
-            self._inventory = key
-            roles = dict(inventory)
-            cache: dict = {}
-            self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
-                                        data=panel_data) for k, panel_data in enumerate(data)]
-            for k, (pane, live) in enumerate(zip(self.profiles, self._profile_live,
-                                                 strict=True)):
-                if k not in _OPTIONAL_PANELS:
-                    pane.object = live.dmap
-        self._attach_optional()
+        # Panels that apply only to some settings of the data set shown stay in place,
+        # empty and saying so: showing or hiding a plot re-lays out the whole page in the
+        # browser (about 0.5 s on the first page, more than the update itself).
+        shown = set(visible_panels(s.fit_of()))
+        for k in (KURTOSIS_PANEL, WINDOW_PANEL):
+            if k not in shown:
+                data[k] = _blank(data[k], _NOT_APPLICABLE[k])
+        self._profile_data = data
+        # a Bokeh axis cannot change its scale in place: a log switch makes new figures
+        self._inventory = (inventory, log_y)
+        if self.panels.update(data, dict(inventory), log_y):
+            for pane, fig in zip(self.profiles, self.panels.figures, strict=True):
+                pane.object = fig
 
-    def _attach_optional(self) -> None:
-        """Give the optional panels their current DynamicMaps, only once they are shown.
-
-        A hidden panel is never rendered. In a served session the attachment waits for
-        the next tick, so the main panels of a new set of data sets reach the page in a
-        message of their own first (rendering every panel anew is the slow part).
-        """
-        def attach():
-            for k in _OPTIONAL_PANELS:
-                pane, dmap = self.profiles[k], self._profile_live[k].dmap
-                if pane.visible and pane.object is not dmap:
-                    pane.object = dmap
-
-        if not any(self.profiles[k].visible and self.profiles[k].object
-                   is not self._profile_live[k].dmap for k in _OPTIONAL_PANELS):
-            return
-        doc = self._tick_doc
-        if doc is None:
-            attach()
-        else:
-            def later():
-                with pn.io.hold(doc):
-                    attach()
-            doc.add_next_tick_callback(later)
+    def applies(self, k: int) -> bool:
+        """Whether profile panel ``k`` has something to show for the data set shown."""
+        return k in visible_panels(self.store.fit_of())
 
     def _on_tap(self, x=None, y=None) -> None:
         ds, _ = self.store.current()
@@ -282,10 +273,13 @@ class DataControls(pn.viewable.Viewer):
             pn.widgets.TextInput.from_param(opts.delta_param, **wide),
             pn.widgets.TextInput.from_param(opts.Delta_param, **wide),
             pn.widgets.FloatInput.from_param(opts.radius_mm, **wide),
-            title="Instrument scan folder", collapsed=not s.is_folder(),
+            pn.widgets.Select.from_param(opts.mrd_counter, **wide),
+            pn.widgets.IntInput.from_param(opts.mrd_p_user_float, **wide),
+            pn.widgets.TextInput.from_param(opts.p_list, **wide),
+            title="Instrument scan folder / ISMRMRD file", collapsed=not s.needs_instrument(),
             css_classes=["granmri-instrument"], **wide)
-        s.state.param.watch(lambda e: setattr(self.instrument, "collapsed", not s.is_folder()),
-                            ["file"])
+        s.state.param.watch(
+            lambda e: setattr(self.instrument, "collapsed", not s.needs_instrument()), ["file"])
         self.load_button = pn.widgets.Button(label="Load", color="primary", width=80)
         self.load_button.on_click(lambda e: s.load_file())
         self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
@@ -423,10 +417,11 @@ class DataControls(pn.viewable.Viewer):
             self.picker,
             self.instrument,
             pn.Row(self.load_button, self.rescan_button),
-            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, a lab export `.npz` / "
-                             f"`.mat`, a profile `.csv` or a zipped instrument scan folder "
-                             f"`.zip` (≤ {cap}; read with the options above, under "
-                             "*Instrument scan folder*):"),
+            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, an ISMRMRD `.h5` / "
+                             f"`.mrd`, a lab export `.npz` / `.mat`, a profile `.csv` or a "
+                             f"zipped instrument scan folder `.zip` (≤ {cap}; instrument "
+                             "data read with the options above, under *Instrument scan "
+                             "folder / ISMRMRD file*):"),
             self.upload_box, self.upload_status,
             self.inventory,
             pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),

@@ -255,11 +255,16 @@ def test_served_session_sends_one_update_per_change(tmp_path, monkeypatch):
             assert len(ticks) == 1 and updates == []
             ticks.pop()()
             assert len(updates) == 1 and app.plots.summary.object.startswith("**Voxel")
-            # a window move that also leaves automatic mode: one update
+            # a window move that also leaves automatic mode: one update, at once (a new fit
+            # alone has nothing to coalesce), and with the fit in one held message
+            holds = []
+            real_hold = pn.io.hold
+            monkeypatch.setattr(pn.io, "hold", lambda *a, **k: holds.append(1)
+                                or real_hold(*a, **k))
             app.state.fit.p_max = 150.0
-            assert len(ticks) == 1
-            ticks.pop()()
+            assert ticks == [] and holds
             assert len(updates) == 2 and "150" in app.plots.summary.object
+            monkeypatch.setattr(pn.io, "hold", real_hold)
             # a voxel click: the voxel's panels at once, in one held message, no tick
             holds = []
             real_hold = pn.io.hold
@@ -426,5 +431,63 @@ def test_not_a_zip_refused(tmp_path):
     try:
         assert store.upload("x.zip", b"not a zip at all") is None
         assert "a .zip archive of a scan folder" in store.state.error
+    finally:
+        store.close()
+
+
+# --------------------------------------------------------------------------- ISMRMRD (issue 17)
+def _mrd_file(path):
+    """A small ISMRMRD file (tests/formats' writer): 20 voxels x 12 steps, p in user_float[0]
+    and the step index in ``repetition``."""
+    import sys
+
+    pytest.importorskip("ismrmrd")
+    from conftest import REPO
+
+    sys.path.insert(0, str(REPO / "tests" / "formats"))
+    from instrument_writer import write_mrd
+
+    from granmri_core.signal.models import signal as model_signal
+
+    n_vox, n_read = 20, 64
+    x_rel = (np.arange(n_vox) - n_vox // 2) * 127e-6
+    p = np.linspace(-250.0, 250.0, 12)
+    sig = 1000.0 * model_signal(p[None, :], np.linspace(0, 0.02, n_vox)[:, None], 1e-5)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_mrd(path, sig, x_rel, fov=n_read * 127e-6, n_read=n_read, n_recon=32, p=p)
+    return p
+
+
+def test_mrd_file_in_the_picker_and_upload(tmp_path):
+    from granmri_core.formats.mrd import read_mrd
+
+    served = tmp_path / "served"
+    p = _mrd_file(served / "scene" / "raw.h5")
+    write_signal(served / "scene" / "experiment.h5", scene_signal(rng=4))
+    store = DataStore([served], upload_dir=tmp_path / "up")
+    try:
+        key = "served/scene/raw.h5"
+        assert key in store.refresh_files()
+        assert store.needs_instrument(key) and not store.needs_instrument(
+            "served/scene/experiment.h5")
+        ds = store.load_file(key)  # default options: p in user_float[0], repetition counter
+        assert store.state.error == "" and ds.kind == "signal" and ds.role == "experiment"
+        want = read_mrd(served / "scene" / "raw.h5", p_user_float=0)
+        np.testing.assert_array_equal(ds.signal.signal, want.signal)
+        np.testing.assert_allclose(ds.signal.p, p.astype(np.float32), rtol=0)
+        assert ds.name in store.results  # fitted like any signal
+        # a p list instead of the user float, as `import-signal --p-list`
+        store.state.instrument.p_list = ", ".join(repr(float(2 * v)) for v in p)
+        up = store.upload("raw copy.h5", (served / "scene" / "raw.h5").read_bytes())
+        assert store.state.error == "" and up is not None
+        np.testing.assert_allclose(up.signal.p, 2 * p)
+        # what the reader refuses: the core's one line, no server path
+        store.state.instrument.p_list = "1 2 3"
+        assert store.upload("short.h5", (served / "scene" / "raw.h5").read_bytes()) is None
+        err = store.state.error
+        assert "p list" in err and "\n" not in err and str(tmp_path) not in err
+        store.state.instrument.p_list = "1 two"
+        assert store.upload("bad.h5", (served / "scene" / "raw.h5").read_bytes()) is None
+        assert "'two'" in store.state.error and "\n" not in store.state.error
     finally:
         store.close()
