@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -42,6 +43,7 @@ from granmri_core.formats import hdf5 as gio
 
 from .data import FileCatalog
 from .state import EXAMPLE_DIR
+from .tasks import Cancelled
 
 __all__ = [
     "QUANTITY_LABELS",
@@ -241,14 +243,26 @@ class ComparisonState(param.Parameterized):
 
     # ---------------------------------------------------------------- run
     @staticmethod
-    def compute(request: dict[str, Any]):
-        """:func:`granmri_core.compare` of a :meth:`request` (pure: safe in a worker thread)."""
+    def compute(request: dict[str, Any], cancel=None):
+        """:func:`granmri_core.compare` of a :meth:`request` (pure: safe in a worker thread).
+
+        A set ``cancel`` (:class:`threading.Event`) stops before the synthetic experiment's
+        simulation and before the comparison (:class:`app.tasks.Cancelled`); the core's
+        ``compare`` itself runs to its end once started (it has no chunk hook)."""
         from granmri_core.compare import compare
+
+        from .tasks import Cancelled
+
+        def check():
+            if cancel is not None and cancel.is_set():
+                raise Cancelled("comparison")
 
         request = dict(request)
         source = request.pop("synthetic_from", None)
+        check()
         if source is not None:
             request["experiment"] = synthetic_experiment(source)
+        check()
         return compare(**request)
 
     def publish(self, result=None, error: BaseException | None = None,
@@ -435,6 +449,12 @@ def residual_element(state: ComparisonState, quantity: str):
         legend_position="top_left", fontscale=0.85, legend_opts=_LEGEND)
 
 
+def _drop(future) -> None:
+    """Done callback of an abandoned comparison: its outcome is not wanted."""
+    if not future.cancelled():
+        future.exception()
+
+
 # --------------------------------------------------------------------------- view
 class ComparisonView(pn.viewable.Viewer):
     """Pickers, run button and progress, profiles, score table and residual panel."""
@@ -454,6 +474,10 @@ class ComparisonView(pn.viewable.Viewer):
         self.run_button = pn.widgets.Button(label="Compare", color="primary", width=120)
         self.rescan_button = pn.widgets.Button(label="Rescan", width=80)
         self.run_button.on_click(self._run)
+        self.cancel_button = pn.widgets.Button(label="Cancel", color="warning", width=80,
+                                               visible=False)
+        self.cancel_button.on_click(self._cancel)
+        self._cancel_event: threading.Event | None = None
         self.rescan_button.on_click(lambda e: st.refresh())
         self.progress = pn.indicators.Progress(value=-1, active=False, visible=False,
                                                sizing_mode="stretch_width", max=100)
@@ -504,23 +528,42 @@ class ComparisonView(pn.viewable.Viewer):
         self.progress_text.visible = True
         n = len(request["scenes"])
         t0 = time.perf_counter()
-        future = asyncio.wrap_future(self._executor.submit(st.compute, request))
+        cancel = self._cancel_event = threading.Event()
+        self.cancel_button.param.update(visible=True, disabled=False)
+        future = asyncio.wrap_future(self._executor.submit(st.compute, request, cancel))
         result = error = None
         try:
-            while not future.done():
+            while not future.done() and not cancel.is_set():
                 self.progress_text.object = (
                     f"Comparing {n} scene(s): simulating each like the experiment, averaging "
                     f"and processing both sides alike … {time.perf_counter() - t0:.0f} s")
                 await asyncio.wait({future}, timeout=0.5)
+            if cancel.is_set():
+                # the page is free at once; a compare() already running ends in the
+                # background and its result is dropped
+                future.add_done_callback(_drop)
+                raise Cancelled("comparison")
             result = future.result()
         except Exception as err:  # noqa: BLE001 - any failure must reach the page
             error = err
         finally:
             st.busy = False
+            self._cancel_event = None
             self.run_button.disabled = False
+            self.cancel_button.visible = False
             self.progress.param.update(visible=False, active=False)
             self.progress_text.visible = False
+        if isinstance(error, Cancelled):
+            st.param.update(error="", message="Comparison cancelled: no result.")
+            st.revision += 1
+            return
         st.publish(result, error, elapsed_s=time.perf_counter() - t0)
+
+    def _cancel(self, event=None) -> None:
+        """Stop the running comparison (see :meth:`ComparisonState.compute`)."""
+        if self._cancel_event is not None:
+            self._cancel_event.set()
+            self.cancel_button.disabled = True
 
     def _schedule(self, *events) -> None:
         """Redraw now (headless) or once on the next tick, all models in one message (served:
@@ -563,8 +606,9 @@ class ComparisonView(pn.viewable.Viewer):
         return pn.Column(
             pn.pane.Markdown("### Compare DEM scenes with the experiment"),
             pn.Row(pn.Column(self.experiment, self.scenes, sizing_mode="stretch_width"),
-                   pn.Column(self.noise, self.seed, pn.Row(self.run_button, self.rescan_button),
-                             width=260),
+                   pn.Column(self.noise, self.seed,
+                             pn.Row(self.run_button, self.rescan_button, self.cancel_button),
+                             width=300),
                    sizing_mode="stretch_width"),
             pn.pane.Markdown(TRIMMED_NOTE, styles={"font-size": "85%", "color": "#555"},
                              sizing_mode="stretch_width"),

@@ -660,34 +660,46 @@ class DataStore(param.Parameterized):
 
     # ---------------------------------------------------------------- trajectories
     def simulate_products(self, name: str, progress: Progress | None = None,
-                          cases: Iterable[str] = SIM_CASES, **options) -> list[DataSet]:
+                          cases: Iterable[str] = SIM_CASES, cancel=None,
+                          **options) -> list[DataSet]:
         """Simulated signals (cases 1-3) of a trajectory data set.
 
         Pure computation (safe in a worker thread): returns the new data sets
-        without adding them. ``progress(fraction, text)`` is called between
-        steps; ``fraction`` is ``None`` while the core runs (indeterminate).
+        without adding them. ``progress(fraction, text)`` is called between chunks of
+        samples (:func:`app.tasks.simulate_chunked`); a set ``cancel``
+        (:class:`threading.Event`) stops the work before the next chunk
+        (:class:`app.tasks.Cancelled`).
         """
+        from .tasks import simulate_chunked
+
         ds = self.datasets[name]
         report = progress or (lambda f, t: None)
         report(0.0, f"reading {ds.name}")
         traj = gio.read_trajectories(ds.path)
-        report(None, f"simulating {len(list(cases))} case(s) of {ds.name} "
-                     f"({traj.n_sample} samples x {traj.n_particle} particles)")
-        signals = simulate_cases(traj, cases, **options)
+        cases = list(cases)
+        report(0.0, f"simulating {len(cases)} case(s) of {ds.name} "
+                    f"({traj.n_sample} samples x {traj.n_particle} particles)")
+        signals = simulate_chunked(traj, cases, cancel=cancel, report=report, **options)
         report(1.0, "simulation done")
         return [DataSet(name=f"{ds.name} {CASE_ROLES.get(c, c)}", kind="signal",
                         role=signal_role(sig), signal=sig, scene=ds.scene,
                         key=f"simulated from {ds.key or ds.name}")
                 for c, sig in signals.items()]
 
-    def average_products(self, name: str, progress: Progress | None = None,
+    def average_products(self, name: str, progress: Progress | None = None, cancel=None,
                          **options) -> list[DataSet]:
-        """DEM direct averages of a trajectory data set (pure computation, see above)."""
+        """DEM direct averages of a trajectory data set (pure computation, see above:
+        :func:`app.tasks.average_chunked`, read from the file chunk by chunk)."""
+        from .tasks import average_chunked
+
         ds = self.datasets[name]
         report = progress or (lambda f, t: None)
-        report(None, f"averaging {ds.name} ({ds.info['n_sample']} samples x "
-                     f"{ds.info['n_particle']} particles)")
-        frame = average_trajectories(ds.path, **options)
+        report(0.0, f"averaging {ds.name} ({ds.info['n_sample']} samples x "
+                    f"{ds.info['n_particle']} particles)")
+        frame = average_chunked(ds.path, cancel=cancel, report=report, **options)
+        frame = frame.to_dataframe() if hasattr(frame, "to_dataframe") else frame
+        if not isinstance(frame, pd.DataFrame) or "position_mm" not in frame.columns:
+            raise InputError("average result", type(frame).__name__, "a table with position_mm")
         report(1.0, "averaging done")
         return [DataSet(name=f"{ds.name} DEM average", kind="profile", role="DEM average",
                         frame=frame, scene=ds.scene, key=f"averaged from {ds.key or ds.name}")]
@@ -702,11 +714,16 @@ class DataStore(param.Parameterized):
 
     def run_products(self, what: str, name: str, **options) -> list[DataSet]:
         """``what`` = "simulate" or "average": compute and add, errors to ``state.error``."""
+        from .tasks import Cancelled
+
         func = self.simulate_products if what == "simulate" else self.average_products
         self.state.busy = True
         try:
             products = func(name, progress=self.state.report, **options)
-        except (GranmriError, ImportError) as err:
+        except Cancelled:
+            self.state.message = f"{what.capitalize()} of {name} cancelled: nothing added."
+            return []
+        except (GranmriError, ImportError, TypeError) as err:
             self.state.error = f"{what.capitalize()} of {name} failed: {err}"
             return []
         finally:

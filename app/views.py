@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import io
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -45,6 +46,7 @@ from .elements import (
 from .plotdata import visible_panels
 from .state import FitSettings
 from .store import DataStore
+from .tasks import Cancelled
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
@@ -308,6 +310,11 @@ class DataControls(pn.viewable.Viewer):
         self.progress = pn.widgets.Progress(value=0, max=100, sizing_mode="stretch_width",
                                             visible=False)
         self.progress_text = pn.pane.Str("", visible=False)
+        # stops a running simulation / average before its next chunk (app.tasks)
+        self.cancel_button = pn.widgets.Button(label="Cancel", color="warning", width=80,
+                                               visible=False)
+        self.cancel_button.on_click(self._cancel)
+        self._cancel_event: threading.Event | None = None
         self.inventory = pn.pane.Markdown("", sizing_mode="stretch_width")
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="granmri-task")
         s.param.watch(self._on_revision, ["revision"])
@@ -390,25 +397,40 @@ class DataControls(pn.viewable.Viewer):
         st.busy = True
         self.simulate_button.disabled = self.average_button.disabled = True
         self.progress.visible = self.progress_text.visible = True
-        future = self._executor.submit(func, name, report)
+        cancel = self._cancel_event = threading.Event()
+        self.cancel_button.param.update(visible=True, disabled=False)
+        future = self._executor.submit(functools.partial(func, name, report, cancel=cancel))
         try:
             while not future.done():
                 fraction = shared["fraction"]
-                # None: the core is running, length unknown -> indeterminate bar
+                # None: length unknown -> indeterminate bar
                 self.progress.value = -1 if fraction is None else int(100 * fraction)
                 self.progress.active = fraction is None
-                self.progress_text.object = shared["text"]
+                self.progress_text.object = ("cancelling: stops before the next chunk"
+                                             if cancel.is_set() else shared["text"])
                 await asyncio.sleep(0.2)
             products = future.result()
+        except Cancelled:
+            st.error = ""
+            st.message = f"{what.capitalize()} of {name} cancelled: nothing added."
+            products = []
         except Exception as err:  # noqa: BLE001 - any failure must reach the page
             st.error = f"{what.capitalize()} of {name} failed: {err}"
             products = []
         finally:
             st.busy = False
+            self._cancel_event = None
             self.progress.visible = self.progress_text.visible = False
+            self.cancel_button.visible = False
         if products:
             s.add_products(products)
         self._on_revision()
+
+    def _cancel(self, event=None) -> None:
+        """Ask the running simulation / average to stop before its next chunk."""
+        if self._cancel_event is not None:
+            self._cancel_event.set()
+            self.cancel_button.disabled = True
 
     def __panel__(self):
         cap = f"{self._upload_limit:g} MB"
@@ -428,7 +450,8 @@ class DataControls(pn.viewable.Viewer):
             pn.Row(self.rename_button, self.remove_button),
             self.trajectory,
             pn.Row(self.simulate_button, self.average_button),
-            self.progress, self.progress_text,
+            pn.Row(self.progress, self.cancel_button, sizing_mode="stretch_width"),
+            self.progress_text,
             sizing_mode="stretch_width",
         )
 

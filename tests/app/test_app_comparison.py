@@ -198,3 +198,53 @@ def test_view_runs_in_a_worker_and_shows_the_state(state, served):
         dash.__panel__()
     finally:
         dash.close()
+
+
+def test_cancel_of_a_comparison_frees_the_page(state, served, monkeypatch):
+    """Cancel: the page is free at once (not busy, no result, no error), a cancel before
+    the core starts stops it from starting, and the next comparison runs."""
+    import importlib
+    import threading
+
+    from granmri_app.main import _extension
+    from granmri_app.tasks import Cancelled
+
+    _extension()  # HoloViews' Bokeh back end, as the page loads it
+    compare_module = importlib.import_module("granmri_core.compare")
+    started = threading.Event()
+    release = threading.Event()
+    real = compare_module.compare
+
+    def slow_compare(**kw):
+        started.set()
+        release.wait(10.0)
+        return real(**kw)
+
+    monkeypatch.setattr(compare_module, "compare", slow_compare)
+    st = ComparisonState(FileCatalog([served, EXAMPLES]))
+    st.param.update(experiment=state.experiment, scenes=SCENE_KEYS[:1])
+    view = ComparisonView(state=st)
+    try:
+        async def run_and_cancel():
+            task = asyncio.ensure_future(view._run())
+            while not started.is_set():
+                await asyncio.sleep(0.02)
+            assert st.busy and view.cancel_button.visible
+            view._cancel()
+            await task
+
+        asyncio.run(run_and_cancel())
+        assert not st.busy and st.result is None and st.error == ""
+        assert "cancelled" in st.message and not view.cancel_button.visible
+        release.set()
+        # cancelled before the core starts: it never runs
+        event = threading.Event()
+        event.set()
+        with pytest.raises(Cancelled, match="comparison cancelled"):
+            ComparisonState.compute(st.request(), event)
+        monkeypatch.setattr(compare_module, "compare", real)
+        asyncio.run(view._run())
+        assert st.error == "" and st.result is not None
+    finally:
+        release.set()
+        view.close()

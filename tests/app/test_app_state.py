@@ -245,7 +245,7 @@ def test_catalog_lists_only_files_inside(tree):
     ("served/dir_out/secret.h5", "a link points outside"),
     ("other/a.h5", "inside the served folders"),
     ("served/missing.h5", "an existing file"),
-    ("served/notes.txt", r"\.h5/\.hdf5/\.csv/\.npz/\.mat file"),
+    ("served/notes.txt", r"\.h5/\.hdf5/\.mrd/\.csv/\.npz/\.mat file"),
     ("", "inside the served folders"),
 ])
 def test_catalog_refuses_escapes(tree, key, match):
@@ -297,8 +297,8 @@ def test_upload_size_cap(tmp_path):
 
 @pytest.mark.parametrize("name, data, match", [
     ("x.csv", b"", "non-empty"),
-    ("x.exe", b"MZ", r"\.h5/\.hdf5/\.csv"),
-    ("noext", b"abc", r"\.h5/\.hdf5/\.csv"),
+    ("x.exe", b"MZ", r"\.h5/\.hdf5/\.mrd/\.csv"),
+    ("noext", b"abc", r"\.h5/\.hdf5/\.mrd/\.csv"),
     ("x.h5", b"not an hdf5 file", "no HDF5 signature"),
     ("x.csv", b"\x89\xff\x00\x01binary" * 10, "UTF-8 text CSV"),
 ])
@@ -365,9 +365,9 @@ def test_bad_upload_sets_error_and_app_keeps_working(tmp_path):
 
 
 # --------------------------------------------------------------------------- trajectories
-def tiny_trajectories() -> Trajectories:
+def tiny_trajectories(n_s: int = 2) -> Trajectories:
     gen = np.random.default_rng(3)
-    n_s, n_pt = 2, 20
+    n_pt = 20
     t = np.arange(n_s)[:, None] * 0.1 + np.linspace(0.0, 5e-3, 11)[None, :]
     x0 = gen.uniform([-1e-3, 0.2e-3, -1e-3], [1e-3, 1.8e-3, 1e-3], size=(n_s, 1, n_pt, 3))
     v = np.zeros((n_s, 1, n_pt, 3))
@@ -389,7 +389,9 @@ def test_simulate_trajectories_adds_three_cases(tmp_path):
         products = st.simulate_products("traj", progress=lambda f, t: seen.append(f))
         assert [p.role for p in products] == ["case 1 (translation)", "case 2 (rotation)",
                                               "case 3 (both)"]
-        assert seen[0] == 0.0 and seen[-1] == 1.0 and None in seen
+        # determinate: one step per chunk of samples (app.tasks), cancellable between them
+        assert seen[0] == 0.0 and seen[-1] == 1.0 and None not in seen and len(seen) > 3
+        assert seen == sorted(seen)
         st.add_products(products)
         assert st.reference_names() == ["traj case 1 (translation)"]
         assert set(st.results) == {p.name for p in products}
@@ -554,3 +556,60 @@ def test_case2_omega_from_apparent_variance_and_reference_rules(store):
     np.testing.assert_allclose(got, omega2, rtol=0.01)
     want = process(rot, p_max=60.0, radius=RADIUS)
     assert_same_profile(store.results["c2"], want)  # fitted without the reference
+
+
+def test_cancel_stops_simulation_and_average_between_chunks(tmp_path, monkeypatch):
+    """A Cancel during a simulation or an average stops it before its next chunk (the
+    core's per-chunk function runs no more), adds nothing, says so, and the session works
+    on: the next run completes."""
+    pytest.importorskip("panel")
+    import asyncio
+    import importlib
+    import time
+
+    from granmri_app.main import create_app
+
+    # the modules (their packages export functions of the same names)
+    average_module = importlib.import_module("granmri_core.dem.average")
+    simulate_module = importlib.import_module("granmri_core.simulation.simulate")
+
+    calls = {"simulate": 0, "average": 0}
+
+    def slow(module, name, what):
+        real = getattr(module, name)
+
+        def wrapper(*a, **k):
+            calls[what] += 1
+            time.sleep(0.25)
+            return real(*a, **k)
+        monkeypatch.setattr(module, name, wrapper)
+
+    slow(simulate_module, "simulate_partial", "simulate")
+    slow(average_module, "average_partial", "average")
+    write_trajectories(tmp_path / "traj.h5", tiny_trajectories(n_s=8))
+    app = create_app([tmp_path])
+    try:
+        app.store.load_file(f"{tmp_path.name}/traj.h5")
+        controls = app.data
+
+        async def run_and_cancel(what):
+            task = asyncio.ensure_future(controls._run(what))
+            while calls[what] == 0:  # the first chunk is running
+                await asyncio.sleep(0.02)
+            assert controls.cancel_button.visible and app.state.busy
+            controls._cancel()
+            await task
+
+        for what in ("simulate", "average"):
+            calls[what] = 0
+            asyncio.run(run_and_cancel(what))
+            assert calls[what] < 4, calls  # stopped: 8 samples, chunks of one
+            assert app.store.names("signal") == [] and app.store.names("profile") == []
+            assert app.state.error == "" and "cancelled" in app.state.message
+            assert not app.state.busy and not controls.cancel_button.visible
+            assert not controls.simulate_button.disabled
+        # still usable: an uncancelled run adds its products
+        asyncio.run(controls._run("average"))
+        assert app.store.names("profile") == ["traj DEM average"] and app.state.error == ""
+    finally:
+        app.close()
