@@ -119,6 +119,12 @@ def served(tmp_path_factory):
                   "variance_mm2_per_s2": 28 * np.exp(-y / 1.2) + 0.7,
                   "variance_err_mm2_per_s2": 0.5 + 0 * y}).to_csv(data / "dem.csv", index=False)
     write_trajectories(data / "traj.h5", make_trajectories())
+    import shutil
+
+    from conftest import REPO
+
+    shutil.copytree(REPO / "example_experiments" / "d060_U41_mu05" / "paravision_scan",
+                    data / "d060" / "paravision_scan")  # a scan folder in the picker
     port = free_port()
     server = pn.serve({"/": lambda: create_app([data])}, port=port, address="127.0.0.1",
                       show=False, threaded=True, allow_websocket_origin=[f"127.0.0.1:{port}"])
@@ -321,3 +327,37 @@ def test_zipped_scan_folder_upload_with_instrument_options(app_page):
         "name": "scan.zip", "mimeType": "application/zip", "buffer": buf.getvalue()}])
     app_page.get_by_text("scan.zip: loaded as scan", exact=False).wait_for()
     app_page.screenshot(path=app_page.shots / "zip_upload.png", full_page=True)
+
+
+def test_scan_folder_picked_from_the_picker_shows_its_profile(app_page, served):
+    """Issue 17: the bundled ParaVision-style scan folder, served, picked as one entry of the
+    file picker, read with the instrument options and fitted: its plotted velocity profile
+    is the core's (the new data set starts from the window shown: |p| <= 120 s/m)."""
+    from granmri_core.formats import read_paravision
+
+    folder = served["data"] / "d060" / "paravision_scan"
+    options = {"grad_param": "GranEncGrad", "grad_units": "mT/m", "delta_param": "GranDelta",
+               "Delta_param": "GranDELTA"}
+    key = f"{served['data'].name}/d060/paravision_scan"
+    picker = app_page.locator("select").first
+    assert key in picker.evaluate("s => Array.from(s.options).map(o => o.value)")
+    picker.select_option(key)
+    card = app_page.get_by_label("Gradient list parameter (custom method)")
+    if not card.is_visible():  # the card opens for a picked folder; else open it
+        app_page.get_by_role("button", name="Instrument scan folder").click()
+    card.fill(options["grad_param"])
+    card.press("Enter")
+    app_page.get_by_label("Gradient units").select_option(options["grad_units"])
+    for label, value in (("δ parameter (ms)", options["delta_param"]),
+                         ("Δ parameter (ms)", options["Delta_param"])):
+        app_page.get_by_label(label, exact=True).fill(value)
+        app_page.get_by_label(label, exact=True).press("Enter")
+    time.sleep(0.5)  # the text inputs reach the server on Enter / blur
+    app_page.get_by_role("button", name="Load").click()
+    app_page.get_by_text("Loaded paravision_scan (", exact=False).wait_for()
+    want = process(read_paravision(folder, **options), p_max=120.0).to_dataframe()
+    wait_for_curve(app_page, "paravision_scan", "velocity_mm_per_s",
+                   want["position_mm"].to_numpy(), want["velocity_mm_per_s"].to_numpy())
+    wait_for_curve(app_page, "paravision_scan", "variance_mm2_per_s2",
+                   want["position_mm"].to_numpy(), want["variance_mm2_per_s2"].to_numpy())
+    app_page.screenshot(path=app_page.shots / "scan_folder_picked.png", full_page=True)
