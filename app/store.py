@@ -71,6 +71,7 @@ __all__ = [
     "average_trajectories",
     "profile_csv_bytes",
     "extract_scan_zip",
+    "same_acquisition",
     "MAX_ZIP_MEMBERS",
 ]
 
@@ -449,6 +450,32 @@ class DataStore(param.Parameterized):
         return out + [n for n, d in self.datasets.items()
                       if d.kind == "signal" and d.role == CASE_ROLES["translation"]]
 
+    def reference_choices(self, name: str) -> dict[str, str]:
+        """The translational references offered to signal data set ``name``: label -> data
+        set, like with like only, each label saying which quantity it is.
+
+        A profile table (a DEM average) is offered to every signal, labelled with the
+        variance ``granmri process --translational`` takes from it (spin-resolved
+        translational kappa_2 or the free-grain <u^2>). A case-1 signal (translation only)
+        is offered only to a signal of the same acquisition (:func:`same_acquisition`:
+        voxel positions, p values, delta, Delta, ROI, voxel size), as its kappa_2 measured
+        the same way; offering it to a signal acquired otherwise compared different
+        acquisitions (and the core refused the fit).
+        """
+        target = self.datasets.get(name)
+        out: dict[str, str] = {}
+        for ref in self.reference_names():
+            if ref == name:
+                continue
+            ds = self.datasets[ref]
+            if ds.kind == "profile":
+                what = plotdata.dem_translational(ds.frame)[2] or "its variance_mm2_per_s2"
+                out[f"{ref} — {what}"] = ref
+            elif target is not None and target.kind == "signal" \
+                    and same_acquisition(target.signal, ds.signal):
+                out[f"{ref} — case-1 κ₂, same acquisition"] = ref
+        return out
+
     def fit_of(self, name: str | None = None) -> FitSettings:
         """Fit settings of signal data set ``name`` (default: the data set shown)."""
         name = self.state.dataset if name is None else name
@@ -461,11 +488,10 @@ class DataStore(param.Parameterized):
         try:
             signals = self.names("signal")
             st.param.dataset.objects = list(signals)
-            refs = self.reference_names()
             for name, fit in st.fits.items():
-                own = [NO_REFERENCE, *(r for r in refs if r != name)]
+                own = {NO_REFERENCE: NO_REFERENCE, **self.reference_choices(name)}
                 fit.param.translational.objects = own
-                if fit.translational not in own:
+                if fit.translational not in own.values():
                     fit.translational = NO_REFERENCE
         finally:
             self._syncing = False
@@ -914,6 +940,31 @@ def extract_scan_zip(data: bytes | str, folder: str | os.PathLike, *, max_bytes:
                          "exactly one ParaVision scan folder (acqp, method, fid or "
                          "rawdata.job0) or TopSpin folder (acqus, ser)", source=source)
     return scans[0]
+
+
+#: Acquisition attributes of a signal file that must agree for like with like.
+_ACQUISITION_ATTRS = ("delta_s", "Delta_s", "roi", "voxel_size_m")
+
+
+def same_acquisition(a: gio.PFGSignal, b: gio.PFGSignal) -> bool:
+    """Whether two signals were acquired alike: the same voxel positions and p values (as
+    the core's translational input requires) and the same recorded delta, Delta, ROI and
+    voxel size (an attribute recorded by only one of them does not count)."""
+    if a.n_voxel != b.n_voxel or a.n_p != b.n_p:
+        return False
+    if not np.allclose(a.position, b.position, rtol=0, atol=1e-9) or \
+            not np.allclose(np.sort(a.p), np.sort(b.p), rtol=1e-9, atol=0):
+        return False
+    for key in _ACQUISITION_ATTRS:
+        x, y = a.attrs.get(key), b.attrs.get(key)
+        if x is None or y is None:
+            continue
+        if isinstance(x, (int, float)) and isinstance(y, (int, float)):
+            if not math.isclose(float(x), float(y), rel_tol=1e-9):
+                return False
+        elif str(x) != str(y):
+            return False
+    return True
 
 
 def _folder_name(key: str) -> str:

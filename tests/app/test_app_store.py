@@ -491,3 +491,37 @@ def test_mrd_file_in_the_picker_and_upload(tmp_path):
         assert "'two'" in store.state.error and "\n" not in store.state.error
     finally:
         store.close()
+
+
+# --------------------------------------------------------------------------- like with like
+def test_reference_dropdown_offers_like_with_like_only():
+    """Issue 16 item 5: the experiment (acquired with Delta 3 ms, its own p list) is not
+    offered the simulated case 1 (Delta 3.5 ms) as translational reference - the core
+    would refuse it and the experiment vanish from every profile; case 3, simulated with
+    the same acquisition, is. Every option says which quantity it supplies."""
+    from granmri_app.main import open_first_scene
+
+    store = DataStore()
+    try:
+        assert open_first_scene(store)
+        fits = store.state.fits
+        exp, case3 = fits["experiment"], fits["simulated_both"]
+        assert "simulated_translation" not in exp.param.translational.objects
+        assert "simulated_translation" in case3.param.translational.objects
+        labels = {v: k for k, v in exp.param.translational.names.items()}
+        assert labels["dem_profile"].startswith("dem_profile — DEM translational")
+        labels3 = {v: k for k, v in case3.param.translational.names.items()}
+        assert labels3["simulated_translation"] == ("simulated_translation — case-1 κ₂, "
+                                                    "same acquisition")
+        # what is offered is what fits: every choice of every signal gives a fit
+        for name, fit in fits.items():
+            for ref in fit.param.translational.objects:
+                fit.translational = ref
+                assert name in store.results and name not in store.fit_errors, (name, ref)
+        # a choice no longer offered (its data set renamed away, removed) falls back
+        assert store_module.same_acquisition(store.datasets["simulated_both"].signal,
+                                             store.datasets["simulated_translation"].signal)
+        assert not store_module.same_acquisition(store.datasets["experiment"].signal,
+                                                 store.datasets["simulated_translation"].signal)
+    finally:
+        store.close()
