@@ -52,6 +52,8 @@ __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"
 
 #: Narrowest slot of one plot in the page, px (two columns beside the sidebar at 1366 px).
 _SLOT_MIN_PX = 400
+#: Flex basis of one plot, px: three columns of the nine plots at 1920 px, two at 1366 px.
+_SLOT_BASIS_PX = 480
 
 
 #: What an optional profile panel says while it does not apply to the data set shown.
@@ -237,14 +239,19 @@ class Plots(pn.viewable.Viewer):
 
     def __panel__(self):
         slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX,
-                    styles={"flex": f"1 1 {_SLOT_MIN_PX}px"})
+                    styles={"flex": f"1 1 {_SLOT_BASIS_PX}px"})
 
         def pane(fig):
-            return pn.pane.Bokeh(fig, **slot)
+            # the slot's layout set after the object: given with it, the figure's own
+            # stretch sizing spanned the whole row (one plot a row at 1920 px)
+            out = pn.pane.Bokeh(fig)
+            out.param.update(**slot)
+            return out
 
         for profile in self.profiles:
             profile.param.update(**slot)
-        heat = pn.pane.HoloViews(self.heatmap.dmap, linked_axes=False, **slot)
+        heat = pn.pane.HoloViews(self.heatmap.dmap, linked_axes=False)
+        heat.param.update(**slot)
         # one wrapping box: as many columns as the window fits, results first
         box = pn.FlexBox(heat, pane(self.voxel.signal), self.profiles[1], self.profiles[0],
                          self.profiles[2], pane(self.voxel.phase), pane(self.voxel.scan),

@@ -545,3 +545,22 @@ def test_first_page_opens_on_the_d060_scene_with_a_shear_band_voxel():
         assert app.status.timing.object == status
     finally:
         app.close()
+
+
+def test_live_profile_legends_sit_outside_the_data_area(dashboard):
+    """Item 5 of the brief (docs/dashboard_1366x768.png): the legends of the κ₂ and velocity
+    panels covered the near-wall points. Every live profile panel's legend is laid out
+    below its frame, none inside it, and still names every data set drawn."""
+    from bokeh.models import Legend
+
+    from granmri_app.plotdata import PROFILE_PANELS
+
+    app, _ = dashboard
+    for k, fig in enumerate(app.plots.panels.figures):
+        inside = [m for m in fig.center if isinstance(m, Legend)]
+        below = [m for m in fig.below if isinstance(m, Legend)]
+        assert not inside and len(below) == 1, PROFILE_PANELS[k][2]
+        names = {item.label["value"].split(" — ")[0] for item in below[0].items}
+        drawn = {layer["name"] for layer in app.plots._profile_data[k]["layers"]}
+        assert names == drawn
+        assert below[0].click_policy == "mute"
