@@ -273,6 +273,9 @@ class DataStore(param.Parameterized):
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
         base = Path(str(filename).replace("\\", "/")).name
+        if base.lower().endswith(".json"):  # a saved session (app.session)
+            return self._guarded(lambda: self.restore_session(data, base),
+                                 f"Session file {base!r} refused")
         if base.lower().endswith(".zip"):
             return self._guarded(lambda: self._upload_zip(base, data),
                                  f"Upload of {base!r} refused")
@@ -298,6 +301,23 @@ class DataStore(param.Parameterized):
                 path.unlink(missing_ok=True)
                 raise
         return self._guarded(work, f"Upload of {Path(str(filename)).name!r} refused")
+
+    def restore_session(self, data: bytes | str, source: str = "session file"):
+        """Load a saved session (:func:`app.session.load_session`); returns the data set
+        shown. Raises InputError (one line) for a bad file, changing nothing."""
+        from .session import load_session
+
+        skipped = load_session(self, data, source)
+        self.state.error = ""
+        note = f" Not restored (uploaded or computed): {', '.join(skipped)}." if skipped else ""
+        self.state.message = f"Session restored from {source}.{note}"
+        return self.datasets.get(self.state.dataset)
+
+    def session_json(self) -> bytes:
+        """The session as JSON (:func:`app.session.session_json`)."""
+        from .session import session_json
+
+        return session_json(self)
 
     def _upload_zip(self, base: str, data: bytes | str) -> DataSet:
         """A zipped instrument scan folder: extracted safely into a private folder, read

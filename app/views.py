@@ -345,6 +345,10 @@ class DataControls(pn.viewable.Viewer):
         for filename, data in (event.new or {}).items():
             name = str(filename).replace("\\", "/").rsplit("/", 1)[-1]
             ds = self.store.upload(filename, data)
+            if name.lower().endswith(".json"):
+                done.append(f"**{name}**: session restored" if ds is not None
+                            else f"**{name}**: refused (see the error above)")
+                continue
             done.append(f"**{name}**: loaded as {ds.name}" if ds is not None
                         else f"**{name}**: refused (see the error above)")
         if done:
@@ -447,10 +451,10 @@ class DataControls(pn.viewable.Viewer):
             self.instrument,
             pn.Row(self.load_button, self.rescan_button),
             pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, an ISMRMRD `.h5` / "
-                             f"`.mrd`, a lab export `.npz` / `.mat`, a profile `.csv` or a "
+                             f"`.mrd`, a lab export `.npz` / `.mat`, a profile `.csv`, a "
                              f"zipped instrument scan folder `.zip` (≤ {cap}; instrument "
                              "data read with the options above, under *Instrument scan "
-                             "folder / ISMRMRD file*):"),
+                             "folder / ISMRMRD file*) or a saved session `.json`:"),
             self.upload_box, self.upload_status,
             self.inventory,
             pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),
@@ -556,6 +560,11 @@ class ExportControls(pn.viewable.Viewer):
                                             label="Figure HTML (offline)", **common)
         self.json = pn.widgets.FileDownload(callback=self._json, filename="settings.json",
                                             label="Settings JSON", **common)
+        # the whole session (data sets, each one's settings, voxel, reference): upload it
+        # again (Data card) to get the same view back
+        self.session = pn.widgets.FileDownload(callback=self._session,
+                                               filename="session.json",
+                                               label="Save session (JSON)", **common)
         s.param.watch(self._names, ["revision"])
         s.state.param.watch(self._names, ["dataset"])
         self._names()
@@ -568,6 +577,7 @@ class ExportControls(pn.viewable.Viewer):
         self.svg.filename = s.export_name(".svg", "figure")
         self.html.filename = s.export_name(".html", "figure")
         self.json.filename = s.export_name(".json", "settings")
+        self.session.filename = s.export_name(".json", "session")
         _, prof = s.current()
         self.csv.disabled = prof is None
         self.html.disabled = self.png.disabled = self.svg.disabled = not s.datasets
@@ -598,10 +608,13 @@ class ExportControls(pn.viewable.Viewer):
 
         return self._guard("Settings", lambda: settings_json(self.store))
 
+    def _session(self):
+        return self._guard("Session", self.store.session_json)
+
     def __panel__(self):
         return pn.Column(pn.pane.Markdown("### Export"), self.csv,
                          pn.Row(self.png, self.svg, sizing_mode="stretch_width"),
-                         self.html, self.json, sizing_mode="stretch_width")
+                         self.html, self.json, self.session, sizing_mode="stretch_width")
 
 
 class StatusBar(pn.viewable.Viewer):

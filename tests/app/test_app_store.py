@@ -10,6 +10,7 @@ against the core's fit of each data set with *its* settings, computed here.
 from __future__ import annotations
 
 import math
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -523,5 +524,83 @@ def test_reference_dropdown_offers_like_with_like_only():
                                              store.datasets["simulated_translation"].signal)
         assert not store_module.same_acquisition(store.datasets["experiment"].signal,
                                                  store.datasets["simulated_translation"].signal)
+    finally:
+        store.close()
+
+
+# --------------------------------------------------------------------------- saved session
+def _first_scene_store():
+    from granmri_app.main import open_first_scene
+
+    store = DataStore()
+    assert open_first_scene(store)
+    return store
+
+
+def test_session_round_trip_restores_the_view(tmp_path):
+    """Save the session (download), load it into a fresh session (upload): the same data
+    sets under the same names, each with its own settings and reference, the same data
+    set shown, voxel and log switch - and the same fitted numbers."""
+    import json
+
+    from granmri_app.session import session_document
+
+    old = _first_scene_store()
+    new = DataStore()
+    try:
+        old.rename("simulated_rotation", "case 2")
+        old.state.fits["simulated_both"].param.update(model="gaussian", auto_window=False,
+                                                      p_max=140.0)
+        old.state.fits["experiment"].param.update(auto_window=False, p_max=120.0)
+        old.state.param.update(dataset="simulated_both", voxel=12, log_y=True)
+        saved = old.session_json()
+        doc = json.loads(saved)
+        assert doc["fits"]["experiment"]["translational"] == "dem_profile"
+        assert {d["name"]: d["file"] for d in doc["datasets"]}["case 2"].endswith(
+            "d060_U41_mu05/simulated_rotation.h5")
+        shown = new.upload("d060_session.json", saved)
+        assert new.state.error == "" and shown is not None and shown.name == "simulated_both"
+        assert "Session restored" in new.state.message
+        assert session_document(new) == session_document(old)
+        for name, prof in old.results.items():
+            np.testing.assert_array_equal(new.results[name].variance, prof.variance)
+        # loading it again changes nothing (files already loaded are not loaded twice)
+        again = new.upload("d060_session.json", saved)
+        assert again is not None and session_document(new) == session_document(old)
+    finally:
+        old.close()
+        new.close()
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"not json at all", "not JSON"),
+    (b'{"granmri_kind": "pfg_signal"}', "granmri_kind = 'pfg_signal'"),
+    (None, "datasets.file = 'elsewhere/secret.h5'"),
+    ("model", "fits\\['experiment'\\].model = 'quadratic'"),
+])
+def test_bad_session_file_is_one_line_in_the_page(tmp_path, content, match):
+    """A bad session file: one line in the page's error alert, nothing changed."""
+    import json
+
+    pytest.importorskip("panel")
+    from granmri_app.main import Dashboard
+
+    store = _first_scene_store()
+    try:
+        doc = json.loads(store.session_json())
+        if content is None:
+            doc["datasets"][0]["file"] = "elsewhere/secret.h5"
+            content = json.dumps(doc).encode()
+        elif content == "model":
+            doc["fits"]["experiment"]["model"] = "quadratic"
+            content = json.dumps(doc).encode()
+        before = store.session_json()
+        page = Dashboard(store=store)
+        assert store.upload("bad.json", content) is None
+        alert = page.status.alert
+        assert alert.visible and alert.object.startswith("Session file 'bad.json' refused")
+        assert "\n" not in alert.object and str(tmp_path) not in alert.object
+        assert re.search(match, alert.object), alert.object
+        assert store.session_json() == before  # nothing changed
     finally:
         store.close()
