@@ -33,6 +33,8 @@ __all__ = [
     "SHARED_FIT_PARAMETERS",
     "FitSettings",
     "InstrumentOptions",
+    "SimulateOptions",
+    "OWN_ACQUISITION",
     "GRAD_UNITS",
     "MRD_COUNTERS",
     "SessionState",
@@ -184,6 +186,21 @@ def _is_number(text: str) -> bool:
     return True
 
 
+#: The simulation's acquisition when none is chosen: the core's default sequence and ROI.
+OWN_ACQUISITION = "core default (bipolar δ 1 ms, Δ 3.5 ms)"
+
+
+class SimulateOptions(param.Parameterized):
+    """How "Simulate cases 1–3" acquires: like a loaded signal (its p list, δ, Δ, voxel grid
+    and ROI, :func:`granmri_core.simulation.like.acquisition_like`) or the core's default,
+    and with which noise (SNR; 0: none)."""
+
+    like = param.Selector(default=OWN_ACQUISITION, objects=[OWN_ACQUISITION],
+                          label="Acquisition of the simulation")
+    snr = param.Number(default=0.0, bounds=(0.0, 1e6), step=10.0,
+                       label="SNR (S0 / noise σ per voxel; 0: no noise)")
+
+
 class SessionState(param.Parameterized):
     """One session's choices and status texts; the data live in :class:`app.store.DataStore`.
 
@@ -198,6 +215,8 @@ class SessionState(param.Parameterized):
     fits = param.Dict(default={}, doc="Signal data set name -> its FitSettings.")
     instrument = param.ClassSelector(class_=InstrumentOptions, instantiate=False,
                                      doc="How to read an instrument scan folder.")
+    simulate = param.ClassSelector(class_=SimulateOptions, instantiate=False,
+                                   doc="Acquisition and noise of Simulate cases 1–3.")
     voxel = param.Integer(default=0, bounds=(0, 1), label="Voxel")
     log_y = param.Boolean(default=False, label="Log y axis (κ₂ and ⟨ω²⟩ profiles)",
                           doc="Variances span decades across the gap; non-positive values "
@@ -212,6 +231,7 @@ class SessionState(param.Parameterized):
     def __init__(self, **params):
         params.setdefault("fit", FitSettings(name="no data set"))
         params.setdefault("instrument", InstrumentOptions(name="instrument"))
+        params.setdefault("simulate", SimulateOptions(name="simulate"))
         super().__init__(**params)
 
     def report(self, fraction: float | None, text: str) -> None:

@@ -58,6 +58,7 @@ from .state import (
     EXAMPLE_DIR,
     FIT_PARAMETERS,
     NO_REFERENCE,
+    OWN_ACQUISITION,
     SHARED_FIT_PARAMETERS,
     FitSettings,
     SessionState,
@@ -508,6 +509,12 @@ class DataStore(param.Parameterized):
         try:
             signals = self.names("signal")
             st.param.dataset.objects = list(signals)
+            sim = st.simulate
+            likes = [OWN_ACQUISITION, *(n for n in signals
+                                        if self.datasets[n].role == "experiment")]
+            sim.param.like.objects = likes
+            if sim.like not in likes:
+                sim.like = OWN_ACQUISITION
             for name, fit in st.fits.items():
                 own = {NO_REFERENCE: NO_REFERENCE, **self.reference_choices(name)}
                 fit.param.translational.objects = own
@@ -722,6 +729,7 @@ class DataStore(param.Parameterized):
         report = progress or (lambda f, t: None)
         report(0.0, f"reading {ds.name}")
         traj = gio.read_trajectories(ds.path)
+        options = {**self.acquisition_options(traj, ds), **options}
         cases = list(cases)
         report(0.0, f"simulating {len(cases)} case(s) of {ds.name} "
                     f"({traj.n_sample} samples x {traj.n_particle} particles)")
@@ -731,6 +739,44 @@ class DataStore(param.Parameterized):
                         role=signal_role(sig), signal=sig, scene=ds.scene,
                         key=f"simulated from {ds.key or ds.name}")
                 for c, sig in signals.items()]
+
+    def acquisition_options(self, traj, ds: DataSet) -> dict[str, Any]:
+        """The simulation's ``sequence``, ``roi`` and ``snr`` from
+        :attr:`~app.state.SessionState.simulate`: like the chosen signal's acquisition
+        (:func:`granmri_core.simulation.like.acquisition_like`; a trimmed trajectory file is
+        refused where its ROI needs the whole bed, as ``granmri simulate --like``), else the
+        core's default; ``snr`` only when above 0."""
+        sim = self.state.simulate
+        out: dict[str, Any] = {}
+        if sim.snr > 0:
+            out["snr"] = float(sim.snr)
+        exp = self.datasets.get(sim.like) if sim.like != OWN_ACQUISITION else None
+        if exp is None or exp.signal is None:
+            return out
+        from granmri_core.geometry.roi import particle_z_range
+        from granmri_core.simulation.like import acquisition_like, check_trimmed
+
+        kind = exp.signal.attrs.get("roi")
+        check_trimmed(ds.info["attrs"] if ds.info else traj.attrs, kind, ds.key or ds.name)
+        z_range = particle_z_range(traj.position) if kind in (None, "paper") else None
+        seq, roi = acquisition_like(exp.signal, traj.geometry, z_range, source=exp.name)
+        out.update(sequence=seq, roi=roi)
+        return out
+
+    def acquisition_text(self) -> str:
+        """One line: the acquisition the next simulation takes (δ, Δ, p, voxels, ROI, SNR)."""
+        sim = self.state.simulate
+        noise = f"SNR {sim.snr:g}" if sim.snr > 0 else "no noise"
+        exp = self.datasets.get(sim.like) if sim.like != OWN_ACQUISITION else None
+        if exp is None or exp.signal is None:
+            return f"Core default acquisition (bipolar δ 1 ms, Δ 3.5 ms), {noise}."
+        a, sig = exp.signal.attrs, exp.signal
+
+        def ms(key):
+            return f"{1e3 * float(a[key]):.3g} ms" if a.get(key) else "?"
+        return (f"Like {exp.name}: δ {ms('delta_s')}, Δ {ms('Delta_s')}, {sig.n_p} p values "
+                f"(|p| ≤ {float(np.max(np.abs(sig.p))):.4g} s/m), {sig.n_voxel} voxels, "
+                f"ROI {a.get('roi', 'not recorded')}, {noise}.")
 
     def average_products(self, name: str, progress: Progress | None = None, cancel=None,
                          **options) -> list[DataSet]:

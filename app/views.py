@@ -310,6 +310,13 @@ class DataControls(pn.viewable.Viewer):
         self.remove_button.on_click(self._remove)
         self.trajectory = pn.widgets.Select(label="Trajectory data set", options=[],
                                             sizing_mode="stretch_width")
+        sim = s.state.simulate.param
+        self.sim_like = pn.widgets.Select.from_param(sim.like, sizing_mode="stretch_width")
+        self.sim_snr = pn.widgets.FloatInput.from_param(sim.snr, sizing_mode="stretch_width")
+        self.sim_note = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                         css_classes=["granmri-acquisition"],
+                                         styles={"font-size": "85%"})
+        s.state.simulate.param.watch(lambda e: self._on_revision(), ["like", "snr"])
         self.simulate_button = pn.widgets.Button(label="Simulate cases 1–3", width=140)
         self.average_button = pn.widgets.Button(label="DEM average", width=110)
         self.simulate_button.on_click(self._simulate)
@@ -382,6 +389,7 @@ class DataControls(pn.viewable.Viewer):
             scene = f" — scene {ds.scene}" if ds.scene and ds.scene not in name else ""
             lines.append(f"- **{name}** ({ds.kind}, {ds.role}){scene}{note}")
         self.inventory.object = "\n".join(lines) if lines else "_No data loaded yet._"
+        self.sim_note.object = s.acquisition_text()
         names = list(s.datasets)
         self.manage.options = names
         if self.manage.value not in names:
@@ -460,6 +468,7 @@ class DataControls(pn.viewable.Viewer):
             pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),
             pn.Row(self.rename_button, self.remove_button),
             self.trajectory,
+            self.sim_like, self.sim_snr, self.sim_note,
             pn.Row(self.simulate_button, self.average_button),
             pn.Row(self.progress, self.cancel_button, sizing_mode="stretch_width"),
             self.progress_text,

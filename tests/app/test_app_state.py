@@ -613,3 +613,40 @@ def test_cancel_stops_simulation_and_average_between_chunks(tmp_path, monkeypatc
         assert app.store.names("profile") == ["traj DEM average"] and app.state.error == ""
     finally:
         app.close()
+
+
+def test_simulate_takes_the_experiments_acquisition_and_snr(tmp_path):
+    """Simulate cases 1–3 like a loaded experiment (granmri_core.simulation.like): its p
+    list, δ, Δ and voxel grid, with the SNR asked for; the page says which."""
+    from granmri_core.simulation.sequence import Sequence
+    from granmri_core.simulation.simulate import simulate
+
+    traj = tiny_trajectories(n_s=2)
+    write_trajectories(tmp_path / "traj.h5", traj)
+    seq = Sequence.bipolar(delta=1e-3, Delta=3e-3, g_max=0.3, n_steps=24)
+    exp = simulate(traj, seq, case="both", voxel_size=0.2e-3, progress=False)
+    exp.attrs.update(source="experiment")
+    exp.attrs.pop("case", None)
+    write_signal(tmp_path / "lab.h5", exp)
+    st = DataStore([tmp_path])
+    try:
+        st.load_file(f"{tmp_path.name}/traj.h5")
+        st.load_file(f"{tmp_path.name}/lab.h5")
+        sim = st.state.simulate
+        assert "lab" in sim.param.like.objects
+        assert st.acquisition_text().startswith("Core default")
+        sim.param.update(like="lab", snr=80.0)
+        text = st.acquisition_text()
+        assert "Like lab: δ 1 ms, Δ 3 ms, 24 p values" in text and "SNR 80" in text
+        products = st.simulate_products("traj")
+        assert st.state.error == "" and len(products) == 3
+        for p in products:
+            np.testing.assert_allclose(p.signal.p, exp.p, rtol=1e-6)
+            np.testing.assert_allclose(p.signal.position, exp.position, atol=1e-9)
+            assert p.signal.attrs["Delta_s"] == pytest.approx(3e-3)
+            assert p.signal.attrs.get("noise_sigma", 0) > 0  # the SNR asked for
+        # the like-with-like reference follows: case 1 is offered to the experiment now
+        st.add_products(products)
+        assert "traj case 1 (translation)" in st.state.fits["lab"].param.translational.objects
+    finally:
+        st.close()
