@@ -1,18 +1,19 @@
 """Layout of the granmri dashboard: Panel viewers over :class:`app.store.DataStore`.
 
-Plots are HoloViews ``DynamicMap`` objects fed from the store's plot data: a
-setting change updates the Bokeh data sources in place, and a panel whose data
-did not change is not touched at all. The per-voxel panels are plain Bokeh figures
-(:class:`app.elements.VoxelPanels`): a voxel click only replaces their sources'
-data, with the published fits and the cached profile table (no re-fit, no profile
-panel touched). Widgets are made from the parameters of
-:class:`app.state.SessionState` and of the shown data set's
-:class:`app.state.FitSettings` (``from_param``). The elements themselves come
-from :mod:`app.elements`.
+The heat map is a HoloViews ``DynamicMap``; the profile panels
+(:class:`app.elements.ProfilePanels`) are plain Bokeh figures whose data sources
+are updated in place, only for the data sets whose values changed. The per-voxel
+panels are plain Bokeh figures too (:class:`app.elements.VoxelPanels`): a voxel
+click only replaces their sources' data, with the published fits and the cached
+profile table (no re-fit, no profile panel touched). Widgets are made from the
+parameters of :class:`app.state.SessionState` and of the shown data set's
+:class:`app.state.FitSettings` (``from_param``).
 
-In a served session, every trigger of one user action (a new revision, a new
-voxel, a new data set shown) is coalesced into one update on the next tick,
-under :func:`panel.io.hold`, so one change is one recomputation and one push.
+In a served session a new fit alone (window, model, ...) updates the plots at once,
+inside the store's batch (:attr:`app.store.DataStore.batch`, Panel's ``hold``): the
+fit, the texts and the plots leave in one message. The triggers of other actions (a
+new data set shown, which changes settings and voxel too) are coalesced into one
+update on the next tick.
 """
 
 from __future__ import annotations
@@ -108,8 +109,9 @@ class _Live:
 class Plots(pn.viewable.Viewer):
     """The nine plot panels, updated in place (and only when their data change).
 
-    The kurtosis panel is shown for the cumulant model, the window profile in
-    automatic-window mode (of the data set shown).
+    The kurtosis panel has data for the cumulant model, the window profile in
+    automatic-window mode (of the data set shown); otherwise they stay in place, empty,
+    their titles saying why (:meth:`applies`).
     """
 
     store = param.ClassSelector(class_=DataStore)
