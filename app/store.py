@@ -18,6 +18,7 @@ shows up as a message in the page, never as a dead dashboard.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import math
@@ -46,6 +47,7 @@ from .data import (
     DEFAULT_MAX_UPLOAD_BYTES,
     DataSet,
     FileCatalog,
+    is_mrd,
     load_dataset,
     safe_name,
     save_upload,
@@ -56,6 +58,7 @@ from .state import (
     EXAMPLE_DIR,
     FIT_PARAMETERS,
     NO_REFERENCE,
+    OWN_ACQUISITION,
     SHARED_FIT_PARAMETERS,
     FitSettings,
     SessionState,
@@ -69,6 +72,7 @@ __all__ = [
     "average_trajectories",
     "profile_csv_bytes",
     "extract_scan_zip",
+    "same_acquisition",
     "MAX_ZIP_MEMBERS",
 ]
 
@@ -195,6 +199,10 @@ class DataStore(param.Parameterized):
         self._lock = threading.RLock()
         self._syncing = False
         self._table: tuple | None = None  # (key, profile table): a voxel change reuses it
+        self._table_rows: dict = {}  # each data set's rows of the table, per fit
+        #: Context manager factory around a settings change and everything it triggers (the
+        #: page installs Panel's ``hold``: one message to the browser); here a no-op.
+        self.batch: Callable[[], Any] = contextlib.nullcontext
         self.state.param.watch(self._on_shown, ["dataset"])
         self.refresh_files()
 
@@ -240,18 +248,35 @@ class DataStore(param.Parameterized):
             return False
 
     def _load(self, path: Path, name: str) -> DataSet:
-        """:func:`app.data.load_dataset`; a scan folder read with the instrument options."""
-        if not path.is_dir():
-            return load_dataset(path, name=name)
+        """:func:`app.data.load_dataset`; a scan folder or an ISMRMRD file read with the
+        instrument options (:class:`~app.state.InstrumentOptions`)."""
         opts = self.state.instrument
-        ds = load_dataset(path, name=name, instrument=opts.reader_kwargs())
+        if not path.is_dir() and not is_mrd(path):
+            return load_dataset(path, name=name)
+        if path.is_dir():
+            ds = load_dataset(path, name=name, instrument=opts.reader_kwargs())
+        else:
+            ds = load_dataset(path, name=name, mrd=opts.mrd_kwargs())
         if opts.radius_mm > 0:
             ds.signal.attrs["particle_radius_m"] = opts.radius_mm * 1e-3
         return ds
 
+    def needs_instrument(self, key: str | None = None) -> bool:
+        """Whether served key ``key`` (default: the picked one) is read with the instrument
+        options: a scan folder or an ISMRMRD file."""
+        key = self.state.file if key is None else key
+        try:
+            path = None if key is None else self.catalog.resolve(key)
+        except GranmriError:
+            return False
+        return path is not None and (path.is_dir() or is_mrd(path))
+
     def upload(self, filename: str, data: bytes | str) -> DataSet | None:
         """Validate, store and load an uploaded file; a bad file only sets ``state.error``."""
         base = Path(str(filename).replace("\\", "/")).name
+        if base.lower().endswith(".json"):  # a saved session (app.session)
+            return self._guarded(lambda: self.restore_session(data, base),
+                                 f"Session file {base!r} refused")
         if base.lower().endswith(".zip"):
             return self._guarded(lambda: self._upload_zip(base, data),
                                  f"Upload of {base!r} refused")
@@ -268,7 +293,7 @@ class DataStore(param.Parameterized):
         def work():
             path = save_upload(filename, data, self.upload_dir, max_bytes=self.max_upload_bytes)
             try:
-                ds = load_dataset(path, name=Path(base).stem)
+                ds = self._load(path, Path(base).stem)
                 ds.key = base
                 added = self.add(ds)
                 self._uploads[added.name] = digest
@@ -277,6 +302,23 @@ class DataStore(param.Parameterized):
                 path.unlink(missing_ok=True)
                 raise
         return self._guarded(work, f"Upload of {Path(str(filename)).name!r} refused")
+
+    def restore_session(self, data: bytes | str, source: str = "session file"):
+        """Load a saved session (:func:`app.session.load_session`); returns the data set
+        shown. Raises InputError (one line) for a bad file, changing nothing."""
+        from .session import load_session
+
+        skipped = load_session(self, data, source)
+        self.state.error = ""
+        note = f" Not restored (uploaded or computed): {', '.join(skipped)}." if skipped else ""
+        self.state.message = f"Session restored from {source}.{note}"
+        return self.datasets.get(self.state.dataset)
+
+    def session_json(self) -> bytes:
+        """The session as JSON (:func:`app.session.session_json`)."""
+        from .session import session_json
+
+        return session_json(self)
 
     def _upload_zip(self, base: str, data: bytes | str) -> DataSet:
         """A zipped instrument scan folder: extracted safely into a private folder, read
@@ -429,6 +471,32 @@ class DataStore(param.Parameterized):
         return out + [n for n, d in self.datasets.items()
                       if d.kind == "signal" and d.role == CASE_ROLES["translation"]]
 
+    def reference_choices(self, name: str) -> dict[str, str]:
+        """The translational references offered to signal data set ``name``: label -> data
+        set, like with like only, each label saying which quantity it is.
+
+        A profile table (a DEM average) is offered to every signal, labelled with the
+        variance ``granmri process --translational`` takes from it (spin-resolved
+        translational kappa_2 or the free-grain <u^2>). A case-1 signal (translation only)
+        is offered only to a signal of the same acquisition (:func:`same_acquisition`:
+        voxel positions, p values, delta, Delta, ROI, voxel size), as its kappa_2 measured
+        the same way; offering it to a signal acquired otherwise compared different
+        acquisitions (and the core refused the fit).
+        """
+        target = self.datasets.get(name)
+        out: dict[str, str] = {}
+        for ref in self.reference_names():
+            if ref == name:
+                continue
+            ds = self.datasets[ref]
+            if ds.kind == "profile":
+                what = plotdata.dem_translational(ds.frame)[2] or "its variance_mm2_per_s2"
+                out[f"{ref} — {what}"] = ref
+            elif target is not None and target.kind == "signal" \
+                    and same_acquisition(target.signal, ds.signal):
+                out[f"{ref} — case-1 κ₂, same acquisition"] = ref
+        return out
+
     def fit_of(self, name: str | None = None) -> FitSettings:
         """Fit settings of signal data set ``name`` (default: the data set shown)."""
         name = self.state.dataset if name is None else name
@@ -441,11 +509,16 @@ class DataStore(param.Parameterized):
         try:
             signals = self.names("signal")
             st.param.dataset.objects = list(signals)
-            refs = self.reference_names()
+            sim = st.simulate
+            likes = [OWN_ACQUISITION, *(n for n in signals
+                                        if self.datasets[n].role == "experiment")]
+            sim.param.like.objects = likes
+            if sim.like not in likes:
+                sim.like = OWN_ACQUISITION
             for name, fit in st.fits.items():
-                own = [NO_REFERENCE, *(r for r in refs if r != name)]
+                own = {NO_REFERENCE: NO_REFERENCE, **self.reference_choices(name)}
                 fit.param.translational.objects = own
-                if fit.translational not in own:
+                if fit.translational not in own.values():
                     fit.translational = NO_REFERENCE
         finally:
             self._syncing = False
@@ -474,9 +547,10 @@ class DataStore(param.Parameterized):
         names = {e.name for e in events}
         fit = self.state.fits[name]
         leaving_auto = "auto_window" in names and not fit.auto_window
-        if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
-            self._fix_window_here(name)
-        self.refit([name])
+        with self.batch():  # the new fit and everything that follows it: one push
+            if leaving_auto and "p_max" not in names and not fit.moved_off_auto:
+                self._fix_window_here(name)
+            self.refit([name])
 
     def _fix_window_here(self, name: str) -> None:
         """Leaving the automatic window: the fixed window starts at the one the core chose
@@ -624,48 +698,100 @@ class DataStore(param.Parameterized):
         """
         source_fit = self.fit_of(source)
         values = {k: getattr(source_fit, k) for k in parameters}
-        self._syncing = True
-        try:
-            for fit in self.state.fits.values():
-                if fit is not source_fit:
-                    own = dict(values)
-                    if "p_max" in own:  # inside this data set's p range
-                        own["p_max"] = min(own["p_max"], fit.param.p_max.bounds[1])
-                    fit.param.update(**own)
-        finally:
-            self._syncing = False
-        self.refit()
+        with self.batch():
+            self._syncing = True
+            try:
+                for fit in self.state.fits.values():
+                    if fit is not source_fit:
+                        own = dict(values)
+                        if "p_max" in own:  # inside this data set's p range
+                            own["p_max"] = min(own["p_max"], fit.param.p_max.bounds[1])
+                        fit.param.update(**own)
+            finally:
+                self._syncing = False
+            self.refit()
 
     # ---------------------------------------------------------------- trajectories
     def simulate_products(self, name: str, progress: Progress | None = None,
-                          cases: Iterable[str] = SIM_CASES, **options) -> list[DataSet]:
+                          cases: Iterable[str] = SIM_CASES, cancel=None,
+                          **options) -> list[DataSet]:
         """Simulated signals (cases 1-3) of a trajectory data set.
 
         Pure computation (safe in a worker thread): returns the new data sets
-        without adding them. ``progress(fraction, text)`` is called between
-        steps; ``fraction`` is ``None`` while the core runs (indeterminate).
+        without adding them. ``progress(fraction, text)`` is called between chunks of
+        samples (:func:`app.tasks.simulate_chunked`); a set ``cancel``
+        (:class:`threading.Event`) stops the work before the next chunk
+        (:class:`app.tasks.Cancelled`).
         """
+        from .tasks import simulate_chunked
+
         ds = self.datasets[name]
         report = progress or (lambda f, t: None)
         report(0.0, f"reading {ds.name}")
         traj = gio.read_trajectories(ds.path)
-        report(None, f"simulating {len(list(cases))} case(s) of {ds.name} "
-                     f"({traj.n_sample} samples x {traj.n_particle} particles)")
-        signals = simulate_cases(traj, cases, **options)
+        options = {**self.acquisition_options(traj, ds), **options}
+        cases = list(cases)
+        report(0.0, f"simulating {len(cases)} case(s) of {ds.name} "
+                    f"({traj.n_sample} samples x {traj.n_particle} particles)")
+        signals = simulate_chunked(traj, cases, cancel=cancel, report=report, **options)
         report(1.0, "simulation done")
         return [DataSet(name=f"{ds.name} {CASE_ROLES.get(c, c)}", kind="signal",
                         role=signal_role(sig), signal=sig, scene=ds.scene,
                         key=f"simulated from {ds.key or ds.name}")
                 for c, sig in signals.items()]
 
-    def average_products(self, name: str, progress: Progress | None = None,
+    def acquisition_options(self, traj, ds: DataSet) -> dict[str, Any]:
+        """The simulation's ``sequence``, ``roi`` and ``snr`` from
+        :attr:`~app.state.SessionState.simulate`: like the chosen signal's acquisition
+        (:func:`granmri_core.simulation.like.acquisition_like`; a trimmed trajectory file is
+        refused where its ROI needs the whole bed, as ``granmri simulate --like``), else the
+        core's default; ``snr`` only when above 0."""
+        sim = self.state.simulate
+        out: dict[str, Any] = {}
+        if sim.snr > 0:
+            out["snr"] = float(sim.snr)
+        exp = self.datasets.get(sim.like) if sim.like != OWN_ACQUISITION else None
+        if exp is None or exp.signal is None:
+            return out
+        from granmri_core.geometry.roi import particle_z_range
+        from granmri_core.simulation.like import acquisition_like, check_trimmed
+
+        kind = exp.signal.attrs.get("roi")
+        check_trimmed(ds.info["attrs"] if ds.info else traj.attrs, kind, ds.key or ds.name)
+        z_range = particle_z_range(traj.position) if kind in (None, "paper") else None
+        seq, roi = acquisition_like(exp.signal, traj.geometry, z_range, source=exp.name)
+        out.update(sequence=seq, roi=roi)
+        return out
+
+    def acquisition_text(self) -> str:
+        """One line: the acquisition the next simulation takes (δ, Δ, p, voxels, ROI, SNR)."""
+        sim = self.state.simulate
+        noise = f"SNR {sim.snr:g}" if sim.snr > 0 else "no noise"
+        exp = self.datasets.get(sim.like) if sim.like != OWN_ACQUISITION else None
+        if exp is None or exp.signal is None:
+            return f"Core default acquisition (bipolar δ 1 ms, Δ 3.5 ms), {noise}."
+        a, sig = exp.signal.attrs, exp.signal
+
+        def ms(key):
+            return f"{1e3 * float(a[key]):.3g} ms" if a.get(key) else "?"
+        return (f"Like {exp.name}: δ {ms('delta_s')}, Δ {ms('Delta_s')}, {sig.n_p} p values "
+                f"(|p| ≤ {float(np.max(np.abs(sig.p))):.4g} s/m), {sig.n_voxel} voxels, "
+                f"ROI {a.get('roi', 'not recorded')}, {noise}.")
+
+    def average_products(self, name: str, progress: Progress | None = None, cancel=None,
                          **options) -> list[DataSet]:
-        """DEM direct averages of a trajectory data set (pure computation, see above)."""
+        """DEM direct averages of a trajectory data set (pure computation, see above:
+        :func:`app.tasks.average_chunked`, read from the file chunk by chunk)."""
+        from .tasks import average_chunked
+
         ds = self.datasets[name]
         report = progress or (lambda f, t: None)
-        report(None, f"averaging {ds.name} ({ds.info['n_sample']} samples x "
-                     f"{ds.info['n_particle']} particles)")
-        frame = average_trajectories(ds.path, **options)
+        report(0.0, f"averaging {ds.name} ({ds.info['n_sample']} samples x "
+                    f"{ds.info['n_particle']} particles)")
+        frame = average_chunked(ds.path, cancel=cancel, report=report, **options)
+        frame = frame.to_dataframe() if hasattr(frame, "to_dataframe") else frame
+        if not isinstance(frame, pd.DataFrame) or "position_mm" not in frame.columns:
+            raise InputError("average result", type(frame).__name__, "a table with position_mm")
         report(1.0, "averaging done")
         return [DataSet(name=f"{ds.name} DEM average", kind="profile", role="DEM average",
                         frame=frame, scene=ds.scene, key=f"averaged from {ds.key or ds.name}")]
@@ -680,11 +806,16 @@ class DataStore(param.Parameterized):
 
     def run_products(self, what: str, name: str, **options) -> list[DataSet]:
         """``what`` = "simulate" or "average": compute and add, errors to ``state.error``."""
+        from .tasks import Cancelled
+
         func = self.simulate_products if what == "simulate" else self.average_products
         self.state.busy = True
         try:
             products = func(name, progress=self.state.report, **options)
-        except (GranmriError, ImportError) as err:
+        except Cancelled:
+            self.state.message = f"{what.capitalize()} of {name} cancelled: nothing added."
+            return []
+        except (GranmriError, ImportError, TypeError) as err:
             self.state.error = f"{what.capitalize()} of {name} failed: {err}"
             return []
         finally:
@@ -763,7 +894,8 @@ class DataStore(param.Parameterized):
         key = self._table_key()
         if self._table is None or self._table[0] != key:
             self._table = (key, plotdata.profile_table(
-                self.datasets, self.results, lambda name: self.fit_of(name).radius_mm * 1e-3))
+                self.datasets, self.results, lambda name: self.fit_of(name).radius_mm * 1e-3,
+                cache=self._table_rows))
         return self._table[1].copy()
 
     def _table_key(self) -> tuple:
@@ -874,6 +1006,31 @@ def extract_scan_zip(data: bytes | str, folder: str | os.PathLike, *, max_bytes:
                          "exactly one ParaVision scan folder (acqp, method, fid or "
                          "rawdata.job0) or TopSpin folder (acqus, ser)", source=source)
     return scans[0]
+
+
+#: Acquisition attributes of a signal file that must agree for like with like.
+_ACQUISITION_ATTRS = ("delta_s", "Delta_s", "roi", "voxel_size_m")
+
+
+def same_acquisition(a: gio.PFGSignal, b: gio.PFGSignal) -> bool:
+    """Whether two signals were acquired alike: the same voxel positions and p values (as
+    the core's translational input requires) and the same recorded delta, Delta, ROI and
+    voxel size (an attribute recorded by only one of them does not count)."""
+    if a.n_voxel != b.n_voxel or a.n_p != b.n_p:
+        return False
+    if not np.allclose(a.position, b.position, rtol=0, atol=1e-9) or \
+            not np.allclose(np.sort(a.p), np.sort(b.p), rtol=1e-9, atol=0):
+        return False
+    for key in _ACQUISITION_ATTRS:
+        x, y = a.attrs.get(key), b.attrs.get(key)
+        if x is None or y is None:
+            continue
+        if isinstance(x, (int, float)) and isinstance(y, (int, float)):
+            if not math.isclose(float(x), float(y), rel_tol=1e-9):
+                return False
+        elif str(x) != str(y):
+            return False
+    return True
 
 
 def _folder_name(key: str) -> str:

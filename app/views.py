@@ -1,18 +1,19 @@
 """Layout of the granmri dashboard: Panel viewers over :class:`app.store.DataStore`.
 
-Plots are HoloViews ``DynamicMap`` objects fed from the store's plot data: a
-setting change updates the Bokeh data sources in place, and a panel whose data
-did not change is not touched at all. The per-voxel panels are plain Bokeh figures
-(:class:`app.elements.VoxelPanels`): a voxel click only replaces their sources'
-data, with the published fits and the cached profile table (no re-fit, no profile
-panel touched). Widgets are made from the parameters of
-:class:`app.state.SessionState` and of the shown data set's
-:class:`app.state.FitSettings` (``from_param``). The elements themselves come
-from :mod:`app.elements`.
+The heat map is a HoloViews ``DynamicMap``; the profile panels
+(:class:`app.elements.ProfilePanels`) are plain Bokeh figures whose data sources
+are updated in place, only for the data sets whose values changed. The per-voxel
+panels are plain Bokeh figures too (:class:`app.elements.VoxelPanels`): a voxel
+click only replaces their sources' data, with the published fits and the cached
+profile table (no re-fit, no profile panel touched). Widgets are made from the
+parameters of :class:`app.state.SessionState` and of the shown data set's
+:class:`app.state.FitSettings` (``from_param``).
 
-In a served session, every trigger of one user action (a new revision, a new
-voxel, a new data set shown) is coalesced into one update on the next tick,
-under :func:`panel.io.hold`, so one change is one recomputation and one push.
+In a served session a new fit alone (window, model, ...) updates the plots at once,
+inside the store's batch (:attr:`app.store.DataStore.batch`, Panel's ``hold``): the
+fit, the texts and the plots leave in one message. The triggers of other actions (a
+new data set shown, which changes settings and voxel too) are coalesced into one
+update on the next tick.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import io
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -28,27 +30,44 @@ import numpy as np
 import panel as pn
 import param
 
+from . import plotdata
 from .elements import (
     KURTOSIS_PANEL,
     PROFILE_PANELS,
     WINDOW_PANEL,
+    ProfilePanels,
     VoxelPanels,
     figure_html,
     heatmap_element,
     profile_data,
-    profile_element,
     signature,
+    table_routes,
     voxel_summary,
 )
+from .plotdata import visible_panels
 from .state import FitSettings
 from .store import DataStore
+from .tasks import Cancelled
 
 __all__ = ["DataControls", "FitControls", "ExportControls", "Plots", "StatusBar"]
 
 #: Narrowest slot of one plot in the page, px (two columns beside the sidebar at 1366 px).
 _SLOT_MIN_PX = 400
-#: Profile panels shown only for some settings (rendered only when shown).
-_OPTIONAL_PANELS = (KURTOSIS_PANEL, WINDOW_PANEL)
+#: Flex basis of one plot, px: three columns of the nine plots at 1920 px, two at 1366 px.
+_SLOT_BASIS_PX = 480
+
+
+#: What an optional profile panel says while it does not apply to the data set shown.
+_NOT_APPLICABLE = {KURTOSIS_PANEL: "excess kurtosis κ₄/κ₂²: cumulant model only",
+                   WINDOW_PANEL: "fit window p_max per voxel: automatic window only"}
+
+
+def _blank(panel: dict, title: str) -> dict:
+    """A profile panel's data with every layer empty (its structure kept) and ``title``."""
+    empty = np.array([])
+    layers = [{**layer, "x": empty, "y": empty, "err": empty, "ok": np.array([], dtype=bool),
+               "flag": np.array([], dtype=str), "p_max": empty} for layer in panel["layers"]]
+    return {**panel, "layers": layers, "y_range": None, "title": title}
 
 
 # --------------------------------------------------------------------------- viewers
@@ -90,8 +109,9 @@ class _Live:
 class Plots(pn.viewable.Viewer):
     """The nine plot panels, updated in place (and only when their data change).
 
-    The kurtosis panel is shown for the cumulant model, the window profile in
-    automatic-window mode (of the data set shown).
+    The kurtosis panel has data for the cumulant model, the window profile in
+    automatic-window mode (of the data set shown); otherwise they stay in place, empty,
+    their titles saying why (:meth:`applies`).
     """
 
     store = param.ClassSelector(class_=DataStore)
@@ -105,10 +125,12 @@ class Plots(pn.viewable.Viewer):
         self.tap = hv.streams.SingleTap(source=self.heatmap.dmap, x=None, y=None)
         self.tap.add_subscriber(self._on_tap)
         self._inventory = None
-        self.profiles = [pn.pane.HoloViews(linked_axes=False) for _ in PROFILE_PANELS]
+        # profile panels: Bokeh figures whose sources are updated in place (app.elements)
+        self.panels = ProfilePanels()
+        self._profile_data: list[dict] = []
+        self.profiles = [pn.pane.Bokeh() for _ in PROFILE_PANELS]
         self._heat_key, self._heat = None, None
         self._pending = False
-        self._tick_doc = None  # the served document while a scheduled update runs
         self.summary = pn.pane.Markdown("", sizing_mode="stretch_width",
                                         css_classes=["granmri-voxel"])
         self.last_profiles_s = self.last_render_s = 0.0
@@ -119,7 +141,8 @@ class Plots(pn.viewable.Viewer):
         self.update()
 
     def _schedule(self, *events) -> None:
-        """Update now (headless) or once on the next tick (served: triggers coalesce).
+        """Update now (headless, or served after a new fit alone) or once on the next tick
+        (served: the triggers of one action, e.g. showing another data set, coalesce).
 
         A change of the selected voxel alone touches only the per-voxel panels (no
         profile table, no profile panel), at once and in one message: it needs no
@@ -136,7 +159,14 @@ class Plots(pn.viewable.Viewer):
             return
         if not served:
             self.update()
-        elif not self._pending:
+        elif self._pending:
+            return  # the scheduled update shows this change too
+        elif events and all(e.name == "revision" for e in events):
+            # a new fit alone (window, model, ... of one data set): the store publishes it
+            # once, so there is nothing to coalesce; updating now saves a trip through the
+            # event loop, and the fit's texts and plots leave in one message
+            self._held_update(doc)
+        else:
             self._pending = True
             doc.add_next_tick_callback(lambda: self._held_update(doc))
 
@@ -147,12 +177,8 @@ class Plots(pn.viewable.Viewer):
 
     def _held_update(self, doc) -> None:
         self._pending = False
-        self._tick_doc = doc
-        try:
-            with pn.io.hold(doc):  # every changed model in one message
-                self.update()
-        finally:
-            self._tick_doc = None
+        with pn.io.hold(doc):  # every changed model in one message
+            self.update()
 
     def update(self, *events) -> None:
         """Push the store's current plot data to every panel (changed ones re-render)."""
@@ -168,8 +194,8 @@ class Plots(pn.viewable.Viewer):
         key = None if ds is None else (ds.version, prof is None)
         if key != self._heat_key:  # |S/S0| depends on the data set only, not the fit
             self._heat_key, self._heat = key, s.heatmap()
+            self.heatmap.push(self._heat)
         v = s.voxel_data()
-        self.heatmap.push(self._heat)
         new = (v, s.fit_of().fit_on == "real", s.scan_data())
         sig = signature(new)
         if sig != self._voxel_signature:
@@ -182,57 +208,28 @@ class Plots(pn.viewable.Viewer):
         table = s.profile_table()
         # every drawn layer: fitted signals, tables, the DEM's translational parts
         inventory = tuple(dict(zip(table["dataset"], table["role"], strict=True)).items())
-        # a Bokeh axis cannot change its scale in place: a log switch makes new maps
-        key = (inventory, s.state.log_y)
         names = [n for n, _ in inventory]
         log_y = s.state.log_y
-        data = [profile_data(table, names, col, err, s.state.dataset, log_y)
+        routes, columns = table_routes(table), plotdata.table_columns(table)
+        data = [profile_data(table, names, col, err, s.state.dataset, log_y, routes, columns)
                 for col, err, _ in PROFILE_PANELS]
-        # panels that apply only to some settings of the data set shown
-        fit = s.fit_of()
-        self.profiles[KURTOSIS_PANEL].visible = fit.model == "cumulant"
-        self.profiles[WINDOW_PANEL].visible = fit.auto_window
-        if key == self._inventory:
-            for live, panel_data in zip(self._profile_live, data, strict=True):
-                live.push(panel_data)
-        else:
-            # New layers: new DynamicMaps, born with their data so that the first
-            # render already has the final structure (legend included).
-            self._inventory = key
-            roles = dict(inventory)
-            cache: dict = {}
-            self._profile_live = [_Live(lambda d, k=k: profile_element(d, roles, k, cache),
-                                        data=panel_data) for k, panel_data in enumerate(data)]
-            for k, (pane, live) in enumerate(zip(self.profiles, self._profile_live,
-                                                 strict=True)):
-                if k not in _OPTIONAL_PANELS:
-                    pane.object = live.dmap
-        self._attach_optional()
+        # Panels that apply only to some settings of the data set shown stay in place,
+        # empty and saying so: showing or hiding a plot re-lays out the whole page in the
+        # browser (about 0.5 s on the first page, more than the update itself).
+        shown = set(visible_panels(s.fit_of()))
+        for k in (KURTOSIS_PANEL, WINDOW_PANEL):
+            if k not in shown:
+                data[k] = _blank(data[k], _NOT_APPLICABLE[k])
+        self._profile_data = data
+        # a Bokeh axis cannot change its scale in place: a log switch makes new figures
+        self._inventory = (inventory, log_y)
+        if self.panels.update(data, dict(inventory), log_y):
+            for pane, fig in zip(self.profiles, self.panels.figures, strict=True):
+                pane.object = fig
 
-    def _attach_optional(self) -> None:
-        """Give the optional panels their current DynamicMaps, only once they are shown.
-
-        A hidden panel is never rendered. In a served session the attachment waits for
-        the next tick, so the main panels of a new set of data sets reach the page in a
-        message of their own first (rendering every panel anew is the slow part).
-        """
-        def attach():
-            for k in _OPTIONAL_PANELS:
-                pane, dmap = self.profiles[k], self._profile_live[k].dmap
-                if pane.visible and pane.object is not dmap:
-                    pane.object = dmap
-
-        if not any(self.profiles[k].visible and self.profiles[k].object
-                   is not self._profile_live[k].dmap for k in _OPTIONAL_PANELS):
-            return
-        doc = self._tick_doc
-        if doc is None:
-            attach()
-        else:
-            def later():
-                with pn.io.hold(doc):
-                    attach()
-            doc.add_next_tick_callback(later)
+    def applies(self, k: int) -> bool:
+        """Whether profile panel ``k`` has something to show for the data set shown."""
+        return k in visible_panels(self.store.fit_of())
 
     def _on_tap(self, x=None, y=None) -> None:
         ds, _ = self.store.current()
@@ -244,14 +241,19 @@ class Plots(pn.viewable.Viewer):
 
     def __panel__(self):
         slot = dict(sizing_mode="stretch_width", min_width=_SLOT_MIN_PX,
-                    styles={"flex": f"1 1 {_SLOT_MIN_PX}px"})
+                    styles={"flex": f"1 1 {_SLOT_BASIS_PX}px"})
 
         def pane(fig):
-            return pn.pane.Bokeh(fig, **slot)
+            # the slot's layout set after the object: given with it, the figure's own
+            # stretch sizing spanned the whole row (one plot a row at 1920 px)
+            out = pn.pane.Bokeh(fig)
+            out.param.update(**slot)
+            return out
 
         for profile in self.profiles:
             profile.param.update(**slot)
-        heat = pn.pane.HoloViews(self.heatmap.dmap, linked_axes=False, **slot)
+        heat = pn.pane.HoloViews(self.heatmap.dmap, linked_axes=False)
+        heat.param.update(**slot)
         # one wrapping box: as many columns as the window fits, results first
         box = pn.FlexBox(heat, pane(self.voxel.signal), self.profiles[1], self.profiles[0],
                          self.profiles[2], pane(self.voxel.phase), pane(self.voxel.scan),
@@ -282,10 +284,13 @@ class DataControls(pn.viewable.Viewer):
             pn.widgets.TextInput.from_param(opts.delta_param, **wide),
             pn.widgets.TextInput.from_param(opts.Delta_param, **wide),
             pn.widgets.FloatInput.from_param(opts.radius_mm, **wide),
-            title="Instrument scan folder", collapsed=not s.is_folder(),
+            pn.widgets.Select.from_param(opts.mrd_counter, **wide),
+            pn.widgets.IntInput.from_param(opts.mrd_p_user_float, **wide),
+            pn.widgets.TextInput.from_param(opts.p_list, **wide),
+            title="Instrument scan folder / ISMRMRD file", collapsed=not s.needs_instrument(),
             css_classes=["granmri-instrument"], **wide)
-        s.state.param.watch(lambda e: setattr(self.instrument, "collapsed", not s.is_folder()),
-                            ["file"])
+        s.state.param.watch(
+            lambda e: setattr(self.instrument, "collapsed", not s.needs_instrument()), ["file"])
         self.load_button = pn.widgets.Button(label="Load", color="primary", width=80)
         self.load_button.on_click(lambda e: s.load_file())
         self.rescan_button = pn.widgets.Button(label="Rescan folders", width=120)
@@ -307,6 +312,13 @@ class DataControls(pn.viewable.Viewer):
         self.remove_button.on_click(self._remove)
         self.trajectory = pn.widgets.Select(label="Trajectory data set", options=[],
                                             sizing_mode="stretch_width")
+        sim = s.state.simulate.param
+        self.sim_like = pn.widgets.Select.from_param(sim.like, sizing_mode="stretch_width")
+        self.sim_snr = pn.widgets.FloatInput.from_param(sim.snr, sizing_mode="stretch_width")
+        self.sim_note = pn.pane.Markdown("", sizing_mode="stretch_width",
+                                         css_classes=["granmri-acquisition"],
+                                         styles={"font-size": "85%"})
+        s.state.simulate.param.watch(lambda e: self._on_revision(), ["like", "snr"])
         self.simulate_button = pn.widgets.Button(label="Simulate cases 1–3", width=140)
         self.average_button = pn.widgets.Button(label="DEM average", width=110)
         self.simulate_button.on_click(self._simulate)
@@ -314,6 +326,11 @@ class DataControls(pn.viewable.Viewer):
         self.progress = pn.widgets.Progress(value=0, max=100, sizing_mode="stretch_width",
                                             visible=False)
         self.progress_text = pn.pane.Str("", visible=False)
+        # stops a running simulation / average before its next chunk (app.tasks)
+        self.cancel_button = pn.widgets.Button(label="Cancel", color="warning", width=80,
+                                               visible=False)
+        self.cancel_button.on_click(self._cancel)
+        self._cancel_event: threading.Event | None = None
         self.inventory = pn.pane.Markdown("", sizing_mode="stretch_width")
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="granmri-task")
         s.param.watch(self._on_revision, ["revision"])
@@ -337,6 +354,10 @@ class DataControls(pn.viewable.Viewer):
         for filename, data in (event.new or {}).items():
             name = str(filename).replace("\\", "/").rsplit("/", 1)[-1]
             ds = self.store.upload(filename, data)
+            if name.lower().endswith(".json"):
+                done.append(f"**{name}**: session restored" if ds is not None
+                            else f"**{name}**: refused (see the error above)")
+                continue
             done.append(f"**{name}**: loaded as {ds.name}" if ds is not None
                         else f"**{name}**: refused (see the error above)")
         if done:
@@ -370,6 +391,7 @@ class DataControls(pn.viewable.Viewer):
             scene = f" — scene {ds.scene}" if ds.scene and ds.scene not in name else ""
             lines.append(f"- **{name}** ({ds.kind}, {ds.role}){scene}{note}")
         self.inventory.object = "\n".join(lines) if lines else "_No data loaded yet._"
+        self.sim_note.object = s.acquisition_text()
         names = list(s.datasets)
         self.manage.options = names
         if self.manage.value not in names:
@@ -396,25 +418,40 @@ class DataControls(pn.viewable.Viewer):
         st.busy = True
         self.simulate_button.disabled = self.average_button.disabled = True
         self.progress.visible = self.progress_text.visible = True
-        future = self._executor.submit(func, name, report)
+        cancel = self._cancel_event = threading.Event()
+        self.cancel_button.param.update(visible=True, disabled=False)
+        future = self._executor.submit(functools.partial(func, name, report, cancel=cancel))
         try:
             while not future.done():
                 fraction = shared["fraction"]
-                # None: the core is running, length unknown -> indeterminate bar
+                # None: length unknown -> indeterminate bar
                 self.progress.value = -1 if fraction is None else int(100 * fraction)
                 self.progress.active = fraction is None
-                self.progress_text.object = shared["text"]
+                self.progress_text.object = ("cancelling: stops before the next chunk"
+                                             if cancel.is_set() else shared["text"])
                 await asyncio.sleep(0.2)
             products = future.result()
+        except Cancelled:
+            st.error = ""
+            st.message = f"{what.capitalize()} of {name} cancelled: nothing added."
+            products = []
         except Exception as err:  # noqa: BLE001 - any failure must reach the page
             st.error = f"{what.capitalize()} of {name} failed: {err}"
             products = []
         finally:
             st.busy = False
+            self._cancel_event = None
             self.progress.visible = self.progress_text.visible = False
+            self.cancel_button.visible = False
         if products:
             s.add_products(products)
         self._on_revision()
+
+    def _cancel(self, event=None) -> None:
+        """Ask the running simulation / average to stop before its next chunk."""
+        if self._cancel_event is not None:
+            self._cancel_event.set()
+            self.cancel_button.disabled = True
 
     def __panel__(self):
         cap = f"{self._upload_limit:g} MB"
@@ -423,17 +460,20 @@ class DataControls(pn.viewable.Viewer):
             self.picker,
             self.instrument,
             pn.Row(self.load_button, self.rescan_button),
-            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, a lab export `.npz` / "
-                             f"`.mat`, a profile `.csv` or a zipped instrument scan folder "
-                             f"`.zip` (≤ {cap}; read with the options above, under "
-                             "*Instrument scan folder*):"),
+            pn.pane.Markdown(f"Upload a signal / trajectory `.h5`, an ISMRMRD `.h5` / "
+                             f"`.mrd`, a lab export `.npz` / `.mat`, a profile `.csv`, a "
+                             f"zipped instrument scan folder `.zip` (≤ {cap}; instrument "
+                             "data read with the options above, under *Instrument scan "
+                             "folder / ISMRMRD file*) or a saved session `.json`:"),
             self.upload_box, self.upload_status,
             self.inventory,
             pn.Row(self.manage, self.new_name, sizing_mode="stretch_width"),
             pn.Row(self.rename_button, self.remove_button),
             self.trajectory,
+            self.sim_like, self.sim_snr, self.sim_note,
             pn.Row(self.simulate_button, self.average_button),
-            self.progress, self.progress_text,
+            pn.Row(self.progress, self.cancel_button, sizing_mode="stretch_width"),
+            self.progress_text,
             sizing_mode="stretch_width",
         )
 
@@ -531,6 +571,11 @@ class ExportControls(pn.viewable.Viewer):
                                             label="Figure HTML (offline)", **common)
         self.json = pn.widgets.FileDownload(callback=self._json, filename="settings.json",
                                             label="Settings JSON", **common)
+        # the whole session (data sets, each one's settings, voxel, reference): upload it
+        # again (Data card) to get the same view back
+        self.session = pn.widgets.FileDownload(callback=self._session,
+                                               filename="session.json",
+                                               label="Save session (JSON)", **common)
         s.param.watch(self._names, ["revision"])
         s.state.param.watch(self._names, ["dataset"])
         self._names()
@@ -543,6 +588,7 @@ class ExportControls(pn.viewable.Viewer):
         self.svg.filename = s.export_name(".svg", "figure")
         self.html.filename = s.export_name(".html", "figure")
         self.json.filename = s.export_name(".json", "settings")
+        self.session.filename = s.export_name(".json", "session")
         _, prof = s.current()
         self.csv.disabled = prof is None
         self.html.disabled = self.png.disabled = self.svg.disabled = not s.datasets
@@ -573,10 +619,13 @@ class ExportControls(pn.viewable.Viewer):
 
         return self._guard("Settings", lambda: settings_json(self.store))
 
+    def _session(self):
+        return self._guard("Session", self.store.session_json)
+
     def __panel__(self):
         return pn.Column(pn.pane.Markdown("### Export"), self.csv,
                          pn.Row(self.png, self.svg, sizing_mode="stretch_width"),
-                         self.html, self.json, sizing_mode="stretch_width")
+                         self.html, self.json, self.session, sizing_mode="stretch_width")
 
 
 class StatusBar(pn.viewable.Viewer):

@@ -10,6 +10,7 @@ against the core's fit of each data set with *its* settings, computed here.
 from __future__ import annotations
 
 import math
+import re
 from types import SimpleNamespace
 
 import numpy as np
@@ -255,11 +256,16 @@ def test_served_session_sends_one_update_per_change(tmp_path, monkeypatch):
             assert len(ticks) == 1 and updates == []
             ticks.pop()()
             assert len(updates) == 1 and app.plots.summary.object.startswith("**Voxel")
-            # a window move that also leaves automatic mode: one update
+            # a window move that also leaves automatic mode: one update, at once (a new fit
+            # alone has nothing to coalesce), and with the fit in one held message
+            holds = []
+            real_hold = pn.io.hold
+            monkeypatch.setattr(pn.io, "hold", lambda *a, **k: holds.append(1)
+                                or real_hold(*a, **k))
             app.state.fit.p_max = 150.0
-            assert len(ticks) == 1
-            ticks.pop()()
+            assert ticks == [] and holds
             assert len(updates) == 2 and "150" in app.plots.summary.object
+            monkeypatch.setattr(pn.io, "hold", real_hold)
             # a voxel click: the voxel's panels at once, in one held message, no tick
             holds = []
             real_hold = pn.io.hold
@@ -426,5 +432,175 @@ def test_not_a_zip_refused(tmp_path):
     try:
         assert store.upload("x.zip", b"not a zip at all") is None
         assert "a .zip archive of a scan folder" in store.state.error
+    finally:
+        store.close()
+
+
+# --------------------------------------------------------------------------- ISMRMRD (issue 17)
+def _mrd_file(path):
+    """A small ISMRMRD file (tests/formats' writer): 20 voxels x 12 steps, p in user_float[0]
+    and the step index in ``repetition``."""
+    import sys
+
+    pytest.importorskip("ismrmrd")
+    from conftest import REPO
+
+    sys.path.insert(0, str(REPO / "tests" / "formats"))
+    from instrument_writer import write_mrd
+
+    from granmri_core.signal.models import signal as model_signal
+
+    n_vox, n_read = 20, 64
+    x_rel = (np.arange(n_vox) - n_vox // 2) * 127e-6
+    p = np.linspace(-250.0, 250.0, 12)
+    sig = 1000.0 * model_signal(p[None, :], np.linspace(0, 0.02, n_vox)[:, None], 1e-5)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_mrd(path, sig, x_rel, fov=n_read * 127e-6, n_read=n_read, n_recon=32, p=p)
+    return p
+
+
+def test_mrd_file_in_the_picker_and_upload(tmp_path):
+    from granmri_core.formats.mrd import read_mrd
+
+    served = tmp_path / "served"
+    p = _mrd_file(served / "scene" / "raw.h5")
+    write_signal(served / "scene" / "experiment.h5", scene_signal(rng=4))
+    store = DataStore([served], upload_dir=tmp_path / "up")
+    try:
+        key = "served/scene/raw.h5"
+        assert key in store.refresh_files()
+        assert store.needs_instrument(key) and not store.needs_instrument(
+            "served/scene/experiment.h5")
+        ds = store.load_file(key)  # default options: p in user_float[0], repetition counter
+        assert store.state.error == "" and ds.kind == "signal" and ds.role == "experiment"
+        want = read_mrd(served / "scene" / "raw.h5", p_user_float=0)
+        np.testing.assert_array_equal(ds.signal.signal, want.signal)
+        np.testing.assert_allclose(ds.signal.p, p.astype(np.float32), rtol=0)
+        assert ds.name in store.results  # fitted like any signal
+        # a p list instead of the user float, as `import-signal --p-list`
+        store.state.instrument.p_list = ", ".join(repr(float(2 * v)) for v in p)
+        up = store.upload("raw copy.h5", (served / "scene" / "raw.h5").read_bytes())
+        assert store.state.error == "" and up is not None
+        np.testing.assert_allclose(up.signal.p, 2 * p)
+        # what the reader refuses: the core's one line, no server path
+        store.state.instrument.p_list = "1 2 3"
+        assert store.upload("short.h5", (served / "scene" / "raw.h5").read_bytes()) is None
+        err = store.state.error
+        assert "p list" in err and "\n" not in err and str(tmp_path) not in err
+        store.state.instrument.p_list = "1 two"
+        assert store.upload("bad.h5", (served / "scene" / "raw.h5").read_bytes()) is None
+        assert "'two'" in store.state.error and "\n" not in store.state.error
+    finally:
+        store.close()
+
+
+# --------------------------------------------------------------------------- like with like
+def test_reference_dropdown_offers_like_with_like_only():
+    """Issue 16 item 5: the experiment (acquired with Delta 3 ms, its own p list) is not
+    offered the simulated case 1 (Delta 3.5 ms) as translational reference - the core
+    would refuse it and the experiment vanish from every profile; case 3, simulated with
+    the same acquisition, is. Every option says which quantity it supplies."""
+    from granmri_app.main import open_first_scene
+
+    store = DataStore()
+    try:
+        assert open_first_scene(store)
+        fits = store.state.fits
+        exp, case3 = fits["experiment"], fits["simulated_both"]
+        assert "simulated_translation" not in exp.param.translational.objects
+        assert "simulated_translation" in case3.param.translational.objects
+        labels = {v: k for k, v in exp.param.translational.names.items()}
+        assert labels["dem_profile"].startswith("dem_profile — DEM translational")
+        labels3 = {v: k for k, v in case3.param.translational.names.items()}
+        assert labels3["simulated_translation"] == ("simulated_translation — case-1 κ₂, "
+                                                    "same acquisition")
+        # what is offered is what fits: every choice of every signal gives a fit
+        for name, fit in fits.items():
+            for ref in fit.param.translational.objects:
+                fit.translational = ref
+                assert name in store.results and name not in store.fit_errors, (name, ref)
+        # a choice no longer offered (its data set renamed away, removed) falls back
+        assert store_module.same_acquisition(store.datasets["simulated_both"].signal,
+                                             store.datasets["simulated_translation"].signal)
+        assert not store_module.same_acquisition(store.datasets["experiment"].signal,
+                                                 store.datasets["simulated_translation"].signal)
+    finally:
+        store.close()
+
+
+# --------------------------------------------------------------------------- saved session
+def _first_scene_store():
+    from granmri_app.main import open_first_scene
+
+    store = DataStore()
+    assert open_first_scene(store)
+    return store
+
+
+def test_session_round_trip_restores_the_view(tmp_path):
+    """Save the session (download), load it into a fresh session (upload): the same data
+    sets under the same names, each with its own settings and reference, the same data
+    set shown, voxel and log switch - and the same fitted numbers."""
+    import json
+
+    from granmri_app.session import session_document
+
+    old = _first_scene_store()
+    new = DataStore()
+    try:
+        old.rename("simulated_rotation", "case 2")
+        old.state.fits["simulated_both"].param.update(model="gaussian", auto_window=False,
+                                                      p_max=140.0)
+        old.state.fits["experiment"].param.update(auto_window=False, p_max=120.0)
+        old.state.param.update(dataset="simulated_both", voxel=12, log_y=True)
+        saved = old.session_json()
+        doc = json.loads(saved)
+        assert doc["fits"]["experiment"]["translational"] == "dem_profile"
+        assert {d["name"]: d["file"] for d in doc["datasets"]}["case 2"].endswith(
+            "d060_U41_mu05/simulated_rotation.h5")
+        shown = new.upload("d060_session.json", saved)
+        assert new.state.error == "" and shown is not None and shown.name == "simulated_both"
+        assert "Session restored" in new.state.message
+        assert session_document(new) == session_document(old)
+        for name, prof in old.results.items():
+            np.testing.assert_array_equal(new.results[name].variance, prof.variance)
+        # loading it again changes nothing (files already loaded are not loaded twice)
+        again = new.upload("d060_session.json", saved)
+        assert again is not None and session_document(new) == session_document(old)
+    finally:
+        old.close()
+        new.close()
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"not json at all", "not JSON"),
+    (b'{"granmri_kind": "pfg_signal"}', "granmri_kind = 'pfg_signal'"),
+    (None, "datasets.file = 'elsewhere/secret.h5'"),
+    ("model", "fits\\['experiment'\\].model = 'quadratic'"),
+])
+def test_bad_session_file_is_one_line_in_the_page(tmp_path, content, match):
+    """A bad session file: one line in the page's error alert, nothing changed."""
+    import json
+
+    pytest.importorskip("panel")
+    from granmri_app.main import Dashboard
+
+    store = _first_scene_store()
+    try:
+        doc = json.loads(store.session_json())
+        if content is None:
+            doc["datasets"][0]["file"] = "elsewhere/secret.h5"
+            content = json.dumps(doc).encode()
+        elif content == "model":
+            doc["fits"]["experiment"]["model"] = "quadratic"
+            content = json.dumps(doc).encode()
+        before = store.session_json()
+        page = Dashboard(store=store)
+        assert store.upload("bad.json", content) is None
+        alert = page.status.alert
+        assert alert.visible and alert.object.startswith("Session file 'bad.json' refused")
+        assert "\n" not in alert.object and str(tmp_path) not in alert.object
+        assert re.search(match, alert.object), alert.object
+        assert store.session_json() == before  # nothing changed
     finally:
         store.close()
