@@ -195,16 +195,31 @@ def test_dem_reference_is_read_as_the_cli_reads_it_with_its_cross_term(tmp_path,
         np.interp(y, frame["position_mm"], frame["kappa2_translational_mm2_per_s2"]), rel=1e-12)
 
 
-def test_bundled_dem_profile_falls_back_to_the_sum_and_says_so(scene):
+def test_dem_profile_without_spin_columns_falls_back_to_the_sum_and_says_so(tmp_path):
+    """A DEM CSV that predates the spin-resolved columns (as d044's bundled one does): the
+    apparent kappa2 shown is <u^2> + (2/5) R^2 <omega^2> and the label says so."""
+    import shutil
+
     frame = pd.read_csv(D060 / "dem_profile.csv", comment="#")
-    assert "kappa2_mm2_per_s2" not in frame.columns  # the bundled file predates them
-    table = scene.profile_table()
+    old = frame[[c for c in frame.columns if not c.startswith(("kappa2", "omega2_raw"))]]
+    folder = tmp_path / "scene"
+    folder.mkdir()
+    old.to_csv(folder / "dem_profile.csv", index=False)
+    shutil.copy(D060 / "dem_profile.csv.json", folder / "dem_profile.csv.json")
+    shutil.copy(D060 / "experiment.h5", folder / "experiment.h5")
+    st = DataStore([tmp_path])
+    try:
+        for name in ("dem_profile.csv", "experiment.h5"):
+            assert st.load_file(f"{tmp_path.name}/scene/{name}") is not None, st.state.error
+        table = st.profile_table()
+    finally:
+        st.close()
     dem = table[table["dataset"] == "dem_profile"]
-    want = frame["variance_mm2_per_s2"] + frame["rotational_variance_mm2_per_s2"]
+    want = old["variance_mm2_per_s2"] + old["rotational_variance_mm2_per_s2"]
     np.testing.assert_allclose(dem["variance_mm2_per_s2"], want, rtol=1e-12, equal_nan=True)
     assert dem["definition"].iloc[0].startswith("DEM apparent κ₂ ≈ ⟨u²⟩ + (2/5)R²⟨ω²⟩")
     part = table[table["dataset"] == "dem_profile translational"]
-    np.testing.assert_array_equal(part["variance_mm2_per_s2"], frame["variance_mm2_per_s2"])
+    np.testing.assert_array_equal(part["variance_mm2_per_s2"], old["variance_mm2_per_s2"])
     assert part["definition"].iloc[0] == "DEM translational ⟨u²⟩ (free-grain)"
 
 
