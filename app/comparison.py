@@ -76,7 +76,8 @@ SAME_PROCESSING = ("Each scene is simulated like the experiment (its p values, g
                    "(`granmri process` defaults, identical settings); with noise \"match\" the "
                    "simulation also gets the experiment's SNR.")
 #: The bundled scenes, the generating one first (:meth:`ComparisonState.choose_bundled`).
-BUNDLED_SCENES = ("d060_U41_mu05", "d044_U17_mu01", "d060_U41_mu05_mur005")
+BUNDLED_SCENES = ("d060_U41_mu05", "d044_U17_mu01", "d060_U41_mu05_mur005",
+                  "d060_U41_mu05_mur050")
 #: Prefix of the experiment choices made from a scene (:func:`synthetic_experiment`).
 SYNTHETIC = "synthetic from "
 #: Why the synthetic experiments are offered.

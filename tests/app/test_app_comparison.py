@@ -83,7 +83,7 @@ def test_choices_are_the_served_signals_and_scene_folders(served):
     st = ComparisonState(FileCatalog([EXAMPLES, served]))
     scenes = st.param.scenes.objects
     assert {*SCENE_KEYS, "example_experiments/d044_U17_mu01",
-            f"{served.name}/other_cell"} == set(scenes)
+            "example_experiments/d060_U41_mu05_mur050", f"{served.name}/other_cell"} == set(scenes)
     exps = st.param.experiment.objects
     assert f"{served.name}/lab/experiment.h5" in exps
     assert "example_experiments/d060_U41_mu05/simulated_both.h5" in exps
