@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+import importlib
+import os
+import subprocess
+import sys
+import tarfile
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from granmri_core._atomic import atomic_path
 
-__all__ = ["best_time", "best_times", "fmt", "markdown_table", "pyplot", "results_dir",
-           "save_figure", "write_text"]
+__all__ = ["against_baseline", "baseline_tree", "run_in_tree", "best_time", "best_times", "fmt",
+           "markdown_table", "pyplot", "results_dir", "save_figure", "write_text"]
 
 
 def best_time(func: Callable[[], object], *, repeat: int = 5, min_time: float = 0.05,
@@ -123,3 +131,57 @@ def pyplot():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def baseline_tree(ref: str) -> Path | None:
+    """Extract ``granmri_core`` of git revision ``ref`` into a temporary folder.
+
+    Returns the folder (put it first on PYTHONPATH to import that revision), or None if
+    this is not a git checkout or ``ref`` does not exist. The folder lives until exit.
+    """
+    repo = Path(__file__).resolve().parent.parent
+    try:
+        blob = subprocess.run(["git", "archive", "--format=tar", ref, "granmri_core"],
+                              cwd=repo, capture_output=True, check=True, timeout=60).stdout
+    except (OSError, subprocess.SubprocessError):
+        return None
+    tmp = tempfile.TemporaryDirectory(prefix=f"granmri-{ref.replace('/', '_')}-")
+    baseline_tree._keep = getattr(baseline_tree, "_keep", []) + [tmp]   # removed at exit
+    with tempfile.TemporaryFile() as fh:
+        fh.write(blob)
+        fh.seek(0)
+        with tarfile.open(fileobj=fh) as tar:
+            tar.extractall(tmp.name, filter="data")
+    return Path(tmp.name)
+
+
+def run_in_tree(tree: Path, func: str, *args) -> None:
+    """Call ``benchmarks.<module>.<func>(*args)`` in a subprocess importing ``tree``'s
+    granmri_core (this checkout's benchmarks package; ``args`` are str/int/float)."""
+    repo = Path(__file__).resolve().parent.parent
+    module, name = func.rsplit(".", 1)
+    code = (f"import granmri_core, {module} as m; "
+            f"assert granmri_core.__file__.startswith({str(tree)!r}), granmri_core.__file__; "
+            f"m.{name}(*{args!r})")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(repo)]))
+    # cwd = tree: "python -c" puts the working directory first on sys.path
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=tree)
+
+
+def against_baseline(func: str, quick: bool, baseline: str | None):
+    """Run ``benchmarks.<module>.<func>(npz_path, quick)`` here and in ``baseline``'s tree.
+
+    Returns the two saved npz files as dicts (``old`` None without a baseline) and the
+    baseline actually used (None if it could not be extracted): both timed in the same run.
+    """
+    module, name = func.rsplit(".", 1)
+    local = getattr(importlib.import_module(module), name)
+    with tempfile.TemporaryDirectory() as tmp:
+        new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
+        tree = baseline_tree(baseline) if baseline else None
+        if tree is not None:
+            run_in_tree(tree, func, old_path, int(quick))
+        local(new_path, int(quick))
+        new = dict(np.load(new_path))
+        old = dict(np.load(old_path)) if tree is not None else None
+    return new, old, (baseline if tree is not None else None)

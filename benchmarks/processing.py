@@ -26,13 +26,7 @@ Run alone with ``python -m benchmarks.processing [--quick] [--baseline REF]``.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
-import sys
-import tarfile
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -41,9 +35,17 @@ from granmri_core.processing.process import process
 from granmri_core.signal import fitting, models
 from granmri_core.signal.lmfit_models import reference_fit
 
-from ._common import best_time, best_times, fmt, markdown_table, pyplot, save_figure
+from ._common import (
+    against_baseline,
+    best_time,
+    best_times,
+    fmt,
+    markdown_table,
+    pyplot,
+    save_figure,
+)
 
-__all__ = ["run", "baseline_tree", "run_in_tree"]
+__all__ = ["run"]
 
 ROT_RADIUS = 2.2e-4
 ROT_RATE_TARGET = 1e4
@@ -85,41 +87,6 @@ def _speed(quick: bool) -> dict:
             "t_app": t_app, "t_rot": t_rot}
 
 
-def baseline_tree(ref: str) -> Path | None:
-    """Extract ``granmri_core`` of git revision ``ref`` into a temporary folder.
-
-    Returns the folder (put it first on PYTHONPATH to import that revision), or None if
-    this is not a git checkout or ``ref`` does not exist. The folder lives until exit.
-    """
-    repo = Path(__file__).resolve().parent.parent
-    try:
-        blob = subprocess.run(["git", "archive", "--format=tar", ref, "granmri_core"],
-                              cwd=repo, capture_output=True, check=True, timeout=60).stdout
-    except (OSError, subprocess.SubprocessError):
-        return None
-    tmp = tempfile.TemporaryDirectory(prefix=f"granmri-{ref.replace('/', '_')}-")
-    baseline_tree._keep = getattr(baseline_tree, "_keep", []) + [tmp]   # removed at exit
-    with tempfile.TemporaryFile() as fh:
-        fh.write(blob)
-        fh.seek(0)
-        with tarfile.open(fileobj=fh) as tar:
-            tar.extractall(tmp.name, filter="data")
-    return Path(tmp.name)
-
-
-def run_in_tree(tree: Path, func: str, *args) -> None:
-    """Call ``benchmarks.<module>.<func>(*args)`` in a subprocess importing ``tree``'s
-    granmri_core (this checkout's benchmarks package; ``args`` are str/int/float)."""
-    repo = Path(__file__).resolve().parent.parent
-    module, name = func.rsplit(".", 1)
-    code = (f"import granmri_core, {module} as m; "
-            f"assert granmri_core.__file__.startswith({str(tree)!r}), granmri_core.__file__; "
-            f"m.{name}(*{args!r})")
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tree), str(repo)]))
-    # cwd = tree: "python -c" puts the working directory first on sys.path
-    subprocess.run([sys.executable, "-c", code], env=env, check=True, cwd=tree)
-
-
 def _best_wall_cpu(func, repeat):
     """Best wall and best CPU time of ``repeat`` calls (seconds) and the last result."""
     wall, cpu, out = np.inf, np.inf, None
@@ -134,8 +101,8 @@ def _best_wall_cpu(func, repeat):
 def rotation_timings(path: str, quick: int = 0) -> None:
     """Time the rotation fits of the current granmri_core; save times and results to ``path``.
 
-    Importable by a subprocess of another tree (see :func:`run_in_tree`): only APIs that
-    exist on main are used.
+    Importable by a subprocess of another tree (see :func:`benchmarks._common.run_in_tree`):
+    only APIs that exist on main are used.
     """
     rng = np.random.default_rng(3)
     repeat = 2 if quick else 3
@@ -168,15 +135,8 @@ def rotation_timings(path: str, quick: int = 0) -> None:
 
 
 def _rotation_speed(quick: bool, baseline: str | None) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
-        tree = baseline_tree(baseline) if baseline else None
-        if tree is not None:
-            run_in_tree(tree, "benchmarks.processing.rotation_timings", old_path, int(quick))
-        rotation_timings(new_path, int(quick))
-        new = dict(np.load(new_path))
-        old = dict(np.load(old_path)) if tree is not None else None
-    out = {"new": new, "old": old, "baseline": baseline if tree is not None else None}
+    new, old, used = against_baseline("benchmarks.processing.rotation_timings", quick, baseline)
+    out = {"new": new, "old": old, "baseline": used}
     if old is not None:
         diffs = {}
         for name in ("joint", "rotation"):

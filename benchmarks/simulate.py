@@ -20,7 +20,7 @@ measured on a Couette scene: exact against 20000 satellites, with the satellites
 own Monte Carlo spread (two seeds) removed, and the annulus ROI as a control.
 
 The exact faces are also timed against a baseline tree (default ``main``, see
-:func:`benchmarks.processing.baseline_tree`) in the same run, on the same 30-sample Couette
+:func:`benchmarks._common.baseline_tree`) in the same run, on the same 30-sample Couette
 scene, with wall and CPU time and the largest difference of the signals.
 
 Run alone with ``python -m benchmarks.simulate [--quick] [--baseline REF]``.
@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import tempfile
 import time
 
 import numpy as np
@@ -40,7 +38,7 @@ from granmri_core.formats.hdf5 import Geometry, Trajectories
 from granmri_core.geometry.roi import rotate_about_z
 from granmri_core.simulation.simulate import simulate
 
-from ._common import best_time, fmt, markdown_table, pyplot, save_figure
+from ._common import against_baseline, best_time, fmt, markdown_table, pyplot, save_figure
 
 __all__ = ["run", "shear_scene", "couette_scene", "face_timings"]
 
@@ -166,7 +164,7 @@ def _face_rows(quick: bool):
 def face_timings(path: str, quick: int = 0) -> None:
     """Time the paper ROI with exact faces on the Couette scene; save times and signals.
 
-    Importable by a subprocess of another tree (:func:`benchmarks.processing.run_in_tree`).
+    Importable by a subprocess of another tree (:func:`benchmarks._common.run_in_tree`).
     """
     full = couette_scene(3 if quick else N_SAMPLES, N_PARTICLES, seed=2)
     wall = cpu = math.inf
@@ -182,17 +180,8 @@ def face_timings(path: str, quick: int = 0) -> None:
 
 def _face_baseline(quick: bool, baseline: str | None) -> dict:
     """Exact faces of this tree against ``baseline``'s, timed in the same run."""
-    from .processing import baseline_tree, run_in_tree
-
-    with tempfile.TemporaryDirectory() as tmp:
-        new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
-        tree = baseline_tree(baseline) if baseline else None
-        if tree is not None:
-            run_in_tree(tree, "benchmarks.simulate.face_timings", old_path, int(quick))
-        face_timings(new_path, int(quick))
-        new = dict(np.load(new_path))
-        old = dict(np.load(old_path)) if tree is not None else None
-    out = {"baseline": baseline if old is not None else None, "new": new, "old": old,
+    new, old, used = against_baseline("benchmarks.simulate.face_timings", quick, baseline)
+    out = {"baseline": used, "new": new, "old": old,
            "scale": N_SAMPLES / float(new["n_sample"])}
     if old is not None:
         keys = [k for k in new if k.startswith("signal_")]
