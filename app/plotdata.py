@@ -205,7 +205,7 @@ def voxel_data(ds: DataSet, prof, voxel: int) -> dict[str, Any]:
     out["phase_line"] = v * p
     p_max = float(prof.p_max[i])
     fine = _window_grid(p, p_max)
-    out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine), p_max=p_max,
+    out.update(fit_p=fine, fit_y=_model_curve(prof, i, fine, p, out["real"]), p_max=p_max,
                auto_window=prof.settings.get("p_max_fixed") is None,
                p_max_setting=_number(prof.settings.get("p_max_fixed")),
                model=str(prof.settings.get("model", "")), velocity_mm_per_s=v * 1e3,
@@ -747,24 +747,34 @@ def _normalised(ds: DataSet, prof) -> tuple[np.ndarray, np.ndarray]:
     return p, norm
 
 
-def _model_curve(prof, i: int, p: np.ndarray) -> np.ndarray:
+def _model_curve(prof, i: int, p: np.ndarray, p_data=None, real=None) -> np.ndarray:
     """The fitted attenuation model of voxel ``i`` on ``p`` (real, normalised).
 
-    Cumulant model: a exp(-k2 p^2/2) for order 1, a exp(-k2 p^2/2 + K k2^2 p^4/24) for
-    order 2, from the profile's variance (k2 of the chosen fit) and excess kurtosis K.
-    The core takes K from the widest admissible order-2 window, which may be wider than
-    the chosen one, so an order-2 curve is the chosen fit up to that difference.
+    Cumulant model: the even fit of the order the core chose (1: Gaussian, 2 and 3: with
+    k4; order 3 is the order-2 window fit with the geometric tail added to its k2) to the
+    shown real part ``real`` at ``p_data`` inside the voxel's window, so the curve is the fit
+    in that window. The reported k2 (tail-extrapolated) and excess kurtosis (its own,
+    possibly wider, window, corrected over orders) are estimates of the series, not the
+    coefficients of one window's curve: a curve built from them can leave the points it was
+    fitted to.
     """
+    from granmri_core.signal.cumulants import fit_even
     from granmri_core.signal.fitting import model_curve
 
     model = prof.settings.get("model", "gaussian")
     if model == "cumulant":
-        a, k2 = float(prof.amplitude[i]), float(prof.variance[i])
-        order = int(_item(prof.cumulant_order, i, 1))
-        kurt = _item(prof.kurtosis, i, 0.0) if order >= 2 else 0.0
+        order = int(np.clip(_item(prof.cumulant_order, i, 1), 1, 2))
+        p_max = float(prof.p_max[i])
+        if real is None or not np.isfinite(p_max):
+            return np.full_like(np.asarray(p, dtype=np.float64), np.nan)
+        pd_ = np.asarray(p_data, dtype=np.float64)
+        y = np.asarray(real, dtype=np.float64)[None, :]
+        w = ((np.abs(pd_) <= p_max * (1 + 1e-12)) & np.isfinite(y[0])).astype(np.float64)[None, :]
+        fit = fit_even(pd_, y, w, order)
+        a, k2, k4 = float(fit.amplitude[0]), float(fit.k2[0]), float(fit.k4[0])
         p2 = np.asarray(p, dtype=np.float64) ** 2
         with np.errstate(over="ignore", invalid="ignore"):
-            log = -0.5 * k2 * p2 + (kurt * k2 * k2 * p2 * p2 / 24.0 if np.isfinite(kurt)
+            log = -0.5 * k2 * p2 + (k4 * p2 * p2 / 24.0 if order >= 2 and np.isfinite(k4)
                                     else 0.0)
             return a * np.exp(np.minimum(log, 50.0))
     radius = prof.settings.get("radius_m") or 0.0

@@ -100,12 +100,37 @@ def test_cumulant_fit_curve_is_the_fitted_expansion_inside_the_window(store):
         assert p.min() == pytest.approx(-v["p_max"]) and p.max() == pytest.approx(v["p_max"])
         # the mixture's true attenuation, to the noise (a Gaussian of the same kappa_2
         # misses it by 0.04 where order 2 is chosen)
-        # (4e-3: order 3 draws k2 with the geometric tail and the kurtosis with the
-        # neighbourhood's higher-order correction, not the order-2 fit's own k4)
+        # (4e-3: the curve is the order-2 fit to the shown, noisy points of the window)
         np.testing.assert_allclose(v["fit_y"], truth(p)[voxel], atol=4e-3)
         if v["cumulant_order"] == 2 and truth(p)[voxel].min() < 0.6:  # attenuated enough
             gauss = np.exp(-0.5 * p**2 * k2[voxel])
             assert np.max(np.abs(gauss - truth(p)[voxel])) > 0.02
+
+
+def test_drawn_cumulant_fit_follows_the_points_of_its_window(tmp_path):
+    """The bundled experiment (heterogeneous shear band, S0/sigma 150): in every populated
+    voxel the drawn curve stays within 5 noise sd of the shown points inside the window. A
+    curve rebuilt from the reported (tail-extrapolated) k2 and the kurtosis of another window
+    left them by up to 1.0 in the shear band (S/S0 = 0.2 points under a curve at 1.2)."""
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parents[2] / "example_experiments"
+    st = DataStore([examples])
+    try:
+        assert st.load_file(f"{examples.name}/d060_U41_mu05/experiment.h5") is not None
+        prof = st.results["experiment"]
+        sigma = prof.noise_sigma / prof.s0
+        checked = 0
+        for voxel in np.flatnonzero(prof.s0 > 0.3 * np.nanmax(prof.s0)):
+            st.state.voxel = int(voxel)
+            v = st.voxel_data()
+            inside = np.abs(v["p"]) <= v["p_max"] * (1 + 1e-12)
+            curve = np.interp(v["p"][inside], v["fit_p"], v["fit_y"])
+            assert np.max(np.abs(curve - v["real"][inside])) < 5 * sigma[voxel], voxel
+            checked += 1
+        assert checked > 30
+    finally:
+        st.close()
 
 
 @pytest.mark.parametrize("model", ["cumulant", "gaussian", "parabola", "rotation"])
