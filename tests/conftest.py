@@ -11,6 +11,7 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from granmri_core.formats.hdf5 import PFGSignal
 from granmri_core.signal.models import signal as model_signal
@@ -59,3 +60,13 @@ def pytest_unconfigure(config):
         reporter.write_line(
             f"browser tests: {len(_BROWSER_SKIPPED)} skipped (no /usr/bin/chromium): "
             "apt-get install chromium, as .ci/run does, to run them", yellow=True)
+
+
+@pytest.fixture
+def store(tmp_path):
+    """An empty dashboard data store serving ``tmp_path`` (uploads in ``tmp_path/uploads``)."""
+    from granmri_app.store import DataStore
+
+    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
+    yield st
+    st.close()

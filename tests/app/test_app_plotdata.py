@@ -26,13 +26,6 @@ from granmri_core.processing.process import process
 RADIUS = 0.3e-3
 
 
-@pytest.fixture
-def store(tmp_path):
-    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
-    yield st
-    st.close()
-
-
 def mixture_signal(n_voxel=6, noise=5e-4, rng=0):
     """Equal parts of two Gaussian ensembles, variances V and 3V, per voxel.
 

@@ -52,13 +52,6 @@ def dem_frame(n=30) -> pd.DataFrame:
                          "omega_variance_rad2_per_s2": (var - trans) / (0.4 * RADIUS**2)})
 
 
-@pytest.fixture
-def store(tmp_path):
-    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
-    yield st
-    st.close()
-
-
 def add_signal(st, name="exp", sig=None) -> PFGSignal:
     sig = scene_signal() if sig is None else sig
     st.add(DataSet(name=name, kind="signal", role="experiment", signal=sig))

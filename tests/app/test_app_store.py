@@ -46,13 +46,6 @@ def reference(frame: pd.DataFrame) -> TranslationalProfile:
 
 
 @pytest.fixture
-def store(tmp_path):
-    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
-    yield st
-    st.close()
-
-
-@pytest.fixture
 def two_experiments(tmp_path, store):
     """The issue's session: d060 experiment.h5 + dem_profile.csv, then d044 experiment.h5."""
     sigs = {"d060": scene_signal(radius=R060, rng=1), "d044": scene_signal(radius=R044, rng=2)}

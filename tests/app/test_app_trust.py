@@ -22,13 +22,6 @@ D060 = EXAMPLES / "d060_U41_mu05"
 
 
 @pytest.fixture
-def store(tmp_path):
-    st = DataStore([tmp_path], upload_dir=tmp_path / "uploads")
-    yield st
-    st.close()
-
-
-@pytest.fixture
 def scene():
     """The bundled d060 scene: experiment, the three simulated cases, the DEM profile."""
     st = DataStore([EXAMPLES])
