@@ -89,9 +89,9 @@ def test_average_matches_committed_format(scene, tmp_path, capsys):
                  "--roi", settings["roi"]]) == 0
     capsys.readouterr()
     got = _read(out)
-    # the committed profile predates the spin-resolved columns (its full trajectories are not
-    # shipped, so it cannot be remade): every committed column is still written, in order
-    assert [c for c in got.columns if c in expected.columns] == list(expected.columns)
+    # every committed profile is a full-run spin-resolved average (the trimmed trajectories
+    # cannot remake its numbers, only its format): the same columns, in order
+    assert list(got.columns) == list(expected.columns)
     assert {"kappa2_mm2_per_s2", "kappa2_translational_mm2_per_s2",
             "kappa2_cross_mm2_per_s2"} <= set(got.columns)
     assert len(got) == len(expected) == settings["n_voxel"]
@@ -104,11 +104,5 @@ def test_average_matches_committed_format(scene, tmp_path, capsys):
     assert isinstance(profile, DEMProfile)
     again = profile.to_csv(tmp_path / "again.csv")
     written = _read(again)
-    # a profile without spin-resolved sums writes those columns as NaN (never invented);
-    # one made with them (the rolling-friction scenes) writes back exactly its own columns
-    extra = [c for c in written.columns if c not in expected.columns]
-    if "kappa2_mm2_per_s2" in expected.columns:
-        assert not extra
-    else:
-        assert extra and written[extra].isna().all().all()
+    assert list(written.columns) == list(expected.columns)
     _compare(written[list(expected.columns)], expected, f"{scene.name}/dem_profile.csv round trip")

@@ -189,7 +189,7 @@ def test_dem_reference_is_read_as_the_cli_reads_it_with_its_cross_term(tmp_path,
 
 
 def test_dem_profile_without_spin_columns_falls_back_to_the_sum_and_says_so(tmp_path):
-    """A DEM CSV that predates the spin-resolved columns (as d044's bundled one does): the
+    """A DEM CSV that predates the spin-resolved columns (as files from before 0.3 do): the
     apparent kappa2 shown is <u^2> + (2/5) R^2 <omega^2> and the label says so."""
     import shutil
 
