@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..signal.cumulants import excess_kurtosis, fit_even, solve_normal
+from ..signal.cumulants import abs_groups, excess_kurtosis, fit_even, solve_normal
 from ..signal.fitting import plateau_index
 
 __all__ = ["CumulantScan", "scan_cumulants", "ORDERS"]
@@ -156,13 +156,15 @@ def _linear_fits(m, g, zz, n_pts, s, orders=(1, 2, 3)):
     return out
 
 
-def _linear_fits_from(fits_a, wm, y, basis, s):
+def _linear_fits_from(fits_a, wm, y, basis, s, n_pts):
     """One Gauss-Newton step of every window and order, linearised about its own pass-A fit.
 
     With f = exp(B theta_A) of that window and order, the step solves the weighted linear
     problem z = ln f + (y - f) / f with weights w f^2 (the Gauss-Newton normal equations of
     y ~ exp(B theta)); it removes the log-transform bias of pass A. ``wm`` and ``y`` are
-    (n, n_w, n_u): weights already masked to each window, and each window's attenuation.
+    (n, n_w, n_g): weights already masked to each window, and each window's attenuation, at
+    the distinct |p| of ``basis`` (the points at +p and -p merged: same normal equations);
+    ``n_pts`` (n, n_w) counts the points themselves.
     """
     out = {}
     for order in (1, 2, 3):
@@ -182,7 +184,7 @@ def _linear_fits_from(fits_a, wm, y, basis, s):
             z /= f
             z += eta
             z[~good] = 0.0
-        m, g, zz, n_pts = _window_moments(wf, z, b)
+        m, g, zz, _ = _window_moments(wf, z, b)
         pad = 4 - k
         res = _linear_fits(np.pad(m, ((0, 0), (0, 0), (0, pad), (0, pad))),
                            np.pad(g, ((0, 0), (0, 0), (0, pad))), zz, n_pts, s,
@@ -298,11 +300,19 @@ def _window_fits(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s, 
     use = (wm > 0) & (y * np.sqrt(wm) > 3.0)
     w_a = np.where(use, wm * y * y, 0.0)
     z_a = np.log(np.where(use, y, 1.0))
-    fits = _linear_fits(*_window_moments(w_a, z_a, basis), s)
+    m, g, zz, n_pts = _window_moments(w_a, z_a, basis)
+    fits = _linear_fits(m, g, zz, n_pts, s)
     # pass B: one Gauss-Newton step of every (window, order) from its own pass-A fit, which
     # removes the log-transform bias (the normal equations of all windows are one matrix
-    # product whatever their weights)
-    return y, _linear_fits_from(fits, wm, y, basis, s)
+    # product whatever their weights), on the distinct |p| (+-p merged: exact, half the work)
+    values, inverse = abs_groups(p)
+    onehot = np.zeros((len(p), len(values)))
+    onehot[np.arange(len(p)), inverse] = 1.0
+    w_g = wm @ onehot
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y_g = np.where(w_g > 0, ((wm * y) @ onehot) / w_g, 0.0)
+    basis_g = ((values / s) ** 2)[:, None] ** np.arange(basis.shape[1])[None, :]
+    return y, _linear_fits_from(fits, w_g, y_g, basis_g, s, np.count_nonzero(wm > 0, axis=-1))
 
 
 def _window_fits_chunked(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s,
@@ -431,11 +441,13 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         kf = fit_even(p, y[rows, kwin], masks[kwin] * weight, 2,
                       start=fits[2]["theta"][rows, kwin], scale=s, iterations=4)
-    kurt, kurt_e = excess_kurtosis(kf.k2, kf.k2_err, kf.k4, kf.k4_err, kf.cov24)
+    kurt, kurt_stat_e = excess_kurtosis(kf.k2, kf.k2_err, kf.k4, kf.k4_err, kf.cov24)
     with np.errstate(invalid="ignore", divide="ignore"):
-        kurt_e = np.sqrt(kurt_e**2 + np.where(np.isfinite(shift4), shift4, 0.0) ** 2 / kf.k2**4)
+        kurt_e = np.sqrt(kurt_stat_e**2
+                         + np.where(np.isfinite(shift4), shift4, 0.0) ** 2 / kf.k2**4)
     kurt, kurt_e = _kurtosis_higher_order(p, y[rows, kwin], masks[kwin] * weight, fits, kurt,
-                                          kurt_e, kwin, rows, s, order, pool)
+                                          kurt_e, kwin, rows, s, order, pool,
+                                          stat_err=kurt_stat_e)
     # first cumulant: the line unless the cubic term moves it beyond its noise; weights from
     # the fitted attenuation (a measured |S| as weight would favour upward noise)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -590,7 +602,8 @@ def _pooled(d, var, half):
     return mean, np.where(cnt > 0, var_mean, np.nan)
 
 
-def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, pool=4):
+def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, pool=4,
+                           stat_err=None):
     """Excess kurtosis from the order-4 fit (k6, k8 as nuisance) where k2 needed k4.
 
     k4 converges over orders far more slowly than k2 (measured on lognormal agitation, log-sd
@@ -610,7 +623,19 @@ def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, po
         start = np.pad(np.where(np.isfinite(start3), start3, 0.0), ((0, 0), (0, 1)))
         kf4 = fit_even(p, y, w, 4, start=start, scale=s, iterations=6)
         k4_, k4_e = excess_kurtosis(kf4.k2, kf4.k2_err, kf4.k4, kf4.k4_err, kf4.cov24)
-    hi = (order >= 2) & kf4.ok & (kf4.dof >= 1) & np.isfinite(k4_) & np.isfinite(k4_e)
+    # the model depends on p^2 only: the order-4 fit (5 coefficients) needs spare distinct |p|
+    # (in a window of 5 distinct |p| it interpolates, and its k4 is anything)
+    inv = abs_groups(p)[1]
+    onehot = np.zeros((len(p), inv.max() + 1))
+    onehot[np.arange(len(p)), inv] = 1.0
+    distinct = np.count_nonzero((w > 0) @ onehot, axis=1)
+    hi = (order >= 2) & kf4.ok & (distinct - 5 >= 2) & np.isfinite(k4_) & np.isfinite(k4_e)
+    if stat_err is not None:
+        # nested fits of the same points: the order-4 error cannot be below the order-2 one;
+        # where it is, one of them is not at its minimum (a degenerate window), and its shift
+        # would poison the neighbourhood mean
+        with np.errstate(invalid="ignore"):
+            hi &= k4_e >= (1.0 - 1e-6) * stat_err
     if not pool:
         return np.where(hi, k4_, kurt), np.where(hi, k4_e, kurt_e)
     with np.errstate(invalid="ignore"):

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._blas import serial_blas
 from .._validate import number
 from ..errors import FileFormatError, InputError
 from ..formats.hdf5 import PFGSignal, read_signal
@@ -62,6 +63,7 @@ __all__ = ["FLAGS", "Profile", "process", "read_profile_csv"]  # Profile & co re
 
 
 # --------------------------------------------------------------------------- entry point
+@serial_blas
 def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             model: str = "cumulant", radius: float | None = None, translational=None,
             fit_on: str = "real", noise_sigma=None, *, joint: bool | None = None,

@@ -23,17 +23,29 @@ a weight of 0 removes a point (that is how fit windows are expressed):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["EvenFit", "OddFit", "fit_even", "fit_odd", "excess_kurtosis", "solve_normal"]
+from .._blas import serial_blas
+
+__all__ = ["EvenFit", "OddFit", "abs_groups", "fit_even", "fit_odd", "excess_kurtosis",
+           "solve_normal"]
 
 #: Signal-to-noise ratio below which a point does not enter the log-linear starting value.
 _START_SNR = 3.0
 _ITERATIONS = 12
 #: Gauss-Newton steps below this (scaled coefficients) end a curve's iterations.
 STEP_TOL = 1e-11
+#: ... or below this fraction of the parameters' standard errors, for an accepted step whose
+#: Levenberg damping was at most STEP_REL_DAMPING: it saves the last 2-3 iterations of curves
+#: that would only polish rounding (k2 stays within 1e-4 of its standard error of the full
+#: minimum: tests/signal/test_cumulants.py against scipy's least_squares).
+STEP_REL = 1e-4
+STEP_REL_DAMPING = 1e-2
+#: Curves per block of :func:`fit_even` (its per-iteration arrays stay in cache).
+FIT_BLOCK = 16384
 
 
 @dataclass(frozen=True)
@@ -91,6 +103,19 @@ class OddFit:
     chi2: np.ndarray
     dof: np.ndarray
     ok: np.ndarray
+
+
+def abs_groups(p):
+    """Distinct |p| (to 1e-9 of the largest) and each point's group: ``(values, inverse)``.
+
+    A grid symmetric about 0 built in floating point (``linspace(-a, a, n)``) has +p and -p
+    that differ in the last bits; they are one |p|.
+    """
+    ap = np.abs(np.asarray(p, dtype=np.float64))
+    top = float(ap.max()) if ap.size else 1.0
+    key = np.round(ap / (top if top > 0 else 1.0) * 1e9)
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return ap[first], inverse
 
 
 def _scale(p, w):
@@ -157,6 +182,7 @@ def solve_normal(m, g):
     return x, inv
 
 
+@serial_blas
 def fit_even(p, y, w, order: int, *, start=None, scale=None,
              iterations: int = _ITERATIONS) -> EvenFit:
     """Fit y = a exp(-k2 p^2/2 + k4 p^4/24 - k6 p^6/720 ...) up to p^(2 order).
@@ -169,7 +195,7 @@ def fit_even(p, y, w, order: int, *, start=None, scale=None,
         Phase-corrected real part of S/S0.
     w : ndarray, shape (n_batch, n_p)
         Inverse variances of ``y`` (0 excludes a point).
-    order : {1, 2, 3}
+    order : {1, 2, 3, 4}
         Highest even cumulant order / 2 (1: Gaussian, 2: with k4, 3: with k6).
     start : ndarray, shape (n_batch, order + 1), optional
         Starting coefficients c0..c_order for the basis (p/scale)^(2k); default: the
@@ -188,59 +214,114 @@ def fit_even(p, y, w, order: int, *, start=None, scale=None,
     The starting value is the weighted log-linear fit of ln y (weights w y^2, points above
     3 noise standard deviations); Gauss-Newton with Levenberg damping then fits y itself, so
     points near the noise floor carry their proper weight and no log bias remains.
+
+    The model depends on p only through p^2, so the points at +p and -p are one point of
+    weight w+ + w- at their weighted mean (the normal equations, and so every iterate, are
+    the same; chi^2 differs by a constant that is added back), and every curve shares one
+    basis in (p / max scale)^2 (a reparametrisation: the solves are Jacobi-scaled and the
+    convergence test is made in each curve's own scale). The iterations are then two matrix
+    products over the distinct |p| per step, with no per-curve basis.
     """
+    p = np.asarray(p, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    n = y.shape[0]
+    s = _scale(p, np.where(np.isfinite(y), np.asarray(w, dtype=np.float64), 0.0)) \
+        if scale is None else np.broadcast_to(np.asarray(scale, float), (n,))
+    w = np.broadcast_to(np.asarray(w, dtype=np.float64), y.shape)
+    if start is not None:
+        start = np.asarray(start, dtype=np.float64)
+    if n <= FIT_BLOCK:
+        return _fit_even_block(p, y, w, order, start, s, iterations)
+    # blocks of curves keep the (block, n_p) arrays of every iteration in cache
+    parts = [_fit_even_block(p, y[sl], w[sl], order, None if start is None else start[sl],
+                             s[sl], iterations)
+             for sl in (slice(i, i + FIT_BLOCK) for i in range(0, n, FIT_BLOCK))]
+    return EvenFit(**{f.name: np.concatenate([getattr(x, f.name) for x in parts])
+                      for f in dataclasses.fields(EvenFit)})
+
+
+def _fit_even_block(p, y, w, order, start, s, iterations):
+    """:func:`fit_even` of one block of curves (``s``: their basis scales, (n,))."""
     p = np.asarray(p, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     w = np.where(np.isfinite(y), np.asarray(w, dtype=np.float64), 0.0)
     y = np.where(w > 0, y, 0.0)
     n, n_p = y.shape
     k = order + 1
-    s = _scale(p, w) if scale is None else np.broadcast_to(np.asarray(scale, float), (n,))
-    u = (p[None, :] / s[:, None]) ** 2
-    basis = np.ones((n, n_p, k))                               # (n, n_p, k): u^0..u^order
-    for j in range(1, k):
-        basis[..., j] = basis[..., j - 1] * u
+    big = float(np.max(s)) if n else 1.0
+    powers = np.arange(k)
+    # coefficients in each curve's own scale = shared ones * fac (fac <= 1)
+    fac = (s[:, None] / big) ** (2 * powers[None, :])
+    # distinct |p| with any weight: the merged points
+    uniq, inv = abs_groups(p)
+    onehot = np.zeros((n_p, len(uniq)))
+    onehot[np.arange(n_p), inv] = 1.0
+    wsum = w @ onehot
+    keep = np.any(wsum > 0, axis=0)
+    onehot, wsum, uniq = onehot[:, keep], wsum[:, keep], uniq[keep]
+    wy = w * y
+    ybar = np.divide(wy @ onehot, wsum, out=np.zeros_like(wsum), where=wsum > 0)
+    # chi^2 = sum w (y - f)^2 = sum W (ybar - f)^2 + const
+    const = np.einsum("ij,ij->i", wy, y) - np.einsum("ij,ij->i", wsum * ybar, ybar)
+    basis = ((uniq / big) ** 2)[:, None] ** powers[None, :]            # (n_u, k)
+    outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(uniq), k * k)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if start is None:
-            use = (w > 0) & (y * np.sqrt(w) > _START_SNR)
-            wl = np.where(use, w * y * y, 0.0)
-            z = np.log(np.where(use, y, 1.0))
-            theta, _ = solve_normal(*_normal(wl, basis, z))
+            # the log-linear start on the merged points (SNR cut on the merged point)
+            use = (wsum > 0) & (ybar * np.sqrt(wsum) > _START_SNR)
+            wl = np.where(use, wsum * ybar * ybar, 0.0)
+            z = np.log(np.where(use, ybar, 1.0))
+            theta, _ = solve_normal((wl @ outer).reshape(n, k, k), (wl * z) @ basis)
         else:
-            theta = np.array(start, dtype=np.float64)
+            theta = np.array(start, dtype=np.float64) / fac
         theta = np.where(np.isfinite(theta), theta, 0.0)
         lam = np.full(n, 1e-3)
-        f = np.exp(np.clip(np.einsum("bjk,bk->bj", basis, theta), -700, 700))
-        cost = np.sum(w * (y - f) ** 2, axis=1)
+        eye = np.eye(k)
+        f = np.exp(np.clip(theta @ basis.T, -700, 700))
+        res = ybar - f
+        cost = np.einsum("ij,ij->i", wsum * res, res)
         # only curves still moving are iterated: a step below STEP_TOL (coefficients are O(1)
-        # in the scaled basis) changes k2 by less than ~1e-11 relative
+        # in each curve's scaled basis) changes k2 by less than ~1e-11 relative
         active = np.ones(n, bool)
         for _ in range(iterations):
             a = np.flatnonzero(active)
             if a.size == 0:
                 break
-            ba, wa, ya, fa, tha, la = basis[a], w[a], y[a], f[a], theta[a], lam[a]
-            m, g = _normal(wa, fa[..., None] * ba, ya - fa)
-            damp = m + la[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] \
-                * np.eye(k)
-            step, _ = solve_normal(damp, g)
+            every = a.size == n
+            wa, ya, fa, ra, tha, la = ((x if every else x[a])
+                                       for x in (wsum, ybar, f, res, theta, lam))
+            wf = wa * fa
+            g = (wf * ra) @ basis
+            wf *= fa
+            m = (wf @ outer).reshape(-1, k, k)
+            damp = m + la[:, None, None] * np.diagonal(m, axis1=1, axis2=2)[:, :, None] * eye
+            step, inv = solve_normal(damp, g)
             step = np.where(np.isfinite(step), step, 0.0)
             trial = tha + step
-            f_new = np.exp(np.clip(np.einsum("bjk,bk->bj", ba, trial), -700, 700))
-            c_new = np.sum(wa * (ya - f_new) ** 2, axis=1)
+            f_new = np.exp(np.clip(trial @ basis.T, -700, 700))
+            r_new = ya - f_new
+            c_new = np.einsum("ij,ij->i", wa * r_new, r_new)
             better = np.isfinite(c_new) & (c_new <= cost[a])
             theta[a] = np.where(better[:, None], trial, tha)
             f[a] = np.where(better[:, None], f_new, fa)
+            res[a] = np.where(better[:, None], r_new, ra)
             cost[a] = np.where(better, c_new, cost[a])
             lam[a] = np.where(better, la * 0.3, la * 10.0)
-            active[a[np.all(np.abs(step) <= STEP_TOL, axis=1)]] = False
-        m, _ = _normal(w, f[..., None] * basis, y)
+            small = np.all(np.abs(step * (fac if every else fac[a])) <= STEP_TOL, axis=1)
+            # an accepted, barely damped step this far below the standard errors leaves the
+            # remaining distance to the minimum ~lam times smaller still
+            sd = np.sqrt(np.abs(np.diagonal(inv, axis1=1, axis2=2)))
+            small |= better & (la <= STEP_REL_DAMPING) & np.all(
+                np.abs(step) <= STEP_REL * sd, axis=1)
+            active[a[small]] = False
+        m = ((wsum * f * f) @ outer).reshape(n, k, k)
         _, cov = solve_normal(m, np.zeros((n, k)))
+        cost = cost + const
         n_pts = np.count_nonzero(w > 0, axis=1)
         dof = n_pts - k
         ok = np.all(np.isfinite(theta), axis=1) & np.all(np.isfinite(cov), axis=(1, 2)) \
             & (dof >= 0) & np.isfinite(cost)
-        s2 = s * s
+        s2 = big * big
         k2 = -2.0 * theta[:, 1] / s2
         k2_err = 2.0 * np.sqrt(np.maximum(cov[:, 1, 1], 0.0)) / s2
         if order >= 2:

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special, stats
 
+from .._blas import serial_blas
+
 __all__ = [
     "MODELS",
     "PARAMS",
@@ -337,6 +339,7 @@ def _wls_even(p2, y, w):
     return c0, c2
 
 
+@serial_blas
 def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False),
                fixed=None, start=None, prior_mean=None, prior_sd=None, max_iter: int = 40,
                tol: float = 1e-3, chunk: int = 1024, total: bool = False) -> FitResult:

@@ -75,6 +75,55 @@ def test_fit_even_errors_match_monte_carlo():
     assert abs(z.std() - 1) < 0.035
 
 
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_fit_even_is_the_least_squares_minimum(order):
+    """Against scipy's least_squares on the points themselves (no merging of +-p, no shared
+    basis): noisy curves, uneven weights, one-sided and asymmetric windows, per-curve scales.
+    chi^2 equals the independent minimum to 1e-9 relative, k2 to 1e-4 of its error."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(11)
+    n = 6
+    k2 = rng.uniform(10e-6, 60e-6, n)
+    k4 = rng.uniform(0.0, 1.0, n) * k2**2
+    clean = np.exp(-k2[:, None] * P**2 / 2 + k4[:, None] * P**4 / 24)
+    y = clean + 0.003 * rng.standard_normal(clean.shape)
+    w = rng.uniform(0.5, 2.0, clean.shape) / 0.003**2
+    cuts = [(-318, 318), (-150, 200), (0, 250), (-250, 90), (-120, 120), (-318, 0)]
+    for i, (lo, hi) in enumerate(cuts):
+        w[i, (P < lo) | (P > hi)] = 0.0
+    fit = fit_even(P, y, w, order)
+    for i in range(n):
+        use = w[i] > 0
+        s = np.abs(P[use]).max()
+        u = (P[use] / s) ** 2
+
+        def resid(c, i=i, use=use, u=u):
+            return np.sqrt(w[i, use]) * (y[i, use] - np.exp(np.polyval(c[::-1], u)))
+
+        x0 = np.zeros(order + 1)
+        x0[1] = -k2[i] * s**2 / 2
+        ref = least_squares(resid, x0, xtol=1e-15, ftol=1e-15, gtol=1e-15, method="lm")
+        chi2 = np.sum(ref.fun**2)
+        assert fit.chi2[i] == pytest.approx(chi2, rel=1e-9)
+        assert abs(fit.k2[i] - (-2 * ref.x[1] / s**2)) < 1e-4 * fit.k2_err[i]
+        assert fit.dof[i] == use.sum() - (order + 1)
+
+
+def test_fit_even_merges_plus_and_minus_p_that_differ_in_the_last_bits():
+    """A grid symmetric about 0 in floating point (linspace) and the exactly mirrored grid
+    give the same fit: +-p are one |p| either way."""
+    rng = np.random.default_rng(2)
+    y = np.exp(-30e-6 * P**2 / 2) + 0.01 * rng.standard_normal((50, P.size))
+    w = np.full(y.shape, 1e4)
+    mirrored = np.concatenate([-P[32:][::-1], P[32:]])
+    assert not np.array_equal(np.abs(P[:32][::-1]), P[32:]) or np.array_equal(P, mirrored)
+    a = fit_even(P, y, w, 2)
+    b = fit_even(mirrored, y, w, 2)
+    np.testing.assert_allclose(a.k2, b.k2, rtol=1e-10)
+    np.testing.assert_allclose(a.chi2, b.chi2, rtol=1e-10)
+
+
 def test_fit_odd_recovers_a_cubic_phase():
     k1, k3 = 0.03, 4e-8
     phase = 0.4 + k1 * P - k3 * P**3 / 6
