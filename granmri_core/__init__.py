@@ -8,7 +8,7 @@ and direct averaging of DEM data.
 from .compare import Comparison, compare
 from .dem.average import DEMProfile, average
 from .dem.dump import import_dump, read_dump
-from .errors import FileFormatError, GranmriError, InputError
+from .errors import Cancelled, FileFormatError, GranmriError, InputError
 from .formats.hdf5 import (
     Geometry,
     PFGSignal,
@@ -51,6 +51,7 @@ __all__ = [
     "read_signal_export",
     "ROI",
     "make_roi",
+    "Cancelled",
     "FileFormatError",
     "GranmriError",
     "InputError",

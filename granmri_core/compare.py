@@ -11,6 +11,12 @@ For every scene (a trajectory file, or a folder holding one) :func:`compare`
    (:func:`granmri_core.process`; the simulation's errors include the jackknife over samples),
 4. scores agreement per quantity over the voxels valid on both sides.
 
+A caller can follow and stop the run: ``report(done, total, text)`` is called before every
+step (the experiment's processing for its SNR, then simulate / average / process of each
+scene: "scene 2/4 d044_U17_mu01: simulating"), and a set ``cancel`` raises
+:class:`~granmri_core.errors.Cancelled` at the next step (the step running finishes first;
+nothing is returned, so nothing is written).
+
 Scores
 ------
 For a quantity x (velocity, apparent variance kappa2, excess kurtosis, <omega^2>) and a voxel i
@@ -40,7 +46,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -50,7 +56,7 @@ import numpy as np
 from ._atomic import atomic_paths
 from ._validate import choice
 from ._validate import rng as check_rng
-from .errors import FileFormatError, InputError
+from .errors import Cancelled, FileFormatError, InputError
 from .formats import tables
 from .formats.hdf5 import PFGSignal, read_signal, trajectory_info
 from .processing.decompose import TranslationalProfile
@@ -72,7 +78,12 @@ __all__ = [
     "scores",
     "translational_from_dem",
     "COMPARISON_COLUMNS",
+    "Report",
 ]
+
+#: Progress hook of :func:`compare`: ``report(done, total, text)``, ``done`` of ``total``
+#: steps finished and ``text`` the step starting ("scene 2/4 d044_U17_mu01: simulating").
+Report = Callable[[int, int, str], None]
 
 #: Quantity -> (Profile value attribute, its error attribute, CSV factor, CSV unit, meaning).
 QUANTITIES: dict[str, tuple[str, str, float, str, str]] = {
@@ -523,7 +534,8 @@ def compare(experiment: PFGSignal | str | os.PathLike, scenes: Sequence[str | os
             roi: str | None = None, translational=None, decompose: bool = True,
             process_options: Mapping[str, Any] | None = None, weights: str = "sphere",
             noise: str = "match", rng=None, chunk_samples: int | None = None,
-            progress: bool | None = None) -> Comparison:
+            progress: bool | None = None, cancel=None, report: Report | None = None
+            ) -> Comparison:
     """Simulate each scene like the experiment, process both alike and score the agreement.
 
     Parameters
@@ -558,6 +570,18 @@ def compare(experiment: PFGSignal | str | os.PathLike, scenes: Sequence[str | os
         Samples per chunk of the file-based simulation and average.
     progress : bool, optional
         tqdm bar over scenes (default: only on a terminal).
+    cancel : threading.Event, optional
+        Anything with an ``is_set()`` method. Checked before every step (the experiment's
+        processing, and simulate / average / process of each scene) and once more before the
+        result is made; once set, :class:`~granmri_core.errors.Cancelled` is raised there. The
+        step running when it is set finishes first (the core's simulation and average run
+        to their end once called): the run stops within one step.
+    report : callable, optional
+        ``report(done, total, text)`` (:data:`Report`), called from the calling thread before
+        every step with the number of steps finished, the number of steps (constant over a
+        run: 1 for the experiment's processing with ``noise="match"``, then 3 per scene, 2
+        with ``decompose=False``) and what starts, e.g. ``"scene 2/4 d044_U17_mu01:
+        simulating"``; a last call with ``done == total`` once every scene is scored.
 
     Returns
     -------
@@ -569,6 +593,8 @@ def compare(experiment: PFGSignal | str | os.PathLike, scenes: Sequence[str | os
         No scene, a scene that is not a trajectory file (or folder of one), an acquisition that
         cannot be matched (missing attributes, different geometry, voxels outside the scene's
         field of view), frames that do not cover the waveform, bad processing options.
+    Cancelled
+        ``cancel`` was set (message ``"comparison cancelled"``); no result.
     """
     from tqdm.auto import tqdm
 
@@ -586,17 +612,27 @@ def compare(experiment: PFGSignal | str | os.PathLike, scenes: Sequence[str | os
                              "not a process option here (compare sets it)")
     choice("noise", noise, NOISE_MODELS)
     choice("weights", weights, ("sphere", "volume"))
+    if cancel is not None and not callable(getattr(cancel, "is_set", None)):
+        raise InputError("cancel", cancel, "None or an object with is_set() "
+                         "(threading.Event)")
+    if report is not None and not callable(report):
+        raise InputError("report", report, "None or a callable report(done, total, text)")
     gen = check_rng(rng)
-    snr = experiment_snr(process(exp, **options)) if noise == "match" else None
     paths = [find_scene(s) for s in scenes]
     names = _names(paths, list(scenes))
+    step = _Steps(cancel, report, (noise == "match") + len(paths) * (3 if decompose else 2))
+    step("experiment: processing (its signal-to-noise ratio)" if noise == "match" else None)
+    snr = experiment_snr(process(exp, **options)) if noise == "match" else None
     results = []
-    bar = tqdm(list(zip(names, paths, strict=True)), desc="compare", unit="scene",
-               disable=None if progress is None else not progress)
-    for name, path in bar:
-        bar.set_postfix_str(name)
-        results.append(_one_scene(exp, src, name, path, roi, translational, decompose, options,
-                                  weights, chunk_samples, snr, gen))
+    with tqdm(list(zip(names, paths, strict=True)), desc="compare", unit="scene",
+              disable=None if progress is None else not progress) as bar:
+        for k, (name, path) in enumerate(bar):
+            bar.set_postfix_str(name)
+            prefix = f"scene {k + 1}/{len(paths)} {name}: "
+            results.append(_one_scene(exp, src, name, path, roi, translational, decompose,
+                                      options, weights, chunk_samples, snr, gen,
+                                      lambda what, prefix=prefix: step(prefix + what)))
+    step.finish(f"compared {len(paths)} scene(s)")
     order = sorted(range(len(results)),
                    key=lambda i: (not math.isfinite(results[i].total_chi2_dof),
                                   results[i].total_chi2_dof if math.isfinite(
@@ -638,9 +674,40 @@ def experiment_snr(profile: Profile) -> float | None:
     return snr if math.isfinite(snr) and snr > 0 else None
 
 
+class _Steps:
+    """The steps of one :func:`compare` run: each reports, then checks ``cancel``.
+
+    Reporting first lets a caller see which step the cancel stopped before (and set the
+    event from its report callback, as the tests do).
+    """
+
+    def __init__(self, cancel, report: Report | None, total: int):
+        self.cancel, self.report, self.total, self.done = cancel, report, total, 0
+
+    def __call__(self, text: str | None) -> None:
+        """A step starts (``None``: only the cancel check, no step counted)."""
+        if text is not None:
+            if self.report is not None:
+                self.report(self.done, self.total, text)
+            self.done += 1
+        self.check()
+
+    def check(self) -> None:
+        if self.cancel is not None and self.cancel.is_set():
+            raise Cancelled("comparison")
+
+    def finish(self, text: str) -> None:
+        """Every step done: a last check (a cancel during the last step is honoured), then
+        the final report."""
+        self.check()
+        if self.report is not None:
+            self.report(self.done, self.total, text)
+
+
 def _one_scene(exp: PFGSignal, src: str, name: str, path: Path, roi_kind, translational,
-               decompose: bool, options: dict, weights: str, chunk_samples, snr, gen
-               ) -> SceneComparison:
+               decompose: bool, options: dict, weights: str, chunk_samples, snr, gen,
+               step: Callable[[str], None] = lambda what: None) -> SceneComparison:
+    step("simulating")
     info = trajectory_info(path)
     kind = exp.attrs.get("roi", roi_kind)
     check_trimmed(info["attrs"], kind, str(path))
@@ -653,11 +720,14 @@ def _one_scene(exp: PFGSignal, src: str, name: str, path: Path, roi_kind, transl
                         progress=False)
     sim.attrs.update(like_attrs(None if src == "in memory" else src, roi))
     timings["simulate"] = time.perf_counter() - t0
+    if decompose:
+        step("averaging")
     t0 = time.perf_counter()
     # the direct average serves the decomposition (the scene's translational part) only
     dem = average_file(path, roi=roi, sequence=seq, spin_weights=weights,
                        chunk_samples=chunk_samples, progress=False) if decompose else None
     timings["average"] = time.perf_counter() - t0
+    step("processing")
     t0 = time.perf_counter()
     scene_trans = translational_from_dem(dem) if decompose else None
     exp_trans = translational if translational is not None else scene_trans

@@ -8,7 +8,7 @@ status 2.
 
 from __future__ import annotations
 
-__all__ = ["GranmriError", "InputError", "FileFormatError"]
+__all__ = ["GranmriError", "InputError", "FileFormatError", "Cancelled"]
 
 
 def _short(value: object, limit: int = 60) -> str:
@@ -61,3 +61,24 @@ class InputError(GranmriError, ValueError):
 
 class FileFormatError(InputError):
     """A file is not a valid granmri file of the kind requested."""
+
+
+class Cancelled(GranmriError):
+    """The caller cancelled a running computation (nothing of it is kept or written).
+
+    Raised by the computations that take a ``cancel`` hook (:func:`granmri_core.compare`, the
+    dashboard's chunked runs) at their next check once it is set.
+
+    Parameters
+    ----------
+    what : str
+        What was cancelled, for the message ("comparison cancelled").
+    """
+
+    def __init__(self, what: str = "computation"):
+        self.what = what
+        super().__init__(f"{what} cancelled")
+
+    def __reduce__(self):
+        # as InputError: rebuilt from its field, not from the message
+        return type(self), (self.what,)

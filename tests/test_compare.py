@@ -19,8 +19,10 @@ speed) by orders of magnitude for velocity and kappa2; the rolling-friction run 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import json
 import math
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -29,7 +31,7 @@ from conftest import EXAMPLES
 
 from granmri_core import compare as compare_api
 from granmri_core.compare import COMPARISON_COLUMNS, OUTLIER_SIGMA, find_scene, scores
-from granmri_core.errors import InputError
+from granmri_core.errors import Cancelled, InputError
 from granmri_core.formats.hdf5 import PFGSignal, read_trajectories, write_signal
 from granmri_core.formats.tables import read_table
 from granmri_core.geometry.roi import make_roi, particle_z_range
@@ -39,6 +41,8 @@ from granmri_core.simulation.simulate import simulate
 D060 = EXAMPLES / "d060_U41_mu05"
 D044 = EXAMPLES / "d044_U17_mu01"
 ROLLING = sorted(EXAMPLES.glob("d060_U41_mu05_mur*"))
+# the module itself: the package attribute granmri_core.compare is the function
+COMPARE_MODULE = importlib.import_module("granmri_core.compare")
 N_VOXEL = 24
 
 
@@ -206,3 +210,82 @@ def test_independent_translational_input_ranks_omega2(experiment, tmp_path):
     assert sc.ranked and sc.dof >= 12
     assert "omega2" in res.settings["ranked_quantities"]
     assert res.best.total_chi2_dof < 1.0
+
+
+# --------------------------------------------------------------------------- cancel, report
+def test_report_counts_every_step_of_every_scene(experiment):
+    calls = []
+    res = compare_api(experiment, [D060, ROLLING[0]], rng=1, progress=False,
+                      report=lambda done, total, text: calls.append((done, total, text)))
+    # 1 step for the experiment's SNR, then simulate / average / process per scene, then done
+    assert [c[0] for c in calls] == list(range(8))
+    assert {c[1] for c in calls} == {7}
+    assert [c[2] for c in calls] == [
+        "experiment: processing (its signal-to-noise ratio)",
+        "scene 1/2 d060_U41_mu05: simulating", "scene 1/2 d060_U41_mu05: averaging",
+        "scene 1/2 d060_U41_mu05: processing",
+        f"scene 2/2 {ROLLING[0].name}: simulating", f"scene 2/2 {ROLLING[0].name}: averaging",
+        f"scene 2/2 {ROLLING[0].name}: processing", "compared 2 scene(s)"]
+    assert res.best.name == "d060_U41_mu05"
+    # without the averages and the SNR step: 2 steps per scene
+    calls.clear()
+    compare_api(experiment, [D060], decompose=False, noise="none", progress=False,
+                report=lambda done, total, text: calls.append((done, total, text)))
+    assert [(c[0], c[1]) for c in calls] == [(0, 2), (1, 2), (2, 2)]
+    assert calls[1][2] == "scene 1/1 d060_U41_mu05: processing"
+
+
+def test_cancel_after_the_first_scene_stops_before_the_next_step(experiment, tmp_path,
+                                                                   monkeypatch):
+    """Set from the report callback when scene 2 starts: its simulation never runs, and the
+    caller writing after compare() (as the CLI does) writes nothing."""
+    simulated = []
+    real_simulate = COMPARE_MODULE.simulate_file
+
+    def counting_simulate(path, *args, **kwargs):
+        simulated.append(path)
+        return real_simulate(path, *args, **kwargs)
+
+    monkeypatch.setattr(COMPARE_MODULE, "simulate_file", counting_simulate)
+    cancel = threading.Event()
+    calls = []
+
+    def report(done, total, text):
+        calls.append((done, total, text))
+        if text.startswith("scene 2/"):
+            cancel.set()
+
+    csv = tmp_path / "cmp.csv"
+    with pytest.raises(Cancelled, match=r"^comparison cancelled$"):
+        compare_api(experiment, [D060, ROLLING[0]], rng=1, progress=False, cancel=cancel,
+                    report=report).write(csv, tmp_path / "res.json", tmp_path / "cmp.png")
+    assert simulated == [D060 / "trajectories_trimmed.h5"]  # scene 2 was never simulated
+    assert calls[-1] == (4, 7, f"scene 2/2 {ROLLING[0].name}: simulating")
+    assert [c[0] for c in calls] == sorted(c[0] for c in calls)
+    assert list(tmp_path.iterdir()) == []  # no output, no temporary file
+
+
+def test_cancel_during_the_last_step_or_before_the_first_is_honoured(experiment, monkeypatch):
+    cancel = threading.Event()
+    real_scores = COMPARE_MODULE.scores
+
+    def scores_then_cancel(*args, **kwargs):  # the last thing a scene does
+        cancel.set()
+        return real_scores(*args, **kwargs)
+
+    monkeypatch.setattr(COMPARE_MODULE, "scores", scores_then_cancel)
+    with pytest.raises(Cancelled, match="comparison cancelled"):
+        compare_api(experiment, [D060], noise="none", progress=False, cancel=cancel)
+    processed = []
+    monkeypatch.setattr(COMPARE_MODULE, "process", lambda *a, **k: processed.append(a))
+    with pytest.raises(Cancelled, match="comparison cancelled"):
+        compare_api(experiment, [D060], progress=False, cancel=cancel)  # already set
+    assert processed == []  # not even the experiment's SNR
+
+
+def test_bad_hooks_are_input_errors(experiment):
+    with pytest.raises(InputError, match=r"cancel = True: expected None or an object with "
+                                         r"is_set\(\)"):
+        compare_api(experiment, [D060], progress=False, cancel=True)
+    with pytest.raises(InputError, match="report = 3: expected None or a callable"):
+        compare_api(experiment, [D060], progress=False, report=3)
