@@ -8,8 +8,10 @@
   returns; the score table, profiles and normalised residuals shown are read from it
   unchanged (display units only), so the ranking shown is the core's.
 - :class:`ComparisonView` - the Panel viewer: pickers, a run button with a progress
-  indicator (the run is in a worker thread), the profiles of every scene overlaid on the
-  experiment, the score table and the residual panel.
+  indicator (the run is in a worker thread; the core's ``report`` hook says which scene and
+  step run: "scene 2/4 d044_U17_mu01: simulating"), a Cancel button (the core's ``cancel``
+  hook: the run stops before its next step, the previous result stays shown), the profiles
+  of every scene overlaid on the experiment, the score table and the residual panel.
 
 Scenes are the trajectory files of the served folders; a folder holding exactly one
 trajectory file is offered as that folder (the bundled ``example_experiments/d060_U41_mu05``
@@ -52,6 +54,7 @@ __all__ = [
     "TRIMMED_NOTE",
     "BUNDLED_SCENES",
     "SYNTHETIC",
+    "SYNTHETIC_STEP",
     "synthetic_experiment",
     "ComparisonState",
     "ComparisonView",
@@ -86,6 +89,8 @@ TRIMMED_NOTE = ("Trimmed trajectory files (the bundled scenes) can only be simul
                 "them through \"synthetic from …\": the scene's trajectories through the paper "
                 "ROI, 0–3 mm, SNR 150.")
 _SLOT_MIN_PX = 320
+#: Step text of the synthetic experiment's simulation (before the core's own steps).
+SYNTHETIC_STEP = "synthetic experiment: simulating {} through the paper ROI"
 #: Small legends that mute a scene on click (the profiles fill the panel).
 _LEGEND = {"click_policy": "mute", "label_text_font_size": "7.5pt",
            "background_fill_alpha": 0.6, "spacing": 0, "padding": 4, "glyph_height": 12,
@@ -165,6 +170,7 @@ class ComparisonState(param.Parameterized):
         self.catalog = catalog
         self.public = public or str
         self._scene_files: dict[str, str] = {}  # scene key -> trajectory file key
+        self._result_message = ""  # what was said of the result shown (kept over a cancel)
         self.refresh()
 
     # ---------------------------------------------------------------- choices
@@ -244,15 +250,23 @@ class ComparisonState(param.Parameterized):
 
     # ---------------------------------------------------------------- run
     @staticmethod
-    def compute(request: dict[str, Any], cancel=None):
+    def compute(request: dict[str, Any], cancel=None, report=None):
         """:func:`granmri_core.compare` of a :meth:`request` (pure: safe in a worker thread).
 
-        A set ``cancel`` (:class:`threading.Event`) stops before the synthetic experiment's
-        simulation and before the comparison (:class:`app.tasks.Cancelled`); the core's
-        ``compare`` itself runs to its end once started (it has no chunk hook)."""
+        Parameters
+        ----------
+        request : dict
+            A :meth:`request`.
+        cancel : threading.Event, optional
+            Checked before the synthetic experiment's simulation and, by the core, before
+            every step of every scene; once set, :class:`~granmri_core.errors.Cancelled`
+            (``app.tasks.Cancelled``) is raised there and nothing is returned.
+        report : callable, optional
+            ``report(done, total, text)`` of :func:`granmri_core.compare` (called in the
+            worker thread); the synthetic experiment's step comes first as
+            ``(0, 0, SYNTHETIC_STEP)``: its total is not known yet.
+        """
         from granmri_core.compare import compare
-
-        from .tasks import Cancelled
 
         def check():
             if cancel is not None and cancel.is_set():
@@ -262,9 +276,10 @@ class ComparisonState(param.Parameterized):
         source = request.pop("synthetic_from", None)
         check()
         if source is not None:
+            if report is not None:
+                report(0, 0, SYNTHETIC_STEP.format(Path(source).parent.name))
             request["experiment"] = synthetic_experiment(source)
-        check()
-        return compare(**request)
+        return compare(**request, cancel=cancel, report=report)
 
     def publish(self, result=None, error: BaseException | None = None,
                 elapsed_s: float | None = None) -> None:
@@ -273,20 +288,53 @@ class ComparisonState(param.Parameterized):
             text = str(error) if isinstance(error, GranmriError) else (
                 f"{type(error).__name__}: {error}")
             text = " ".join(self.public(text).split())  # one line
+            self._result_message = ""
             self.param.update(result=None, error=f"Comparison failed: {text}", message="")
         else:
             took = "" if elapsed_s is None else f" in {elapsed_s:.1f} s"
-            self.param.update(result=result, error="", message=(
+            self._result_message = (
                 f"Compared {len(result.scenes)} scene(s) with {self.experiment}{took}; "
-                f"best: {result.best.name}."))
+                f"best: {result.best.name}.")
+            self.param.update(result=result, error="", message=self._result_message)
         self.revision += 1
 
-    def run(self) -> bool:
-        """Compare now (blocking); the result or the error is published. True on success."""
+    def publish_cancelled(self, before: str = "", note: str = "") -> None:
+        """Say that a run was cancelled; the previous result (if any) stays shown.
+
+        Parameters
+        ----------
+        before : str
+            The step it stopped before (the core's last report: the core reports a step,
+            then checks the cancel), if known.
+        note : str
+            Said after it (how long it took to stop).
+        """
+        where = f" before {before}" if before else ""
+        kept = (f" Still shown: the previous result. {self._result_message}"
+                if self.result is not None else " No result.")
+        self.param.update(error="", message=f"**Comparison cancelled**{where}"
+                                            f"{' (' + note + ')' if note else ''}.{kept}")
+        self.revision += 1
+
+    def run(self, cancel=None, report=None) -> bool:
+        """Compare now (blocking); the result, the error or the cancel is published.
+
+        ``cancel`` and ``report``: those of :meth:`compute`. True on success.
+        """
         t0 = time.perf_counter()
+        last = [""]
+
+        def remember(done, total, text):
+            last[0] = text
+            if report is not None:
+                report(done, total, text)
+
         self.busy = True
         try:
-            result = self.compute(self.request())
+            result = self.compute(self.request(), cancel, remember)
+        except Cancelled:
+            self.publish_cancelled(last[0])
+            return False
         except GranmriError as err:
             self.publish(error=err)
             return False
@@ -463,6 +511,11 @@ class ComparisonView(pn.viewable.Viewer):
     state = param.ClassSelector(class_=ComparisonState)
     quantity = param.Selector(default="velocity", objects=list(QUANTITY_LABELS),
                               label="Residuals of")
+    #: Seconds after Cancel that the page waits for the worker to stop (a step longer than
+    #: that ends in the background and its outcome is dropped).
+    cancel_grace_s = 10.0
+    #: Seconds between two looks at the worker (progress text, cancel).
+    poll_s = 0.25
 
     def __init__(self, **params):
         super().__init__(**params)
@@ -479,6 +532,10 @@ class ComparisonView(pn.viewable.Viewer):
                                                visible=False)
         self.cancel_button.on_click(self._cancel)
         self._cancel_event: threading.Event | None = None
+        self._cancelled_at: float | None = None  # perf_counter() of the Cancel click
+        self._report: tuple[int, int, str] = (0, 0, "")  # the core's last report
+        self._worker = None  # the concurrent.futures.Future of the last run
+        self.last_cancel_s: float | None = None  # Cancel -> worker stopped, last cancel
         self.rescan_button.on_click(lambda e: st.refresh())
         self.progress = pn.indicators.Progress(value=-1, active=False, visible=False,
                                                sizing_mode="stretch_width", max=100)
@@ -509,12 +566,14 @@ class ComparisonView(pn.viewable.Viewer):
         self._on_revision()
 
     def close(self) -> None:
-        """Stop the worker thread (a running comparison finishes in the background)."""
+        """Stop the worker thread; a running comparison stops before its next step."""
+        if self._cancel_event is not None:
+            self._cancel_event.set()
         self._executor.shutdown(wait=False, cancel_futures=True)
 
     async def _run(self, event=None) -> None:
-        """Run the comparison in a worker thread; an indeterminate bar and the elapsed time
-        show while it runs (the core reports no finer progress)."""
+        """Run the comparison in a worker thread; the bar and the text show the core's last
+        report (which scene and step, steps done of all) and the elapsed time."""
         st = self.state
         if st.busy:
             return
@@ -527,23 +586,34 @@ class ComparisonView(pn.viewable.Viewer):
         self.run_button.disabled = True
         self.progress.param.update(visible=True, active=True, value=-1)
         self.progress_text.visible = True
-        n = len(request["scenes"])
         t0 = time.perf_counter()
         cancel = self._cancel_event = threading.Event()
+        self._cancelled_at = None
+        # the worker only replaces this tuple (atomic); this loop shows it, so no widget is
+        # touched from the worker thread
+        self._report = (0, 0, f"starting: {len(request['scenes'])} scene(s)")
+
+        def report(done: int, total: int, text: str) -> None:
+            self._report = (done, total, text)
+
         self.cancel_button.param.update(visible=True, disabled=False)
-        future = asyncio.wrap_future(self._executor.submit(st.compute, request, cancel))
+        worker = self._executor.submit(st.compute, request, cancel, report)
+        self._worker = worker
+        future = asyncio.wrap_future(worker)
         result = error = None
+        stopped = None  # seconds from Cancel to the worker stopping (None: not seen)
         try:
-            while not future.done() and not cancel.is_set():
-                self.progress_text.object = (
-                    f"Comparing {n} scene(s): simulating each like the experiment, averaging "
-                    f"and processing both sides alike … {time.perf_counter() - t0:.0f} s")
-                await asyncio.wait({future}, timeout=0.5)
+            while not future.done():
+                if cancel.is_set() and \
+                        time.perf_counter() - self._cancelled_at > self.cancel_grace_s:
+                    # a step longer than the grace: the page is free now, the worker stops
+                    # before its next step and its outcome is dropped
+                    worker.add_done_callback(_drop)
+                    raise Cancelled("comparison")
+                self._show_progress(time.perf_counter() - t0, cancel.is_set())
+                await asyncio.wait({future}, timeout=self.poll_s)
             if cancel.is_set():
-                # the page is free at once; a compare() already running ends in the
-                # background and its result is dropped
-                future.add_done_callback(_drop)
-                raise Cancelled("comparison")
+                stopped = time.perf_counter() - self._cancelled_at
             result = future.result()
         except Exception as err:  # noqa: BLE001 - any failure must reach the page
             error = err
@@ -554,15 +624,28 @@ class ComparisonView(pn.viewable.Viewer):
             self.cancel_button.visible = False
             self.progress.param.update(visible=False, active=False)
             self.progress_text.visible = False
-        if isinstance(error, Cancelled):
-            st.param.update(error="", message="Comparison cancelled: no result.")
-            st.revision += 1
+        if isinstance(error, Cancelled) or (cancel.is_set() and error is None):
+            # a cancel during the last step that the core still honoured raises; one that
+            # came after its last check leaves a result that was not wanted any more
+            self.last_cancel_s = stopped
+            st.publish_cancelled(self._report[2], note=(
+                f"stopped {stopped:.1f} s after Cancel" if stopped is not None else
+                "the step running ends in the background"))
             return
         st.publish(result, error, elapsed_s=time.perf_counter() - t0)
 
+    def _show_progress(self, elapsed_s: float, cancelling: bool) -> None:
+        done, total, text = self._report
+        self.progress.value = int(round(100 * done / total)) if total else -1
+        steps = f" (step {min(done + 1, total)} of {total})" if total else ""
+        self.progress_text.object = (
+            f"Cancelling: the step running ({text}) finishes first … {elapsed_s:.0f} s"
+            if cancelling else f"Comparing: {text}{steps} … {elapsed_s:.0f} s")
+
     def _cancel(self, event=None) -> None:
-        """Stop the running comparison (see :meth:`ComparisonState.compute`)."""
-        if self._cancel_event is not None:
+        """Stop the running comparison before its next step (the core's ``cancel`` hook)."""
+        if self._cancel_event is not None and not self._cancel_event.is_set():
+            self._cancelled_at = time.perf_counter()
             self._cancel_event.set()
             self.cancel_button.disabled = True
 

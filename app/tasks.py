@@ -22,7 +22,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import replace
 from typing import Any
 
-from granmri_core.errors import GranmriError
+# the core's: granmri_core.compare raises the same one for a cancelled comparison
+from granmri_core.errors import Cancelled
 
 __all__ = ["Cancelled", "simulate_chunked", "average_chunked", "DEFAULT_CHUNKS"]
 
@@ -30,13 +31,6 @@ __all__ = ["Cancelled", "simulate_chunked", "average_chunked", "DEFAULT_CHUNKS"]
 DEFAULT_CHUNKS = 10
 
 Progress = Callable[[float, str], None]
-
-
-class Cancelled(GranmriError):
-    """The user cancelled a running computation (nothing of it is kept)."""
-
-    def __init__(self, what: str = "computation"):
-        super().__init__(f"{what} cancelled")
 
 
 def _check(cancel: threading.Event | None, what: str) -> None:

@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import importlib
 import math
 import shutil
+import threading
+import time
 
 import h5py
 import numpy as np
@@ -32,7 +35,7 @@ from granmri_app.comparison import (
 from granmri_app.data import FileCatalog
 from granmri_app.store import DataStore
 from granmri_core import compare
-from granmri_core.errors import InputError
+from granmri_core.errors import Cancelled, InputError
 from granmri_core.formats.hdf5 import read_trajectories, write_signal
 from granmri_core.geometry.roi import make_roi, particle_z_range
 from granmri_core.simulation.sequence import Sequence
@@ -41,6 +44,8 @@ from granmri_core.simulation.simulate import simulate
 D060 = EXAMPLES / "d060_U41_mu05"
 ROLLING = EXAMPLES / "d060_U41_mu05_mur005"
 SCENE_KEYS = ["example_experiments/d060_U41_mu05", "example_experiments/d060_U41_mu05_mur005"]
+# the module itself: the package attribute granmri_core.compare is the function
+COMPARE_MODULE = importlib.import_module("granmri_core.compare")
 
 
 def _experiment(path):
@@ -200,30 +205,27 @@ def test_view_runs_in_a_worker_and_shows_the_state(state, served):
         dash.close()
 
 
-def test_cancel_of_a_comparison_frees_the_page(state, served, monkeypatch):
-    """Cancel: the page is free at once (not busy, no result, no error), a cancel before
-    the core starts stops it from starting, and the next comparison runs."""
-    import importlib
-    import threading
-
+def test_cancel_of_a_step_that_does_not_end_frees_the_page(state, served, monkeypatch):
+    """A step longer than the view's grace (here: a core call blocked on an event): the page
+    is free after the grace (not busy, no result, no error), a cancel before the core starts
+    stops it from starting, and the next comparison runs."""
     from granmri_app.main import _extension
-    from granmri_app.tasks import Cancelled
 
     _extension()  # HoloViews' Bokeh back end, as the page loads it
-    compare_module = importlib.import_module("granmri_core.compare")
     started = threading.Event()
     release = threading.Event()
-    real = compare_module.compare
+    real = COMPARE_MODULE.compare
 
     def slow_compare(**kw):
         started.set()
         release.wait(10.0)
         return real(**kw)
 
-    monkeypatch.setattr(compare_module, "compare", slow_compare)
+    monkeypatch.setattr(COMPARE_MODULE, "compare", slow_compare)
     st = ComparisonState(FileCatalog([served, EXAMPLES]))
     st.param.update(experiment=state.experiment, scenes=SCENE_KEYS[:1])
     view = ComparisonView(state=st)
+    view.cancel_grace_s = 0.3
     try:
         async def run_and_cancel():
             task = asyncio.ensure_future(view._run())
@@ -235,16 +237,98 @@ def test_cancel_of_a_comparison_frees_the_page(state, served, monkeypatch):
 
         asyncio.run(run_and_cancel())
         assert not st.busy and st.result is None and st.error == ""
-        assert "cancelled" in st.message and not view.cancel_button.visible
+        assert "cancelled" in st.message and "ends in the background" in st.message
+        assert "No result" in st.message and not view.cancel_button.visible
         release.set()
+        # the abandoned call sees the set event and stops before its first step
+        with pytest.raises(Cancelled, match="comparison cancelled"):
+            view._worker.result(timeout=30)
         # cancelled before the core starts: it never runs
         event = threading.Event()
         event.set()
         with pytest.raises(Cancelled, match="comparison cancelled"):
             ComparisonState.compute(st.request(), event)
-        monkeypatch.setattr(compare_module, "compare", real)
+        monkeypatch.setattr(COMPARE_MODULE, "compare", real)
         asyncio.run(view._run())
         assert st.error == "" and st.result is not None
     finally:
         release.set()
+        view.close()
+
+
+def test_state_cancel_keeps_the_previous_result(state, served):
+    """Headless, no timing: a cancel set when scene 2 starts stops the run there; the result
+    shown is still the previous one and the message says so."""
+    st = ComparisonState(FileCatalog([served, EXAMPLES]))
+    st.param.update(experiment=state.experiment, scenes=SCENE_KEYS[:1])
+    assert st.run(), st.error
+    previous, revision = st.result, st.revision
+    st.scenes = list(SCENE_KEYS)
+    cancel, seen = threading.Event(), []
+
+    def report(done, total, text):
+        seen.append((done, total, text))
+        if text.startswith("scene 2/"):
+            cancel.set()
+
+    assert not st.run(cancel=cancel, report=report)
+    assert st.result is previous and st.error == "" and not st.busy
+    assert st.revision == revision + 1  # the page redraws to say so
+    assert st.message.startswith("**Comparison cancelled** before scene 2/2 "
+                                 "d060_U41_mu05_mur005: simulating.")
+    assert "Still shown: the previous result. Compared 1 scene(s)" in st.message
+    assert seen[-1] == (4, 7, "scene 2/2 d060_U41_mu05_mur005: simulating")
+    assert list(st.score_table()["scene"]) == ["d060_U41_mu05"]
+
+
+def test_view_cancel_stops_the_running_comparison_within_a_step(state, served, monkeypatch):
+    """Cancel while scene 2 simulates: the worker stops before scene 2's next step (within
+    one step), the bar showed which scene and step ran, the old result stays shown."""
+    from granmri_app.main import _extension
+
+    _extension()
+    st = ComparisonState(FileCatalog([served, EXAMPLES]))
+    st.param.update(experiment=state.experiment, scenes=SCENE_KEYS[:1])
+    view = ComparisonView(state=st)
+    step_s = 1.0
+    real_simulate = COMPARE_MODULE.simulate_file
+
+    def long_simulate(*args, **kwargs):  # a scene step as long as a large scene's
+        time.sleep(step_s)
+        return real_simulate(*args, **kwargs)
+
+    try:
+        asyncio.run(view._run())
+        previous = st.result
+        assert previous is not None and view.table.object["scene"].tolist() == ["d060_U41_mu05"]
+        monkeypatch.setattr(COMPARE_MODULE, "simulate_file", long_simulate)
+        st.scenes = list(SCENE_KEYS)
+        shown = []
+
+        async def run_and_cancel():
+            task = asyncio.ensure_future(view._run())
+            while "scene 2/2" not in view.progress_text.object:
+                if st.busy:  # the task has started (the bar holds the last run's until then)
+                    shown.append((view.progress.value, view.progress_text.object))
+                await asyncio.sleep(0.05)
+            view._cancel()
+            await task
+
+        asyncio.run(run_and_cancel())
+        assert view._worker.done()  # stopped, not left running in the background
+        with pytest.raises(Cancelled, match="comparison cancelled"):
+            view._worker.result()
+        # within the one step running at the Cancel (its sleep and its simulation)
+        assert view.last_cancel_s is not None and view.last_cancel_s < step_s + 2.0
+        assert st.result is previous and st.error == "" and not st.busy
+        assert view.table.object["scene"].tolist() == ["d060_U41_mu05"]  # still shown
+        # the worker stopped before scene 2's next step: its averaging
+        assert "**Comparison cancelled** before scene 2/2 d060_U41_mu05_mur005: averaging " \
+               f"(stopped {view.last_cancel_s:.1f} s after Cancel)" in view.info.object
+        texts = [t for _, t in shown]
+        assert any(t.startswith("Comparing: scene 1/2 d060_U41_mu05: simulating (step 2 of 7)")
+                   for t in texts), texts
+        assert [v for v, _ in shown if v != -1] == sorted(v for v, _ in shown if v != -1)
+        assert not view.progress.visible and not view.cancel_button.visible
+    finally:
         view.close()
