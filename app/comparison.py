@@ -498,6 +498,10 @@ def residual_element(state: ComparisonState, quantity: str):
         legend_position="top_left", fontscale=0.85, legend_opts=_LEGEND)
 
 
+#: What :class:`ComparisonView` has drawn before its first draw (None is "no result").
+_UNDRAWN = object()
+
+
 def _drop(future) -> None:
     """Done callback of an abandoned comparison: its outcome is not wanted."""
     if not future.cancelled():
@@ -525,7 +529,8 @@ class ComparisonView(pn.viewable.Viewer):
         self.scenes = pn.widgets.MultiSelect.from_param(st.param.scenes, size=6, **wide)
         self.noise = pn.widgets.RadioButtonGroup.from_param(st.param.noise)
         self.seed = pn.widgets.IntInput.from_param(st.param.seed, width=100)
-        self.run_button = pn.widgets.Button(label="Compare", color="primary", width=120)
+        # Compare, Rescan and Cancel fit the 300 px column in one row (with their margins)
+        self.run_button = pn.widgets.Button(label="Compare", color="primary", width=100)
         self.rescan_button = pn.widgets.Button(label="Rescan", width=80)
         self.run_button.on_click(self._run)
         self.cancel_button = pn.widgets.Button(label="Cancel", color="warning", width=80,
@@ -563,6 +568,7 @@ class ComparisonView(pn.viewable.Viewer):
         self._pending = False
         st.param.watch(self._schedule, ["revision"])
         self.param.watch(self._on_quantity, ["quantity"])
+        self._drawn: Any = _UNDRAWN  # the result the table and plots show
         self._on_revision()
 
     def close(self) -> None:
@@ -676,6 +682,11 @@ class ComparisonView(pn.viewable.Viewer):
             " Scenes are ranked by the total χ²/dof of "
             + ", ".join(QUANTITY_LABELS[q][0] for q in qs if st.ranked(q)) + "; "
             "|z| > 3σ counts the voxels disagreeing beyond 3σ." if qs else "")
+        if st.result is self._drawn:
+            # the same result (a cancel, a failed request): its table and plots stay as they
+            # are - rebuilding the five plots took ~10 s in the served page on a busy machine
+            return
+        self._drawn = st.result
         self.table.object = st.score_table()
         for q, pane in self.profile_panes.items():
             pane.object = profile_element(st, q)
