@@ -209,7 +209,7 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
             tin = dataclasses.replace(
                 tin, kappa=_analyse(prep, dataclasses.replace(cfg, model="cumulant",
                                                               v_mode="free")),
-                dwdu=_omega_sensitivity(prep, cfg, res, tin.variance, tin.err))
+                dwdu=_omega_sensitivity(cfg, res, tin.variance))
         flags = res.flags
         s0 = prep.s0.copy()
         if prep.s0_method.startswith("parabola"):
@@ -447,7 +447,7 @@ def _analyse(prep, cfg, prior=None) -> VoxelFit:
         # the translational value is data with its own error, not a prior the p^4 structure of
         # this signal may override (audit: posterior 3.96 against DEM 4.99 +- 0.14): <u^2> is
         # held at it, and its error is propagated into <omega^2> by the decomposition
-        prior_sd[:, 1] = np.where(known, 1e-9 * np.abs(tv) + 1e-16, np.inf)
+        prior_sd[:, 1] = np.where(known, _held_sd(tv), np.inf)
 
     out = VoxelFit.empty(n_vox, n_u, grid, flags, k)
     idx = np.flatnonzero(valid)
@@ -836,20 +836,26 @@ def _decompose(cfg, prep, res: VoxelFit, tin: _Translational, flags, settings) -
     return out
 
 
-def _omega_sensitivity(prep, cfg, res, trans_v, trans_err) -> np.ndarray:
-    """d<omega^2>/d<u^2> per voxel of the Rot fit with <u^2> held, by a forward difference.
+def _held_sd(value):
+    """Prior sd that holds <u^2> at a translational value (data, not a soft prior)."""
+    return 1e-9 * np.abs(value) + 1e-16
+
+
+def _omega_sensitivity(cfg, res, trans_v) -> np.ndarray:
+    """d<omega^2>/d<u^2> per voxel of the Rot fit with <u^2> held, from its covariance.
 
     The Rot shape's p^4 term makes it differ from the second-cumulant -1 / (0.4 R^2) (by
-    ~20 % on homogeneous scenes). Where the difference is not finite or implausible (outside
-    0.2 ... 5 times the second-cumulant value, e.g. the shifted fit chose another window)
-    that value stands in.
+    ~20 % on homogeneous scenes). <u^2> is held by a prior of precision P at mu, so at the
+    minimum d theta / d mu = H^-1 P e_u (implicit function theorem, H the Gauss-Newton
+    Hessian with the prior, whose inverse is the fit's covariance): d<omega^2>/d<u^2> =
+    cov[W, V] P, in the chosen window and at no extra cost. (It replaced a forward-difference
+    refit, which it matches: median ratio 0.9990-1.0000, 5-95 % 0.99-1.02 on the bundled
+    scenes, and which doubled the time of a reference change.) Where it is not finite or
+    implausible (outside 0.2 ... 5 times the second-cumulant value) that value stands in.
     """
     scale = 0.4 * cfg.radius**2
-    with np.errstate(invalid="ignore"):
-        h = np.where(np.isfinite(trans_v), np.maximum(1e-3 * np.abs(trans_v), 1e-13), 0.0)
-    shifted = _analyse(prep, cfg, prior=(trans_v + h, trans_err))
     with np.errstate(invalid="ignore", divide="ignore"):
-        d = (shifted.params[:, 2] - res.params[:, 2]) / h
+        d = res.cov[:, 2, 1] / _held_sd(trans_v) ** 2
         plausible = np.isfinite(d) & (-d * scale > 0.2) & (-d * scale < 5.0)
     return np.where(plausible, d, -1.0 / scale)
 

@@ -17,6 +17,7 @@ from scipy import stats
 
 from ..errors import InputError
 from ..signal import fitting
+from ..signal.cumulants import abs_groups
 
 __all__ = ["CHI2_PVALUE", "BLOCK_ELEMENTS", "WindowFit", "scan_grid", "fit_windows",
            "misfit_pvalue"]
@@ -33,7 +34,10 @@ def scan_grid(p, cfg, k):
     InputError
         If a fixed ``p_max`` window holds fewer than ``k + 1`` p values.
     """
-    absp = np.abs(p)
+    # +p and -p of a grid built in floating point differ in the last bits: one |p| (else the
+    # scan holds the same window twice)
+    values, inverse = abs_groups(p)
+    absp = values[inverse]
     n_u = len(p)
     grid = fitting.window_grid(absp, min(max(cfg.min_points, k + 2), n_u), cfg.max_windows)
     if len(grid) == 0 and n_u >= k + 1:
@@ -113,6 +117,9 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
     n, n_u = y.shape
     n_w = len(grid)
     masks = np.abs(p)[None, :] <= grid[:, None] * (1 + 1e-12)
+    # a fixed window needs only the windows up to it: the plateau test of a window looks at
+    # the smaller ones only, so its flags are the same (the scan beyond is left NaN)
+    n_fit = n_w if fixed_index is None else fixed_index + 1
     par = np.full((n, n_w, 3), np.nan)
     cov = np.full((n, n_w, 3, 3), np.nan)
     chi2 = np.full((n, n_w), np.nan)
@@ -120,31 +127,33 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
     ok = np.zeros((n, n_w), dtype=bool)
     sep = np.zeros((n, n_w), dtype=bool)
     joint = model == "rotation" and cfg.v_mode == "joint" and free[1]
-    block = max(1, BLOCK_ELEMENTS // max(n_w * n_u, 1))
+    block = max(1, BLOCK_ELEMENTS // max(n_fit * n_u, 1))
     for lo in range(0, n, block):
         sl = slice(lo, min(n, lo + block))
         m = sl.stop - lo
 
         def rep(a, sl=sl):
-            return None if a is None else np.repeat(a[sl], n_w, axis=0)
+            return None if a is None else np.repeat(a[sl], n_fit, axis=0)
 
-        wb = (w[sl][:, None, :] * masks[None]).reshape(-1, n_u)
+        wb = (w[sl][:, None, :] * masks[None, :n_fit]).reshape(-1, n_u)
         res = fitting.fit_curves(model, p, rep(y), wb,
                                  radius=rep(radius), free=free, fixed=rep(fixed),
                                  prior_mean=rep(prior_mean), prior_sd=rep(prior_sd),
                                  total=joint, max_iter=80 if joint else 40)
-        par[sl] = res.params.reshape(m, n_w, 3)
-        cov[sl] = res.cov.reshape(m, n_w, 3, 3)
-        chi2[sl] = res.chi2.reshape(m, n_w)
-        dof[sl] = res.dof.reshape(m, n_w)
-        ok[sl] = res.ok.reshape(m, n_w)
-        sep[sl] = (res.ok & res.resolved).reshape(m, n_w)
+        fit = (sl, slice(0, n_fit))
+        par[fit] = res.params.reshape(m, n_fit, 3)
+        cov[fit] = res.cov.reshape(m, n_fit, 3, 3)
+        chi2[fit] = res.chi2.reshape(m, n_fit)
+        dof[fit] = res.dof.reshape(m, n_fit)
+        ok[fit] = res.ok.reshape(m, n_fit)
+        sep[fit] = (res.ok & res.resolved).reshape(m, n_fit)
         if joint:
             # the sum T is determined even where the W iteration creeps along its
             # second-order valley; W is then reported as not separated
-            c_at = res.cov[:, :2, :2].reshape(m, n_w, 2, 2)
-            ok[sl] = (np.all(np.isfinite(par[sl]), axis=-1) & np.all(np.isfinite(c_at), (-2, -1))
-                      & np.isfinite(chi2[sl]) & (dof[sl] >= 0))
+            c_at = res.cov[:, :2, :2].reshape(m, n_fit, 2, 2)
+            ok[fit] = (np.all(np.isfinite(par[fit]), axis=-1)
+                       & np.all(np.isfinite(c_at), (-2, -1))
+                       & np.isfinite(chi2[fit]) & (dof[fit] >= 0))
     scale = (0.4 * radius**2)[:, None]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if joint:   # (a, T, W) -> (a, V, W), V = T - (2/5) R^2 W

@@ -431,3 +431,25 @@ def test_isotropic_rot_on_anisotropic_rotation_carries_its_model_error():
     assert abs(np.mean(z)) < 2.0 and np.std(z) < 2.0
     assert np.mean(prof.flagged("shape_mismatch")) > 0.2
     assert "isotropic exact Rot checked" in prof.settings["decomposition"]
+
+
+@pytest.mark.parametrize("model", ["gaussian", "rotation"])
+def test_fixed_window_is_the_automatic_scan_at_that_window(model):
+    """A fixed window fits only the windows up to it (the plateau test of a window looks at
+    the smaller ones only): value, error and the beyond-plateau flag are the automatic scan's
+    at that window; the scan beyond it is not computed (NaN)."""
+    var = np.linspace(5e-6, 4e-5, 40)
+    sig = make(P64, 0.01, var, sigma=1.0, radius=R, w=np.linspace(300.0, 1500.0, 40), rng=3,
+               attrs={"particle_radius_m": R})
+    auto = process(sig, model=model)
+    j = 6
+    p_max = float(auto.scan_p_max[j])
+    fixed = process(sig, model=model, p_max=p_max)
+    np.testing.assert_allclose(fixed.variance, auto.scan_variance[:, j], rtol=1e-12)
+    np.testing.assert_allclose(fixed.scan_variance[:, : j + 1], auto.scan_variance[:, : j + 1],
+                               rtol=1e-12)
+    assert np.all(np.isnan(fixed.scan_variance[:, j + 1:]))
+    plateau = np.searchsorted(auto.scan_p_max, auto.p_max)
+    beyond = np.array(["beyond_plateau" in f for f in fixed.flag])
+    ok = np.isfinite(fixed.variance)
+    np.testing.assert_array_equal(beyond[ok], (plateau < j)[ok])
