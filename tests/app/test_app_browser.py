@@ -102,10 +102,25 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
+def serve_threaded(app):
+    """Serve ``app`` (a session factory) on a free local port: (url, server to stop)."""
+    import panel as pn
+
+    port = free_port()
+    server = pn.serve({"/": app}, port=port, address="127.0.0.1", show=False, threaded=True,
+                      allow_websocket_origin=[f"127.0.0.1:{port}"])
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline:  # the thread binds asynchronously
+        with socket.socket() as sock:
+            if sock.connect_ex(("127.0.0.1", port)) == 0:
+                break
+        time.sleep(0.1)
+    return f"http://127.0.0.1:{port}/", server
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
     """Data folder and a running server (stopped at teardown)."""
-    import panel as pn
 
     from granmri_app.main import create_app
 
@@ -125,16 +140,8 @@ def served(tmp_path_factory):
 
     shutil.copytree(REPO / "example_experiments" / "d060_U41_mu05" / "paravision_scan",
                     data / "d060" / "paravision_scan")  # a scan folder in the picker
-    port = free_port()
-    server = pn.serve({"/": lambda: create_app([data])}, port=port, address="127.0.0.1",
-                      show=False, threaded=True, allow_websocket_origin=[f"127.0.0.1:{port}"])
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:  # the thread binds asynchronously
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.1)
-    yield {"url": f"http://127.0.0.1:{port}/", "data": data, "signal": sig}
+    url, server = serve_threaded(lambda: create_app([data]))
+    yield {"url": url, "data": data, "signal": sig}
     server.stop()
 
 

@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import importlib
 import os
-import socket
 import time
 
 import pytest
 from conftest import EXAMPLES
-from test_app_browser import CHROMIUM, CHROMIUM_ARGS, TIMEOUT_S, free_port
+from test_app_browser import CHROMIUM, CHROMIUM_ARGS, TIMEOUT_S, serve_threaded
 
 from granmri_core.errors import Cancelled
 
@@ -33,7 +32,6 @@ STEP_S = 3.0
 @pytest.fixture(scope="module")
 def served():
     """A running server of the bundled examples; ``dashboards`` collects its sessions."""
-    import panel as pn
 
     from granmri_app.main import create_app
 
@@ -49,16 +47,8 @@ def served():
         dashboards.append(dash)
         return dash
 
-    port = free_port()
-    server = pn.serve({"/": session}, port=port, address="127.0.0.1", show=False,
-                      threaded=True, allow_websocket_origin=[f"127.0.0.1:{port}"])
-    deadline = time.monotonic() + TIMEOUT_S
-    while time.monotonic() < deadline:  # the thread binds asynchronously
-        with socket.socket() as sock:
-            if sock.connect_ex(("127.0.0.1", port)) == 0:
-                break
-        time.sleep(0.1)
-    yield {"url": f"http://127.0.0.1:{port}/", "dashboards": dashboards}
+    url, server = serve_threaded(session)
+    yield {"url": url, "dashboards": dashboards}
     server.stop()
 
 
