@@ -280,7 +280,9 @@ _RECORD = """
     }, true);
   }
   const mark = () => { window.__start = performance.now(); };
-  document.addEventListener("keydown", (e) => { if (e.key === "Enter") mark(); }, true);
+  document.addEventListener("keydown", (e) => {
+    if (e.key === "Enter" || e.key === "ArrowRight") mark();
+  }, true);
   document.addEventListener("pointerup", mark, true);
   return 0;
 }
@@ -375,14 +377,15 @@ def browser_latency(browser, url: str, n: int = 5, quiet_s: float = 1.5,
                     timeout_s: float = 180.0) -> dict[str, list[float]]:
     """Window and model changes on the first page in ``browser`` (playwright), ms each.
 
-    Returns ``{"window": [...], "model": [...]}``: from the Enter in the p_max box or the
-    click on a model button to the last data-source update the page received (no further
-    one for ``quiet_s``). Each window is one not fitted before (the fit is computed).
+    Returns ``{"window": [...], "model": [...], "voxel": [...]}``: from the Enter in the
+    p_max box, the click on a model button or the arrow key on the voxel slider (the next
+    voxel) to the last data-source update the page received (no further one for
+    ``quiet_s``). Each window is one not fitted before (the fit is computed).
     """
     ctx = browser.new_context(viewport={"width": 1600, "height": 1000})
     pg = ctx.new_page()
     pg.set_default_timeout(timeout_s * 1000)
-    out: dict[str, list[float]] = {"window": [], "model": []}
+    out: dict[str, list[float]] = {"window": [], "model": [], "voxel": []}
     try:
         pg.goto(url)
         pg.wait_for_function("window.Bokeh !== undefined && Bokeh.documents.length > 0")
@@ -415,6 +418,14 @@ def browser_latency(browser, url: str, n: int = 5, quiet_s: float = 1.5,
             ms = measure()
             if i:
                 out["model"].append(ms)
+        handle = pg.locator(".bk-input-group", has=pg.locator(
+            ".bk-slider-title", has_text="Voxel")).locator(".noUi-handle")
+        for i in range(n + 1):
+            handle.focus()
+            handle.press("ArrowRight")
+            ms = measure()
+            if i:
+                out["voxel"].append(ms)
     finally:
         ctx.close()
     return out
@@ -441,9 +452,10 @@ def _browser_rows(n: int) -> list[tuple]:
                     server.stop()
                 for what, samples in got.items():
                     med = statistics.median(samples)
+                    target = VOXEL_TARGET_S if what == "voxel" else BROWSER_TARGET_S
                     rows.append((f"{what} change — {label}", fmt(med), fmt(min(samples)),
-                                 fmt(max(samples)), "yes" if med <= 1e3 * BROWSER_TARGET_S
-                                 else "no"))
+                                 fmt(max(samples)), f"yes (≤ {1e3 * target:.0f})"
+                                 if med <= 1e3 * target else f"no (> {1e3 * target:.0f})"))
         finally:
             browser.close()
     return rows
@@ -498,7 +510,7 @@ def run(quick: bool = False) -> str:
         voxel_rows, align="lrrrrl")
     browser_table = markdown_table(
         ["first page (d060 scene, 5 data sets), chromium", "median (ms)", "best (ms)",
-         "worst (ms)", "≤ 300 ms"], browser_rows, align="lrrrl") if browser_rows \
+         "worst (ms)", "target (ms)"], browser_rows, align="lrrrl") if browser_rows \
         else "(no /usr/bin/chromium or playwright: not measured)"
     print(table)
     print(voxel_table)
