@@ -412,12 +412,13 @@ def _chord_sum_direct(base, phase, chord, svals):
     return e.sum(axis=-1)
 
 
-def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
-    """Segment beyond n.r = d (0 <= d < 1, unit ball) in every voxel piece: (n, k, n_mag).
+def _segment_terms(b_q, k_n, k_t, d, n_nodes):
+    """Node values of segment terms: base, phase, chord (n, M, T), Y, and the phase shift.
 
-    b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
+    The segment beyond n.r = d (0 <= d < 1, unit ball); b_q, k_n, k_t: b R along e_q, along
+    n and along the face line (unit amplitude). The shift (n,) multiplies the amplitude in
+    the phasor applied after the psi integral (phases are taken about the segment's middle).
     """
-    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
     theta = theta_d[:, :, None] * tau  # (n, M, T)
@@ -427,15 +428,11 @@ def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
     # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
     base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
     phase = b_q[:, None, None] * eta[:, :, None] + k_n[:, None, None] * x
-    values = _chord_sum(base, phase, k_t[:, None, None] * c, svals)
-    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
-    out *= np.exp(1j * (k_n * x_c)[:, None, None] * mags)
-    return out
+    return base, phase, k_t[:, None, None] * c, y_half, k_n * x_c
 
 
-def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
-    """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
-    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
+def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
+    """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
@@ -451,10 +448,46 @@ def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
     base = height * top * (span * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
     phase = (b_q[:, None, None] * eta[:, :, None] + k_a[:, None, None] * a
              + k_c[:, None, None] * (mid - c_c[:, None, None]))
-    values = _chord_sum(base, phase, 0.5 * k_c[:, None, None] * height, svals)
+    return base, phase, 0.5 * k_c[:, None, None] * height, y_half, k_a * a_c + k_c * c_c
+
+
+def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
+    """Voxel pieces (n, k, n_mag) of terms given by their node values (``*_terms``).
+
+    The chord sums run in row blocks whose work arrays stay in cache (:data:`_CHORD_BLOCK`);
+    geometry, psi weights and the amplitude fold are done for all the terms at once.
+    """
+    base, phase, chord, y_half, shift = terms
+    svals, fold = _amplitudes(mags, n_sigma)
+    n, m, t = base.shape
+    values = np.empty((svals.size, n, m), dtype=np.complex128)
+    step = max(16, _CHORD_BLOCK // (m * t * svals.size))
+    for lo in range(0, n, step):
+        sl = slice(lo, lo + step)
+        values[:, sl] = _chord_sum(base[sl], phase[sl], chord[sl], svals)
     out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
-    out *= np.exp(1j * (k_a * a_c + k_c * c_c)[:, None, None] * mags)
+    out *= np.exp(1j * shift[:, None, None] * mags)
     return out
+
+
+# Complex node values (2T x rows x M x amplitudes) of one block of chord sums: the phasor
+# work arrays (2T, rows M) then stay in cache.
+_CHORD_BLOCK = 150_000
+
+
+def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
+    """Segment beyond n.r = d (0 <= d < 1, unit ball) in every voxel piece: (n, k, n_mag).
+
+    b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
+    """
+    return _terms_pieces(_segment_terms(b_q, k_n, k_t, d, n_nodes), t_edges, mags, n_nodes,
+                         n_nodes if n_sigma is None else n_sigma)
+
+
+def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
+    """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
+    return _terms_pieces(_corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes), t_edges, mags,
+                         n_nodes, n_nodes if n_sigma is None else n_sigma)
 
 
 def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
@@ -476,7 +509,7 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         Amplitude magnitudes multiplying b.
     n_nodes : int, optional
         Even Gauss-Legendre node count in psi and amplitude for every term; default
-        per term from its own phase bandwidth (:func:`term_nodes`).
+        per term from its own phase bandwidth (:func:`_node_counts`).
     tol : float
         Target of the automatic node counts (absolute, units of one sphere).
 
@@ -484,66 +517,72 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     -------
     ndarray, complex, shape (n, k, n_mag)
         Add to ``full`` for the pieces of ball ∩ slab ∩ bar.
+
+    Notes
+    -----
+    Terms (segments and corners of all the spheres) are grouped by their node counts; each
+    group is one vectorised evaluation (no loop over spheres or faces), with only the chord
+    sums in cache-sized row blocks.
     """
     n = faces.shape[1]
     full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = _requests(faces)
     out = full_coef[:, None, None] * full
-    # every term's pieces, scattered onto the spheres once at the end
-    t_rows, t_coef, t_vals = [], [], []
     s_max = float(np.max(mags)) if mags.size else 0.0
     # (k_n, k_t) of each face: normals +x, -x, +z, -z; the tangent is the other axis
     k_norm = np.stack([b_x, -b_x, b_z, -b_z])
     k_tan = np.stack([b_z, b_z, b_x, b_x])
-    if s_rows.size:
-        r, f = s_rows.astype(np.int64), s_f.astype(np.int64)
-        kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
-        y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
-        reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
-        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            t_vals.append(_segment(b_q[r[i]], kn[i], kt[i], s_d[i], t_edges[r[i]], mags, m_psi,
-                                   m_sig))
-            t_rows.append(s_rows[i])
-            t_coef.append(s_coef[i])
+    r = s_rows.astype(np.int64)
+    f = s_f.astype(np.int64)
+    kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
+    y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
+    s_reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
     c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
-    if c_rows.size:
-        r = c_rows.astype(np.int64)
-        f, g = c_f.astype(np.int64), c_g.astype(np.int64)
-        ka, kc = c_sf * k_norm[f, r], c_sg * k_norm[g, r]
-        y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
-        reach = (np.abs(b_q[r]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
-                 + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
-        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            t_vals.append(_corner(b_q[r[i]], ka[i], kc[i], c_a[i], c_c[i], t_edges[r[i]], mags,
-                                  m_psi, m_sig))
-            t_rows.append(c_rows[i])
-            t_coef.append(c_coef[i])
+    rc = c_rows.astype(np.int64)
+    fc, gc = c_f.astype(np.int64), c_g.astype(np.int64)
+    ka, kc = c_sf * k_norm[fc, rc], c_sg * k_norm[gc, rc]
+    y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
+    c_reach = (np.abs(b_q[rc]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
+               + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
+    s_psi, s_sig = _node_counts(s_reach * s_max, n_nodes, tol)
+    c_psi, c_sig = _node_counts(c_reach * s_max, n_nodes, tol)
+    s_key, c_key = s_psi * 10000 + s_sig, c_psi * 10000 + c_sig
+    # every term's pieces, scattered onto the spheres once at the end
+    t_rows, t_coef, t_vals = [], [], []
+    for key in np.unique(np.concatenate([s_key, c_key])):
+        m_p, m_s = int(key // 10000), int(key % 10000)
+        i = np.flatnonzero(s_key == key)
+        j = np.flatnonzero(c_key == key)
+        parts = []
+        if i.size:
+            parts.append(_segment_terms(b_q[r[i]], kn[i], kt[i], s_d[i], m_p))
+        if j.size:
+            parts.append(_corner_terms(b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j], m_p))
+        terms = parts[0] if len(parts) == 1 else [np.concatenate(x) for x in zip(*parts,
+                                                                               strict=True)]
+        rows = np.concatenate([r[i], rc[j]])
+        t_vals.append(_terms_pieces(terms, t_edges[rows], mags, m_p, m_s))
+        t_rows.append(rows)
+        t_coef.append(np.concatenate([s_coef[i], c_coef[j]]))
     if t_vals:
         out += _scatter(n, np.concatenate(t_rows), np.concatenate(t_coef),
                         np.concatenate(t_vals))
     return out
 
 
-def _batches(reach: np.ndarray, n_nodes, tol: float):
-    """Group terms by (psi nodes, amplitude nodes): yields (indices, m_psi, m_sigma).
+def _node_counts(reach: np.ndarray, n_nodes, tol: float):
+    """Psi and amplitude node counts of each term: (m_psi, m_sigma), int arrays.
 
     Amplitude nodes follow the term's phase bandwidth ``reach`` (|b.(r - r_c)| over the
     term's region, times the largest amplitude); psi nodes also resolve the slice
     geometry (at least :data:`_GEOMETRY_NODES`).
     """
     if n_nodes is not None:
-        yield np.arange(reach.size), int(n_nodes), int(n_nodes)
-        return
+        full = np.full(reach.size, int(n_nodes), dtype=np.int64)
+        return full, full
     need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
-    m_sig = face_nodes(np.maximum(need, 8))
-    m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES))
-    key = m_psi * 10000 + m_sig
-    for k in np.unique(key):
-        idx = np.nonzero(key == k)[0]
-        m_p, m_s = int(k // 10000), int(k % 10000)
-        # batches of ~100-200 kB per work array: the (2T, n M) phasors stay in cache
-        step = max(16, 150000 // (m_p * m_s * max(4, m_p // 4 + 2)))
-        for start in range(0, idx.size, step):
-            yield idx[start:start + step], m_p, m_s
+    m_sig = face_nodes(np.maximum(need, 8)).astype(np.int64)
+    m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES)).astype(np.int64)
+    return m_psi, m_sig
 
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
