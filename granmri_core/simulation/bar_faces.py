@@ -197,32 +197,61 @@ def _corner_geometry(d_a, d_c, n_nodes):
 
 
 # --------------------------------------------------------------------------- volumes
-def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int = 32
-                           ) -> np.ndarray:
+def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int = 32, *,
+                           requests=None) -> np.ndarray:
     """Volume fraction to add to each slab piece for the part inside the bar: (n, k).
 
     Closed-form slice areas (circular segments and corners) integrated over psi;
     32 nodes give ~2e-10 (worst of 2000 random spheres against 256 nodes).
+    ``requests``: ``_requests(faces)`` if already at hand (shared with
+    :func:`face_correction`).
     """
     n, k1 = t_edges.shape
-    full, (s_rows, _, _, s_d, s_coef), cor = _requests(faces)
-    out = np.zeros((n, k1 - 1))
+    full, (s_rows, _, _, s_d, s_coef), cor = _requests(faces) if requests is None else requests
+    c_rows, _, _, _, _, c_a, c_c, c_coef = cor
+    rows, coef, pieces = [], [], []
     if s_rows.size:
         y_half, _, _, rho2, yc, theta_d = _segment_geometry(s_d, n_nodes)
         area = rho2 * theta_d - s_d[:, None] * yc  # circular segment
         vals = area * yc * (0.5 * math.pi * _NORM)
-        w = _psi_weights(y_half, t_edges[s_rows.astype(np.int64)], n_nodes)
-        out += _scatter(n, s_rows, s_coef, np.einsum("nkm,nm->nk", w, vals))
-    c_rows, _, _, _, _, c_a, c_c, c_coef = cor
+        pieces.append(_psi_integrals(y_half, t_edges[s_rows.astype(np.int64)], n_nodes, vals))
+        rows.append(s_rows)
+        coef.append(s_coef)
     if c_rows.size:
         y_half, _, rho, rho2, yc, lo, hi = _corner_geometry(c_a, c_c, n_nodes)
         area = (rho2 * (0.5 * (hi - lo) - 0.25 * (np.sin(2 * hi) - np.sin(2 * lo)))
                 - c_c[:, None] * rho * (np.cos(lo) - np.cos(hi)))
         vals = area * yc * (0.5 * math.pi * _NORM)
-        w = _psi_weights(y_half, t_edges[c_rows.astype(np.int64)], n_nodes)
-        out += _scatter(n, c_rows, c_coef, np.einsum("nkm,nm->nk", w, vals))
-    frac_full = _full_fraction(t_edges)
-    return out + full[:, None] * frac_full
+        pieces.append(_psi_integrals(y_half, t_edges[c_rows.astype(np.int64)], n_nodes, vals))
+        rows.append(c_rows)
+        coef.append(c_coef)
+    out = full[:, None] * _full_fraction(t_edges)
+    if pieces:
+        out += _scatter(n, np.concatenate(rows), np.concatenate(coef), np.concatenate(pieces))
+    return out
+
+
+def _psi_integrals(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int, vals: np.ndarray
+                   ) -> np.ndarray:
+    """sum_m dq[:, :, m] vals[:, m] with dq = :func:`_psi_weights`, contracted first: (n, k).
+
+    The interpolant's integral from -1 to each limit is L(limit) . (g vals), with the
+    Legendre coefficients g vals of each term computed once (no (n, k + 1, M) weights).
+    """
+    n, k1 = t_edges.shape
+    _, weights, g, _ = _rule(n_nodes)
+    safe = np.where(y_half > 0, y_half, 1.0)[:, None]
+    lim = np.where(y_half[:, None] > 0, np.clip(t_edges / safe, -1.0, 1.0), 0.0)
+    cum = np.zeros((n, k1))
+    top = lim >= 1.0
+    cum[top] = np.broadcast_to(np.einsum("nm,m->n", vals, weights)[:, None], (n, k1))[top]
+    ri, ci = np.nonzero(np.abs(lim) < 1.0)
+    if ri.size:
+        coef = _matmul_rows(vals, g.T)  # (n, M): Legendre coefficients of the interpolant
+        s_lim = np.arcsin(lim[ri, ci]) * (2.0 / math.pi)
+        leg = _legendre_integrals(s_lim, n_nodes)  # (M, P)
+        cum[ri, ci] = np.einsum("jp,pj->p", leg, coef[ri])
+    return cum[:, 1:] - cum[:, :-1]
 
 
 def _full_fraction(t_edges: np.ndarray) -> np.ndarray:
@@ -466,7 +495,11 @@ def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
         sl = slice(lo, lo + step)
         values[:, sl] = _chord_sum(base[sl], phase[sl], chord[sl], svals)
     out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
-    out *= np.exp(1j * shift[:, None, None] * mags)
+    arg = np.multiply.outer(shift, mags)  # exp(i arg) by cos and sin: cheaper than complex exp
+    rot = np.empty(arg.shape, dtype=np.complex128)
+    np.cos(arg, out=rot.real)
+    np.sin(arg, out=rot.imag)
+    out *= rot[:, None, :]
     return out
 
 
@@ -491,7 +524,7 @@ def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
 
 
 def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
-                    tol: float = 1e-8) -> np.ndarray:
+                    tol: float = 1e-8, *, requests=None) -> np.ndarray:
     """Correction turning full-slice voxel pieces into pieces inside the bar.
 
     Parameters
@@ -512,6 +545,8 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         per term from its own phase bandwidth (:func:`_node_counts`).
     tol : float
         Target of the automatic node counts (absolute, units of one sphere).
+    requests : tuple, optional
+        ``_requests(faces)`` if already at hand (shared with :func:`face_volume_correction`).
 
     Returns
     -------
@@ -525,7 +560,8 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     sums in cache-sized row blocks.
     """
     n = faces.shape[1]
-    full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = _requests(faces)
+    full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = (_requests(faces) if requests is None
+                                                          else requests)
     out = full_coef[:, None, None] * full
     s_max = float(np.max(mags)) if mags.size else 0.0
     # (k_n, k_t) of each face: normals +x, -x, +z, -z; the tangent is the other axis

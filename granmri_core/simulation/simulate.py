@@ -80,7 +80,7 @@ from ..geometry.roi import (
     voxel_overlaps,
 )
 from ..signal.models import GAMMA_PROTON
-from .bar_faces import face_correction, face_volume_correction
+from .bar_faces import _requests, face_correction, face_volume_correction
 from .rotation import OMEGA_MODELS, RotationPlan, _rotation_moment, _satellite_rotation
 from .satellites import satellite_chunk, uniform_ball
 from .sequence import Sequence
@@ -734,8 +734,12 @@ def _bar_fraction(end: np.ndarray, radius: np.ndarray, roi: ROI) -> np.ndarray:
 
 
 def _faces(b_end: np.ndarray, radius: np.ndarray, t_edges: np.ndarray, full: np.ndarray,
-           dist: np.ndarray, cut: np.ndarray, ctx: _Context, end: np.ndarray) -> None:
-    """Restrict the pieces ``full`` (n, k, n_mag) of rows ``cut`` to the bar, in place."""
+           dist: np.ndarray, cut: np.ndarray, ctx: _Context, end: np.ndarray,
+           requests=None) -> None:
+    """Restrict the pieces ``full`` (n, k, n_mag) of rows ``cut`` to the bar, in place.
+
+    ``requests``: the face terms of those rows (``bar_faces._requests``), computed once per chunk.
+    """
     r = np.nonzero(cut)[0]
     if ctx.faces == "volume":  # approximation: weight by the volume fraction inside
         full[r] *= _bar_fraction(end[:, r], radius[r], ctx.roi)[:, None, None]
@@ -743,7 +747,7 @@ def _faces(b_end: np.ndarray, radius: np.ndarray, t_edges: np.ndarray, full: np.
     bq = (_E_Q[ctx.roi.kind] @ b_end[:, r]) * radius[r]
     full[r] += face_correction(bq, b_end[0, r] * radius[r], b_end[2, r] * radius[r], dist[:, r],
                                t_edges[r], full[r], ctx.mags, ctx.quad_nodes,
-                               max(ctx.quad_tol, _FACE_TOL))
+                               max(ctx.quad_tol, _FACE_TOL), requests=requests)
 
 
 def _piece_limits(q_c: np.ndarray, radius: np.ndarray, first: np.ndarray, k: int,
@@ -825,9 +829,11 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
     if cut is not None and not cut.any():
         cut = None
     vol = frac
+    requests = None  # the face terms of the cut rows, shared by volumes and signals
     if cut is not None and ctx.faces == "exact":  # exact volumes inside the bar
+        requests = _requests(dist[:, cut])
         vol = frac.copy()
-        vol[cut] += face_volume_correction(dist[:, cut], t_edges[cut])
+        vol[cut] += face_volume_correction(dist[:, cut], t_edges[cut], requests=requests)
         np.maximum(vol, 0.0, out=vol)  # empty pieces: rounding below zero
     elif cut is not None:
         vol = frac * _bar_fraction(data.end, radius, roi)[:, None]
@@ -846,7 +852,7 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
             b_t[0] = GAMMA_PROTON * m0
             ball_t = _ball_pieces(b_t, radius, t_edges, frac, ctx, e_q)
             if cut is not None:
-                _faces(b_t, radius, t_edges, ball_t, dist, cut, ctx, data.end)
+                _faces(b_t, radius, t_edges, ball_t, dist, cut, ctx, data.end, requests)
             np.multiply(ball_t, ph_move, out=out)
     if ctx.rotates:
         if ctx.discrete:
@@ -856,7 +862,7 @@ def _exact_chunk(data: _Chunk, group: _Group, ctx: _Context, acc: np.ndarray, s0
             b_end = _rotation_moment(data.omega, group.plan, ctx.omega_model)
         ball = _ball_pieces(b_end, radius, t_edges, frac, ctx, e_q)
         if cut is not None:
-            _faces(b_end, radius, t_edges, ball, dist, cut, ctx, data.end)
+            _faces(b_end, radius, t_edges, ball, dist, cut, ctx, data.end, requests)
         if "rotation" in slot:
             out = values[:, :, slot["rotation"]]
             if m0 != 0.0:  # centre frozen at its binning position
