@@ -367,14 +367,18 @@ def _chord_sum_split(base, phase, chord, svals):
     one cos/sin evaluation per node and amplitude. s = 0 is the plain sum of ``base``.
     """
     n, m, t = base.shape
+    # tau-first (T, n, M) views: no transposes when the terms are laid out so (``*_terms``)
+    base_t, phase_t, chord_t = (np.moveaxis(a, -1, 0) for a in (base, phase, chord))
+    z = np.empty((2 * t, n, m))
+    weight = np.empty((2 * t, n, m))
+    np.add(phase_t, chord_t, out=z[:t])
+    np.subtract(phase_t, chord_t, out=z[t:])
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(chord != 0.0, (0.5 * base) / chord, 0.0)
-    z = np.empty((2 * t, n * m))
-    weight = np.empty((2 * t, n * m))
-    z[:t] = (phase + chord).reshape(n * m, t).T
-    z[t:] = (phase - chord).reshape(n * m, t).T
-    weight[:t] = g.reshape(n * m, t).T
+        np.divide(0.5 * base_t, chord_t, out=weight[:t])
+    weight[:t][chord_t == 0.0] = 0.0
     np.negative(weight[:t], out=weight[t:])
+    z = z.reshape(2 * t, n * m)
+    weight = weight.reshape(2 * t, n * m)
     out = np.empty((svals.size, n * m), dtype=np.complex128)
     arithmetic = _is_arithmetic(svals)
     e = np.empty(z.shape, dtype=np.complex128)
@@ -399,7 +403,7 @@ def _chord_sum_split(base, phase, chord, svals):
     zero = svals == 0.0
     out *= (-1j / np.where(zero, 1.0, svals))[:, None]
     if zero.any():
-        out[zero] = base.sum(axis=-1).reshape(n * m)
+        out[zero] = np.ascontiguousarray(base).sum(axis=-1).reshape(n * m)
     return out.reshape(svals.size, n, m)
 
 
@@ -411,9 +415,9 @@ _SINC_SERIES = tuple((-1.0) ** p / math.factorial(2 * p + 1) for p in range(8))
 def _chord_sum_series(base, phase, chord, svals):
     """:func:`_chord_sum` for equispaced amplitudes and chord phases s |chord| <= 0.5."""
     n, m, t = base.shape
-    z = phase.reshape(n * m, t).T
-    w = base.reshape(n * m, t).T
-    k2 = (chord * chord).reshape(n * m, t).T
+    z = np.moveaxis(phase, -1, 0).reshape(t, n * m)
+    w = np.moveaxis(base, -1, 0).reshape(t, n * m)
+    k2 = np.moveaxis(chord * chord, -1, 0).reshape(t, n * m)
     e = np.exp((1j * svals[0]) * z)
     ratio = np.exp((1j * (svals[1] - svals[0])) * z) if svals.size > 1 else e
     out = np.empty((svals.size, n * m), dtype=np.complex128)
@@ -432,6 +436,7 @@ def _chord_sum_series(base, phase, chord, svals):
 
 def _chord_sum_direct(base, phase, chord, svals):
     """:func:`_chord_sum` by products of phasors and sincs (any amplitudes, any chord)."""
+    base, phase, chord = (np.ascontiguousarray(a) for a in (base, phase, chord))
     e = phasors(phase, svals, mags_first=True)  # (S, n, M, T)
     arg = svals[:, None, None, None] * chord
     sinc = np.divide(phasors(chord, svals, mags_first=True).imag, arg, out=np.ones_like(arg),
@@ -442,42 +447,46 @@ def _chord_sum_direct(base, phase, chord, svals):
 
 
 def _segment_terms(b_q, k_n, k_t, d, n_nodes):
-    """Node values of segment terms: base, phase, chord (n, M, T), Y, and the phase shift.
+    """Node values of segment terms: base, phase, chord (T, n, M), Y, and the phase shift.
 
     The segment beyond n.r = d (0 <= d < 1, unit ball); b_q, k_n, k_t: b R along e_q, along
-    n and along the face line (unit amplitude). The shift (n,) multiplies the amplitude in
-    the phasor applied after the psi integral (phases are taken about the segment's middle).
+    n and along the face line (unit amplitude). The node values are laid out tau-first, as
+    the chord sums use them (:func:`_chord_sum_split`); the shift (n,) multiplies the
+    amplitude in the phasor applied after the psi integral (phases are taken about the
+    segment's middle).
     """
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
-    theta = theta_d[:, :, None] * tau  # (n, M, T)
+    theta = theta_d[None] * tau  # (T, n, M)
     x_c = 0.5 * (1.0 + d)  # phases about the segment's middle: smaller amplitude bandwidth
-    x = rho[:, :, None] * np.cos(theta) - x_c[:, None, None]
-    c = rho[:, :, None] * np.sin(theta)  # chord half-length
+    x = rho[None] * np.cos(theta) - x_c[None, :, None]
+    c = rho[None] * np.sin(theta)  # chord half-length
     # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
-    base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
-    phase = b_q[:, None, None] * eta[:, :, None] + k_n[:, None, None] * x
-    return base, phase, k_t[:, None, None] * c, y_half, k_n * x_c
+    base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[None] * w_tau
+    phase = b_q[None, :, None] * eta[None] + k_n[None, :, None] * x
+    return base, phase, k_t[None, :, None] * c, y_half, k_n * x_c
 
 
 def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
     """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
-    theta = th_lo[:, :, None] + span[:, :, None] * tau
+    theta = th_lo[None] + span[None] * tau  # (T, n, M)
     # phases about the middle of the corner's bounding box
     a_c = 0.5 * (d_a + np.sqrt(np.maximum(1.0 - d_c * d_c, 0.0)))
     c_c = 0.5 * (d_c + np.sqrt(np.maximum(1.0 - d_a * d_a, 0.0)))
-    a = rho[:, :, None] * np.cos(theta) - a_c[:, None, None]
-    top = rho[:, :, None] * np.sin(theta)
-    height = np.maximum(top - d_c[:, None, None], 0.0)  # c from d_c to the circle
-    mid = 0.5 * (top + d_c[:, None, None])
+    a = rho[None] * np.cos(theta) - a_c[None, :, None]
+    top = rho[None] * np.sin(theta)
+    height = np.maximum(top - d_c[None, :, None], 0.0)  # c from d_c to the circle
+    mid = 0.5 * (top + d_c[None, :, None])
     # height * (rho sin theta dtheta) * span w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
-    base = height * top * (span * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
-    phase = (b_q[:, None, None] * eta[:, :, None] + k_a[:, None, None] * a
-             + k_c[:, None, None] * (mid - c_c[:, None, None]))
-    return base, phase, 0.5 * k_c[:, None, None] * height, y_half, k_a * a_c + k_c * c_c
+    base = height * top * (span * yc * (0.5 * math.pi * _NORM))[None] * w_tau
+    phase = (b_q[None, :, None] * eta[None] + k_a[None, :, None] * a
+             + k_c[None, :, None] * (mid - c_c[None, :, None]))
+    return base, phase, 0.5 * k_c[None, :, None] * height, y_half, k_a * a_c + k_c * c_c
 
 
 def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
@@ -486,7 +495,8 @@ def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
     The chord sums run in row blocks whose work arrays stay in cache (:data:`_CHORD_BLOCK`);
     geometry, psi weights and the amplitude fold are done for all the terms at once.
     """
-    base, phase, chord, y_half, shift = terms
+    base, phase, chord = (np.moveaxis(a, 0, -1) for a in terms[:3])  # (n, M, T) views
+    y_half, shift = terms[3:]
     svals, fold = _amplitudes(mags, n_sigma)
     n, m, t = base.shape
     values = np.empty((svals.size, n, m), dtype=np.complex128)
@@ -593,8 +603,8 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
             parts.append(_segment_terms(b_q[r[i]], kn[i], kt[i], s_d[i], m_p))
         if j.size:
             parts.append(_corner_terms(b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j], m_p))
-        terms = parts[0] if len(parts) == 1 else [np.concatenate(x) for x in zip(*parts,
-                                                                               strict=True)]
+        terms = parts[0] if len(parts) == 1 else [
+            np.concatenate(x, axis=1 if x[0].ndim == 3 else 0) for x in zip(*parts, strict=True)]
         rows = np.concatenate([r[i], rc[j]])
         t_vals.append(_terms_pieces(terms, t_edges[rows], mags, m_p, m_s))
         t_rows.append(rows)
