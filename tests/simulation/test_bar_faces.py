@@ -2,7 +2,8 @@
 against quasi-Monte-Carlo and satellites is tested in test_simulate.py).
 
 Independent truth: the chord sum's definition, sum_tau base exp(i s phase) sinc(s chord),
-evaluated term by term with numpy's exp and sinc.
+evaluated term by term with numpy's exp and sinc; each sphere's face terms evaluated alone
+(no grouping with other spheres' terms); the psi cumulative weights of the pieces.
 """
 
 from __future__ import annotations
@@ -34,3 +35,51 @@ def test_chord_sum_matches_its_definition(svals):
     got = bar_faces._chord_sum(base, phase, chord, svals)
     want = _definition(base, phase, chord, svals)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-11 * t)
+
+
+def _random_cut_spheres(n, seed):
+    """Spheres cut by one to four bar faces, with b R spread over the node-count groups."""
+    rng = np.random.default_rng(seed)
+    faces = rng.uniform(-0.9, 0.95, (4, n))
+    faces[:, rng.random(n) < 0.3] = 4.0  # some faces far away: single segments, no corners
+    faces[rng.integers(0, 4, n), np.arange(n)] = rng.uniform(-0.9, 0.95, n)
+    scale = rng.choice([0.05, 0.5, 2.0, 6.0], n)
+    b = rng.normal(0.0, 1.0, (3, n)) * scale
+    edges = np.sort(np.c_[-np.ones(n), rng.uniform(-1, 1, (n, 3)), np.ones(n)], axis=1)
+    return b, faces, edges
+
+
+def test_face_terms_grouped_across_spheres_equal_each_sphere_alone(monkeypatch):
+    # every sphere's terms evaluated with all the others (grouped by node counts, segments
+    # and corners together, chord sums in several row blocks) or alone: the same pieces
+    from granmri_core.simulation.sphere import _slab_pieces
+    n = 60
+    b, faces, edges = _random_cut_spheres(n, 3)
+    mags = (2 * np.arange(32) + 1) / 63 * 1.5  # midpoint magnitudes, as simulate's
+    full = _slab_pieces(b[0], np.hypot(b[1], b[2]), edges, mags, 48)
+    monkeypatch.setattr(bar_faces, "_CHORD_BLOCK", 2000)  # many small blocks
+    got = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags)
+    req = bar_faces._requests(faces)
+    again = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags, requests=req)
+    np.testing.assert_array_equal(again, got)
+    monkeypatch.setattr(bar_faces, "_CHORD_BLOCK", 150_000)
+    alone = np.concatenate([bar_faces.face_correction(b[0, i:i + 1], b[1, i:i + 1],
+                                                      b[2, i:i + 1], faces[:, i:i + 1],
+                                                      edges[i:i + 1], full[i:i + 1], mags)
+                            for i in range(n)])
+    # rounding only; at the largest magnitudes the equispaced amplitude fold extrapolates past
+    # its last node and amplifies it ~1e4 (2e-12 there, 1e-13 elsewhere, before this grouping too)
+    np.testing.assert_allclose(got[..., :-2], alone[..., :-2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got, alone, rtol=0, atol=1e-11)
+
+
+def test_face_volume_psi_contraction_matches_the_weights():
+    # the volumes contract the interpolant first; the old route: cumulative weights per piece
+    b, faces, edges = _random_cut_spheres(200, 4)
+    _, (rows, _, _, d, _), _ = bar_faces._requests(faces)
+    y_half, _, _, rho2, yc, theta_d = bar_faces._segment_geometry(d, 32)
+    vals = (rho2 * theta_d - d[:, None] * yc) * yc
+    t_edges = edges[rows.astype(np.int64)]
+    want = np.einsum("nkm,nm->nk", bar_faces._psi_weights(y_half, t_edges, 32), vals)
+    got = bar_faces._psi_integrals(y_half, t_edges, 32, vals)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
