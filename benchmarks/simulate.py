@@ -23,7 +23,8 @@ The exact faces are also timed against a baseline tree (default ``main``, see
 :func:`benchmarks._common.baseline_tree`) in the same run, on the same 30-sample Couette
 scene, with wall and CPU time and the largest difference of the signals.
 
-Run alone with ``python -m benchmarks.simulate [--quick] [--baseline REF]``.
+Run alone with ``python -m benchmarks.simulate [--quick] [--baseline REF] [--faces-only]``
+(``--faces-only``: just the exact-faces timing against the baseline).
 """
 
 from __future__ import annotations
@@ -336,5 +337,10 @@ if __name__ == "__main__":
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--baseline", default="main",
                         help="git revision timed alongside for the exact faces ('' to skip)")
+    parser.add_argument("--faces-only", action="store_true",
+                        help="only the exact-faces timing against the baseline (issue 14)")
     args = parser.parse_args()
-    run(args.quick, baseline=args.baseline or None)
+    if args.faces_only:
+        print(_face_baseline_table(_face_baseline(args.quick, args.baseline or None)))
+    else:
+        run(args.quick, baseline=args.baseline or None)

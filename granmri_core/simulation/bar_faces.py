@@ -489,21 +489,30 @@ def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
     return base, phase, 0.5 * k_c[None, :, None] * height, y_half, k_a * a_c + k_c * c_c
 
 
-def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
-    """Voxel pieces (n, k, n_mag) of terms given by their node values (``*_terms``).
+def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
+    """Voxel pieces (n, k, n_mag) of face terms of one node-count group.
 
-    The chord sums run in row blocks whose work arrays stay in cache (:data:`_CHORD_BLOCK`);
-    geometry, psi weights and the amplitude fold are done for all the terms at once.
+    ``parts``: (maker, arguments) pairs, ``maker`` one of :func:`_segment_terms` and
+    :func:`_corner_terms` and ``arguments`` its per-term arrays; the rows of the result follow
+    the parts. Node values are made and summed over the chords in row blocks whose work arrays
+    stay in cache (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all
+    the terms at once.
     """
-    base, phase, chord = (np.moveaxis(a, 0, -1) for a in terms[:3])  # (n, M, T) views
-    y_half, shift = terms[3:]
     svals, fold = _amplitudes(mags, n_sigma)
-    n, m, t = base.shape
+    m, t = n_nodes, max(4, n_nodes // 4 + 2)
+    n = sum(args[0].size for _, args in parts)
     values = np.empty((svals.size, n, m), dtype=np.complex128)
+    y_half, shift = np.empty(n), np.empty(n)
     step = max(16, _CHORD_BLOCK // (m * t * svals.size))
-    for lo in range(0, n, step):
-        sl = slice(lo, lo + step)
-        values[:, sl] = _chord_sum(base[sl], phase[sl], chord[sl], svals)
+    row = 0
+    for maker, args in parts:
+        for lo in range(0, args[0].size, step):
+            terms = maker(*(a[lo:lo + step] for a in args), n_nodes)
+            base, phase, chord = (np.moveaxis(a, 0, -1) for a in terms[:3])  # (n, M, T)
+            sl = slice(row, row + base.shape[0])
+            values[:, sl] = _chord_sum(base, phase, chord, svals)
+            y_half[sl], shift[sl] = terms[3:]
+            row = sl.stop
     out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
     arg = np.multiply.outer(shift, mags)  # exp(i arg) by cos and sin: cheaper than complex exp
     rot = np.empty(arg.shape, dtype=np.complex128)
@@ -513,9 +522,9 @@ def _terms_pieces(terms, t_edges, mags, n_nodes, n_sigma):
     return out
 
 
-# Complex node values (2T x rows x M x amplitudes) of one block of chord sums: the phasor
-# work arrays (2T, rows M) then stay in cache.
-_CHORD_BLOCK = 150_000
+# Node values x amplitudes (rows x M x T x S) of one block of face terms: the block's node
+# values and phasor work arrays, (T, rows, M) and (2T, rows M), then stay in cache.
+_CHORD_BLOCK = 400_000
 
 
 def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
@@ -523,13 +532,13 @@ def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
 
     b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
     """
-    return _terms_pieces(_segment_terms(b_q, k_n, k_t, d, n_nodes), t_edges, mags, n_nodes,
+    return _terms_pieces([(_segment_terms, (b_q, k_n, k_t, d))], t_edges, mags, n_nodes,
                          n_nodes if n_sigma is None else n_sigma)
 
 
 def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
     """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
-    return _terms_pieces(_corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes), t_edges, mags,
+    return _terms_pieces([(_corner_terms, (b_q, k_a, k_c, d_a, d_c))], t_edges, mags,
                          n_nodes, n_nodes if n_sigma is None else n_sigma)
 
 
@@ -600,13 +609,11 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         j = np.flatnonzero(c_key == key)
         parts = []
         if i.size:
-            parts.append(_segment_terms(b_q[r[i]], kn[i], kt[i], s_d[i], m_p))
+            parts.append((_segment_terms, (b_q[r[i]], kn[i], kt[i], s_d[i])))
         if j.size:
-            parts.append(_corner_terms(b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j], m_p))
-        terms = parts[0] if len(parts) == 1 else [
-            np.concatenate(x, axis=1 if x[0].ndim == 3 else 0) for x in zip(*parts, strict=True)]
+            parts.append((_corner_terms, (b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j])))
         rows = np.concatenate([r[i], rc[j]])
-        t_vals.append(_terms_pieces(terms, t_edges[rows], mags, m_p, m_s))
+        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_s))
         t_rows.append(rows)
         t_coef.append(np.concatenate([s_coef[i], c_coef[j]]))
     if t_vals:
