@@ -305,19 +305,18 @@ def _amplitudes(mags: np.ndarray, n_nodes: int):
     return mags, None
 
 
-def _integrate(values, y_half, t_edges, n_nodes, fold, n_mag):
-    """Amplitude-first psi-node values (S, n, M) complex -> voxel pieces (n, k, n_mag)."""
+def _integrate(re, im, y_half, t_edges, n_nodes, fold, n_mag):
+    """psi-node values (real and imaginary parts, (n, M, S) each) -> voxel pieces (n, k, n_mag)."""
     dq = _psi_weights(y_half, t_edges, n_nodes)  # (n, k, M)
-    vals = np.moveaxis(values, 0, -1)  # (n, M, S)
-    re = np.matmul(dq, np.ascontiguousarray(vals.real))
-    im = np.matmul(dq, np.ascontiguousarray(vals.imag))
-    if fold is None:
-        out = np.empty(re.shape[:2] + (2 * n_mag,))
-        out[..., 0::2] = re
-        out[..., 1::2] = im
-    else:
-        out = np.matmul(np.concatenate([re, im], axis=-1), fold)
-    return out.view(np.complex128)
+    s = re.shape[-1]
+    nodes = np.empty(dq.shape[:2] + (2 * s,))
+    if fold is None:  # interleaved (Re, Im): the complex layout
+        np.matmul(dq, re, out=nodes[..., 0::2])
+        np.matmul(dq, im, out=nodes[..., 1::2])
+        return nodes.view(np.complex128)
+    np.matmul(dq, re, out=nodes[..., :s])
+    np.matmul(dq, im, out=nodes[..., s:])
+    return np.matmul(nodes, fold).view(np.complex128)
 
 
 def _chord_sum(base, phase, chord, svals):
@@ -368,7 +367,7 @@ def _chord_sum_split(base, phase, chord, svals):
     """
     n, m, t = base.shape
     # tau-first (T, n, M) views: no transposes when the terms are laid out so (``*_terms``)
-    base_t, phase_t, chord_t = (np.moveaxis(a, -1, 0) for a in (base, phase, chord))
+    base_t, phase_t, chord_t = (a.transpose(2, 0, 1) for a in (base, phase, chord))
     z = np.empty((2 * t, n, m))
     weight = np.empty((2 * t, n, m))
     np.add(phase_t, chord_t, out=z[:t])
@@ -415,9 +414,9 @@ _SINC_SERIES = tuple((-1.0) ** p / math.factorial(2 * p + 1) for p in range(8))
 def _chord_sum_series(base, phase, chord, svals):
     """:func:`_chord_sum` for equispaced amplitudes and chord phases s |chord| <= 0.5."""
     n, m, t = base.shape
-    z = np.moveaxis(phase, -1, 0).reshape(t, n * m)
-    w = np.moveaxis(base, -1, 0).reshape(t, n * m)
-    k2 = np.moveaxis(chord * chord, -1, 0).reshape(t, n * m)
+    z = phase.transpose(2, 0, 1).reshape(t, n * m)
+    w = base.transpose(2, 0, 1).reshape(t, n * m)
+    k2 = (chord * chord).transpose(2, 0, 1).reshape(t, n * m)
     e = np.exp((1j * svals[0]) * z)
     ratio = np.exp((1j * (svals[1] - svals[0])) * z) if svals.size > 1 else e
     out = np.empty((svals.size, n * m), dtype=np.complex128)
@@ -501,19 +500,20 @@ def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
     svals, fold = _amplitudes(mags, n_sigma)
     m, t = n_nodes, max(4, n_nodes // 4 + 2)
     n = sum(args[0].size for _, args in parts)
-    values = np.empty((svals.size, n, m), dtype=np.complex128)
+    re, im = np.empty((n, m, svals.size)), np.empty((n, m, svals.size))  # psi-node values
     y_half, shift = np.empty(n), np.empty(n)
     step = max(16, _CHORD_BLOCK // (m * t * svals.size))
     row = 0
     for maker, args in parts:
         for lo in range(0, args[0].size, step):
             terms = maker(*(a[lo:lo + step] for a in args), n_nodes)
-            base, phase, chord = (np.moveaxis(a, 0, -1) for a in terms[:3])  # (n, M, T)
+            base, phase, chord = (a.transpose(1, 2, 0) for a in terms[:3])  # (n, M, T)
             sl = slice(row, row + base.shape[0])
-            values[:, sl] = _chord_sum(base, phase, chord, svals)
+            values = _chord_sum(base, phase, chord, svals).transpose(1, 2, 0)  # (n, M, S)
+            re[sl], im[sl] = values.real, values.imag
             y_half[sl], shift[sl] = terms[3:]
             row = sl.stop
-    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
+    out = _integrate(re, im, y_half, t_edges, n_nodes, fold, mags.size)
     arg = np.multiply.outer(shift, mags)  # exp(i arg) by cos and sin: cheaper than complex exp
     rot = np.empty(arg.shape, dtype=np.complex128)
     np.cos(arg, out=rot.real)

@@ -745,9 +745,11 @@ def _faces(b_end: np.ndarray, radius: np.ndarray, t_edges: np.ndarray, full: np.
         full[r] *= _bar_fraction(end[:, r], radius[r], ctx.roi)[:, None, None]
         return
     bq = (_E_Q[ctx.roi.kind] @ b_end[:, r]) * radius[r]
-    full[r] += face_correction(bq, b_end[0, r] * radius[r], b_end[2, r] * radius[r], dist[:, r],
-                               t_edges[r], full[r], ctx.mags, ctx.quad_nodes,
-                               max(ctx.quad_tol, _FACE_TOL), requests=requests)
+    sub = full[r]  # gathered once
+    sub += face_correction(bq, b_end[0, r] * radius[r], b_end[2, r] * radius[r], dist[:, r],
+                           t_edges[r], sub, ctx.mags, ctx.quad_nodes,
+                           max(ctx.quad_tol, _FACE_TOL), requests=requests)
+    full[r] = sub
 
 
 def _piece_limits(q_c: np.ndarray, radius: np.ndarray, first: np.ndarray, k: int,
