@@ -42,7 +42,8 @@ from functools import lru_cache
 import numpy as np
 from scipy import sparse
 
-from .sphere import _is_arithmetic, _legendre_integrals, _rule, _sigma_rule, phasors
+from .sphere import _is_arithmetic as _is_arithmetic_array
+from .sphere import _legendre_integrals, _rule, _sigma_rule, phasors
 
 __all__ = ["FACE_LADDER", "face_nodes", "face_correction", "face_volume_correction"]
 
@@ -81,6 +82,16 @@ def _matmul_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     for lo in range(0, a.shape[0], step):
         np.matmul(a[lo:lo + step], b, out=out[lo:lo + step])
     return out
+
+
+@lru_cache(maxsize=256)
+def _arithmetic_bytes(raw: bytes) -> bool:
+    return _is_arithmetic_array(np.frombuffer(raw))
+
+
+def _is_arithmetic(values: np.ndarray) -> bool:
+    """:func:`sphere._is_arithmetic`, cached (the same few amplitude sets recur per block)."""
+    return _arithmetic_bytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
 
 
 # --------------------------------------------------------------------------- requests
@@ -316,7 +327,9 @@ def _integrate(re, im, y_half, t_edges, n_nodes, fold, n_mag):
         return nodes.view(np.complex128)
     np.matmul(dq, re, out=nodes[..., :s])
     np.matmul(dq, im, out=nodes[..., s:])
-    return np.matmul(nodes, fold).view(np.complex128)
+    # one product for all the pieces (not one per term), in single-threaded row blocks
+    out = _matmul_rows(nodes.reshape(-1, 2 * s), fold)
+    return out.reshape(dq.shape[:2] + (-1,)).view(np.complex128)
 
 
 def _chord_sum(base, phase, chord, svals):
