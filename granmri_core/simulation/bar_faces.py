@@ -540,21 +540,6 @@ def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
 _CHORD_BLOCK = 400_000
 
 
-def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
-    """Segment beyond n.r = d (0 <= d < 1, unit ball) in every voxel piece: (n, k, n_mag).
-
-    b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
-    """
-    return _terms_pieces([(_segment_terms, (b_q, k_n, k_t, d))], t_edges, mags, n_nodes,
-                         n_nodes if n_sigma is None else n_sigma)
-
-
-def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
-    """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
-    return _terms_pieces([(_corner_terms, (b_q, k_a, k_c, d_a, d_c))], t_edges, mags,
-                         n_nodes, n_nodes if n_sigma is None else n_sigma)
-
-
 def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
                     tol: float = 1e-8, *, requests=None) -> np.ndarray:
     """Correction turning full-slice voxel pieces into pieces inside the bar.
