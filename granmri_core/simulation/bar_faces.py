@@ -42,7 +42,8 @@ from functools import lru_cache
 import numpy as np
 from scipy import sparse
 
-from .sphere import _is_arithmetic, _legendre_integrals, _rule, _sigma_rule, phasors
+from .sphere import _is_arithmetic as _is_arithmetic_array
+from .sphere import _legendre_integrals, _rule, _sigma_rule, phasors
 
 __all__ = ["FACE_LADDER", "face_nodes", "face_correction", "face_volume_correction"]
 
@@ -81,6 +82,16 @@ def _matmul_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     for lo in range(0, a.shape[0], step):
         np.matmul(a[lo:lo + step], b, out=out[lo:lo + step])
     return out
+
+
+@lru_cache(maxsize=256)
+def _arithmetic_bytes(raw: bytes) -> bool:
+    return _is_arithmetic_array(np.frombuffer(raw))
+
+
+def _is_arithmetic(values: np.ndarray) -> bool:
+    """:func:`sphere._is_arithmetic`, cached (the same few amplitude sets recur per block)."""
+    return _arithmetic_bytes(np.ascontiguousarray(values, dtype=np.float64).tobytes())
 
 
 # --------------------------------------------------------------------------- requests
@@ -197,32 +208,61 @@ def _corner_geometry(d_a, d_c, n_nodes):
 
 
 # --------------------------------------------------------------------------- volumes
-def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int = 32
-                           ) -> np.ndarray:
+def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int = 32, *,
+                           requests=None) -> np.ndarray:
     """Volume fraction to add to each slab piece for the part inside the bar: (n, k).
 
     Closed-form slice areas (circular segments and corners) integrated over psi;
     32 nodes give ~2e-10 (worst of 2000 random spheres against 256 nodes).
+    ``requests``: ``_requests(faces)`` if already at hand (shared with
+    :func:`face_correction`).
     """
     n, k1 = t_edges.shape
-    full, (s_rows, _, _, s_d, s_coef), cor = _requests(faces)
-    out = np.zeros((n, k1 - 1))
+    full, (s_rows, _, _, s_d, s_coef), cor = _requests(faces) if requests is None else requests
+    c_rows, _, _, _, _, c_a, c_c, c_coef = cor
+    rows, coef, pieces = [], [], []
     if s_rows.size:
         y_half, _, _, rho2, yc, theta_d = _segment_geometry(s_d, n_nodes)
         area = rho2 * theta_d - s_d[:, None] * yc  # circular segment
         vals = area * yc * (0.5 * math.pi * _NORM)
-        w = _psi_weights(y_half, t_edges[s_rows.astype(np.int64)], n_nodes)
-        out += _scatter(n, s_rows, s_coef, np.einsum("nkm,nm->nk", w, vals))
-    c_rows, _, _, _, _, c_a, c_c, c_coef = cor
+        pieces.append(_psi_integrals(y_half, t_edges[s_rows.astype(np.int64)], n_nodes, vals))
+        rows.append(s_rows)
+        coef.append(s_coef)
     if c_rows.size:
         y_half, _, rho, rho2, yc, lo, hi = _corner_geometry(c_a, c_c, n_nodes)
         area = (rho2 * (0.5 * (hi - lo) - 0.25 * (np.sin(2 * hi) - np.sin(2 * lo)))
                 - c_c[:, None] * rho * (np.cos(lo) - np.cos(hi)))
         vals = area * yc * (0.5 * math.pi * _NORM)
-        w = _psi_weights(y_half, t_edges[c_rows.astype(np.int64)], n_nodes)
-        out += _scatter(n, c_rows, c_coef, np.einsum("nkm,nm->nk", w, vals))
-    frac_full = _full_fraction(t_edges)
-    return out + full[:, None] * frac_full
+        pieces.append(_psi_integrals(y_half, t_edges[c_rows.astype(np.int64)], n_nodes, vals))
+        rows.append(c_rows)
+        coef.append(c_coef)
+    out = full[:, None] * _full_fraction(t_edges)
+    if pieces:
+        out += _scatter(n, np.concatenate(rows), np.concatenate(coef), np.concatenate(pieces))
+    return out
+
+
+def _psi_integrals(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int, vals: np.ndarray
+                   ) -> np.ndarray:
+    """sum_m dq[:, :, m] vals[:, m] with dq = :func:`_psi_weights`, contracted first: (n, k).
+
+    The interpolant's integral from -1 to each limit is L(limit) . (g vals), with the
+    Legendre coefficients g vals of each term computed once (no (n, k + 1, M) weights).
+    """
+    n, k1 = t_edges.shape
+    _, weights, g, _ = _rule(n_nodes)
+    safe = np.where(y_half > 0, y_half, 1.0)[:, None]
+    lim = np.where(y_half[:, None] > 0, np.clip(t_edges / safe, -1.0, 1.0), 0.0)
+    cum = np.zeros((n, k1))
+    top = lim >= 1.0
+    cum[top] = np.broadcast_to(np.einsum("nm,m->n", vals, weights)[:, None], (n, k1))[top]
+    ri, ci = np.nonzero(np.abs(lim) < 1.0)
+    if ri.size:
+        coef = _matmul_rows(vals, g.T)  # (n, M): Legendre coefficients of the interpolant
+        s_lim = np.arcsin(lim[ri, ci]) * (2.0 / math.pi)
+        leg = _legendre_integrals(s_lim, n_nodes)  # (M, P)
+        cum[ri, ci] = np.einsum("jp,pj->p", leg, coef[ri])
+    return cum[:, 1:] - cum[:, :-1]
 
 
 def _full_fraction(t_edges: np.ndarray) -> np.ndarray:
@@ -276,19 +316,20 @@ def _amplitudes(mags: np.ndarray, n_nodes: int):
     return mags, None
 
 
-def _integrate(values, y_half, t_edges, n_nodes, fold, n_mag):
-    """Amplitude-first psi-node values (S, n, M) complex -> voxel pieces (n, k, n_mag)."""
+def _integrate(re, im, y_half, t_edges, n_nodes, fold, n_mag):
+    """psi-node values (real and imaginary parts, (n, M, S) each) -> voxel pieces (n, k, n_mag)."""
     dq = _psi_weights(y_half, t_edges, n_nodes)  # (n, k, M)
-    vals = np.moveaxis(values, 0, -1)  # (n, M, S)
-    re = np.matmul(dq, np.ascontiguousarray(vals.real))
-    im = np.matmul(dq, np.ascontiguousarray(vals.imag))
-    if fold is None:
-        out = np.empty(re.shape[:2] + (2 * n_mag,))
-        out[..., 0::2] = re
-        out[..., 1::2] = im
-    else:
-        out = np.matmul(np.concatenate([re, im], axis=-1), fold)
-    return out.view(np.complex128)
+    s = re.shape[-1]
+    nodes = np.empty(dq.shape[:2] + (2 * s,))
+    if fold is None:  # interleaved (Re, Im): the complex layout
+        np.matmul(dq, re, out=nodes[..., 0::2])
+        np.matmul(dq, im, out=nodes[..., 1::2])
+        return nodes.view(np.complex128)
+    np.matmul(dq, re, out=nodes[..., :s])
+    np.matmul(dq, im, out=nodes[..., s:])
+    # one product for all the pieces (not one per term), in single-threaded row blocks
+    out = _matmul_rows(nodes.reshape(-1, 2 * s), fold)
+    return out.reshape(dq.shape[:2] + (-1,)).view(np.complex128)
 
 
 def _chord_sum(base, phase, chord, svals):
@@ -338,14 +379,18 @@ def _chord_sum_split(base, phase, chord, svals):
     one cos/sin evaluation per node and amplitude. s = 0 is the plain sum of ``base``.
     """
     n, m, t = base.shape
+    # tau-first (T, n, M) views: no transposes when the terms are laid out so (``*_terms``)
+    base_t, phase_t, chord_t = (a.transpose(2, 0, 1) for a in (base, phase, chord))
+    z = np.empty((2 * t, n, m))
+    weight = np.empty((2 * t, n, m))
+    np.add(phase_t, chord_t, out=z[:t])
+    np.subtract(phase_t, chord_t, out=z[t:])
     with np.errstate(divide="ignore", invalid="ignore"):
-        g = np.where(chord != 0.0, (0.5 * base) / chord, 0.0)
-    z = np.empty((2 * t, n * m))
-    weight = np.empty((2 * t, n * m))
-    z[:t] = (phase + chord).reshape(n * m, t).T
-    z[t:] = (phase - chord).reshape(n * m, t).T
-    weight[:t] = g.reshape(n * m, t).T
+        np.divide(0.5 * base_t, chord_t, out=weight[:t])
+    weight[:t][chord_t == 0.0] = 0.0
     np.negative(weight[:t], out=weight[t:])
+    z = z.reshape(2 * t, n * m)
+    weight = weight.reshape(2 * t, n * m)
     out = np.empty((svals.size, n * m), dtype=np.complex128)
     arithmetic = _is_arithmetic(svals)
     e = np.empty(z.shape, dtype=np.complex128)
@@ -370,7 +415,7 @@ def _chord_sum_split(base, phase, chord, svals):
     zero = svals == 0.0
     out *= (-1j / np.where(zero, 1.0, svals))[:, None]
     if zero.any():
-        out[zero] = base.sum(axis=-1).reshape(n * m)
+        out[zero] = np.ascontiguousarray(base).sum(axis=-1).reshape(n * m)
     return out.reshape(svals.size, n, m)
 
 
@@ -382,9 +427,9 @@ _SINC_SERIES = tuple((-1.0) ** p / math.factorial(2 * p + 1) for p in range(8))
 def _chord_sum_series(base, phase, chord, svals):
     """:func:`_chord_sum` for equispaced amplitudes and chord phases s |chord| <= 0.5."""
     n, m, t = base.shape
-    z = phase.reshape(n * m, t).T
-    w = base.reshape(n * m, t).T
-    k2 = (chord * chord).reshape(n * m, t).T
+    z = phase.transpose(2, 0, 1).reshape(t, n * m)
+    w = base.transpose(2, 0, 1).reshape(t, n * m)
+    k2 = (chord * chord).transpose(2, 0, 1).reshape(t, n * m)
     e = np.exp((1j * svals[0]) * z)
     ratio = np.exp((1j * (svals[1] - svals[0])) * z) if svals.size > 1 else e
     out = np.empty((svals.size, n * m), dtype=np.complex128)
@@ -403,6 +448,7 @@ def _chord_sum_series(base, phase, chord, svals):
 
 def _chord_sum_direct(base, phase, chord, svals):
     """:func:`_chord_sum` by products of phasors and sincs (any amplitudes, any chord)."""
+    base, phase, chord = (np.ascontiguousarray(a) for a in (base, phase, chord))
     e = phasors(phase, svals, mags_first=True)  # (S, n, M, T)
     arg = svals[:, None, None, None] * chord
     sinc = np.divide(phasors(chord, svals, mags_first=True).imag, arg, out=np.ones_like(arg),
@@ -412,53 +458,90 @@ def _chord_sum_direct(base, phase, chord, svals):
     return e.sum(axis=-1)
 
 
-def _segment(b_q, k_n, k_t, d, t_edges, mags, n_nodes, n_sigma=None):
-    """Segment beyond n.r = d (0 <= d < 1, unit ball) in every voxel piece: (n, k, n_mag).
+def _segment_terms(b_q, k_n, k_t, d, n_nodes):
+    """Node values of segment terms: base, phase, chord (T, n, M), Y, and the phase shift.
 
-    b_q, k_n, k_t: b R along e_q, along n and along the face line (unit amplitude).
+    The segment beyond n.r = d (0 <= d < 1, unit ball); b_q, k_n, k_t: b R along e_q, along
+    n and along the face line (unit amplitude). The node values are laid out tau-first, as
+    the chord sums use them (:func:`_chord_sum_split`); the shift (n,) multiplies the
+    amplitude in the phasor applied after the psi integral (phases are taken about the
+    segment's middle).
     """
-    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
-    theta = theta_d[:, :, None] * tau  # (n, M, T)
+    theta = theta_d[None] * tau  # (T, n, M)
     x_c = 0.5 * (1.0 + d)  # phases about the segment's middle: smaller amplitude bandwidth
-    x = rho[:, :, None] * np.cos(theta) - x_c[:, None, None]
-    c = rho[:, :, None] * np.sin(theta)  # chord half-length
+    x = rho[None] * np.cos(theta) - x_c[None, :, None]
+    c = rho[None] * np.sin(theta)  # chord half-length
     # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
-    base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
-    phase = b_q[:, None, None] * eta[:, :, None] + k_n[:, None, None] * x
-    values = _chord_sum(base, phase, k_t[:, None, None] * c, svals)
-    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
-    out *= np.exp(1j * (k_n * x_c)[:, None, None] * mags)
-    return out
+    base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[None] * w_tau
+    phase = b_q[None, :, None] * eta[None] + k_n[None, :, None] * x
+    return base, phase, k_t[None, :, None] * c, y_half, k_n * x_c
 
 
-def _corner(b_q, k_a, k_c, d_a, d_c, t_edges, mags, n_nodes, n_sigma=None):
-    """Corner {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1): (n, k, n_mag)."""
-    svals, fold = _amplitudes(mags, n_nodes if n_sigma is None else n_sigma)
+def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
+    """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
     tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
-    theta = th_lo[:, :, None] + span[:, :, None] * tau
+    theta = th_lo[None] + span[None] * tau  # (T, n, M)
     # phases about the middle of the corner's bounding box
     a_c = 0.5 * (d_a + np.sqrt(np.maximum(1.0 - d_c * d_c, 0.0)))
     c_c = 0.5 * (d_c + np.sqrt(np.maximum(1.0 - d_a * d_a, 0.0)))
-    a = rho[:, :, None] * np.cos(theta) - a_c[:, None, None]
-    top = rho[:, :, None] * np.sin(theta)
-    height = np.maximum(top - d_c[:, None, None], 0.0)  # c from d_c to the circle
-    mid = 0.5 * (top + d_c[:, None, None])
+    a = rho[None] * np.cos(theta) - a_c[None, :, None]
+    top = rho[None] * np.sin(theta)
+    height = np.maximum(top - d_c[None, :, None], 0.0)  # c from d_c to the circle
+    mid = 0.5 * (top + d_c[None, :, None])
     # height * (rho sin theta dtheta) * span w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
-    base = height * top * (span * yc * (0.5 * math.pi * _NORM))[:, :, None] * w_tau
-    phase = (b_q[:, None, None] * eta[:, :, None] + k_a[:, None, None] * a
-             + k_c[:, None, None] * (mid - c_c[:, None, None]))
-    values = _chord_sum(base, phase, 0.5 * k_c[:, None, None] * height, svals)
-    out = _integrate(values, y_half, t_edges, n_nodes, fold, mags.size)
-    out *= np.exp(1j * (k_a * a_c + k_c * c_c)[:, None, None] * mags)
+    base = height * top * (span * yc * (0.5 * math.pi * _NORM))[None] * w_tau
+    phase = (b_q[None, :, None] * eta[None] + k_a[None, :, None] * a
+             + k_c[None, :, None] * (mid - c_c[None, :, None]))
+    return base, phase, 0.5 * k_c[None, :, None] * height, y_half, k_a * a_c + k_c * c_c
+
+
+def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
+    """Voxel pieces (n, k, n_mag) of face terms of one node-count group.
+
+    ``parts``: (maker, arguments) pairs, ``maker`` one of :func:`_segment_terms` and
+    :func:`_corner_terms` and ``arguments`` its per-term arrays; the rows of the result follow
+    the parts. Node values are made and summed over the chords in row blocks whose work arrays
+    stay in cache (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all
+    the terms at once.
+    """
+    svals, fold = _amplitudes(mags, n_sigma)
+    m, t = n_nodes, max(4, n_nodes // 4 + 2)
+    n = sum(args[0].size for _, args in parts)
+    re, im = np.empty((n, m, svals.size)), np.empty((n, m, svals.size))  # psi-node values
+    y_half, shift = np.empty(n), np.empty(n)
+    step = max(16, _CHORD_BLOCK // (m * t * svals.size))
+    row = 0
+    for maker, args in parts:
+        for lo in range(0, args[0].size, step):
+            terms = maker(*(a[lo:lo + step] for a in args), n_nodes)
+            base, phase, chord = (a.transpose(1, 2, 0) for a in terms[:3])  # (n, M, T)
+            sl = slice(row, row + base.shape[0])
+            values = _chord_sum(base, phase, chord, svals).transpose(1, 2, 0)  # (n, M, S)
+            re[sl], im[sl] = values.real, values.imag
+            y_half[sl], shift[sl] = terms[3:]
+            row = sl.stop
+    out = _integrate(re, im, y_half, t_edges, n_nodes, fold, mags.size)
+    arg = np.multiply.outer(shift, mags)  # exp(i arg) by cos and sin: cheaper than complex exp
+    rot = np.empty(arg.shape, dtype=np.complex128)
+    np.cos(arg, out=rot.real)
+    np.sin(arg, out=rot.imag)
+    out *= rot[:, None, :]
     return out
 
 
+# Node values x amplitudes (rows x M x T x S) of one block of face terms: the block's node
+# values and phasor work arrays, (T, rows, M) and (2T, rows M), then stay in cache.
+_CHORD_BLOCK = 400_000
+
+
 def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
-                    tol: float = 1e-8) -> np.ndarray:
+                    tol: float = 1e-8, *, requests=None) -> np.ndarray:
     """Correction turning full-slice voxel pieces into pieces inside the bar.
 
     Parameters
@@ -476,74 +559,81 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         Amplitude magnitudes multiplying b.
     n_nodes : int, optional
         Even Gauss-Legendre node count in psi and amplitude for every term; default
-        per term from its own phase bandwidth (:func:`term_nodes`).
+        per term from its own phase bandwidth (:func:`_node_counts`).
     tol : float
         Target of the automatic node counts (absolute, units of one sphere).
+    requests : tuple, optional
+        ``_requests(faces)`` if already at hand (shared with :func:`face_volume_correction`).
 
     Returns
     -------
     ndarray, complex, shape (n, k, n_mag)
         Add to ``full`` for the pieces of ball ∩ slab ∩ bar.
+
+    Notes
+    -----
+    Terms (segments and corners of all the spheres) are grouped by their node counts; each
+    group is one vectorised evaluation (no loop over spheres or faces), with only the chord
+    sums in cache-sized row blocks.
     """
     n = faces.shape[1]
-    full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = _requests(faces)
+    full_coef, (s_rows, s_f, s_sign, s_d, s_coef), cor = (_requests(faces) if requests is None
+                                                          else requests)
     out = full_coef[:, None, None] * full
-    # every term's pieces, scattered onto the spheres once at the end
-    t_rows, t_coef, t_vals = [], [], []
     s_max = float(np.max(mags)) if mags.size else 0.0
     # (k_n, k_t) of each face: normals +x, -x, +z, -z; the tangent is the other axis
     k_norm = np.stack([b_x, -b_x, b_z, -b_z])
     k_tan = np.stack([b_z, b_z, b_x, b_x])
-    if s_rows.size:
-        r, f = s_rows.astype(np.int64), s_f.astype(np.int64)
-        kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
-        y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
-        reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
-        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            t_vals.append(_segment(b_q[r[i]], kn[i], kt[i], s_d[i], t_edges[r[i]], mags, m_psi,
-                                   m_sig))
-            t_rows.append(s_rows[i])
-            t_coef.append(s_coef[i])
+    r = s_rows.astype(np.int64)
+    f = s_f.astype(np.int64)
+    kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
+    y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
+    s_reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
     c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
-    if c_rows.size:
-        r = c_rows.astype(np.int64)
-        f, g = c_f.astype(np.int64), c_g.astype(np.int64)
-        ka, kc = c_sf * k_norm[f, r], c_sg * k_norm[g, r]
-        y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
-        reach = (np.abs(b_q[r]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
-                 + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
-        for i, m_psi, m_sig in _batches(reach * s_max, n_nodes, tol):
-            t_vals.append(_corner(b_q[r[i]], ka[i], kc[i], c_a[i], c_c[i], t_edges[r[i]], mags,
-                                  m_psi, m_sig))
-            t_rows.append(c_rows[i])
-            t_coef.append(c_coef[i])
+    rc = c_rows.astype(np.int64)
+    fc, gc = c_f.astype(np.int64), c_g.astype(np.int64)
+    ka, kc = c_sf * k_norm[fc, rc], c_sg * k_norm[gc, rc]
+    y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
+    c_reach = (np.abs(b_q[rc]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
+               + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
+    s_psi, s_sig = _node_counts(s_reach * s_max, n_nodes, tol)
+    c_psi, c_sig = _node_counts(c_reach * s_max, n_nodes, tol)
+    s_key, c_key = s_psi * 10000 + s_sig, c_psi * 10000 + c_sig
+    # every term's pieces, scattered onto the spheres once at the end
+    t_rows, t_coef, t_vals = [], [], []
+    for key in np.unique(np.concatenate([s_key, c_key])):
+        m_p, m_s = int(key // 10000), int(key % 10000)
+        i = np.flatnonzero(s_key == key)
+        j = np.flatnonzero(c_key == key)
+        parts = []
+        if i.size:
+            parts.append((_segment_terms, (b_q[r[i]], kn[i], kt[i], s_d[i])))
+        if j.size:
+            parts.append((_corner_terms, (b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j])))
+        rows = np.concatenate([r[i], rc[j]])
+        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_s))
+        t_rows.append(rows)
+        t_coef.append(np.concatenate([s_coef[i], c_coef[j]]))
     if t_vals:
         out += _scatter(n, np.concatenate(t_rows), np.concatenate(t_coef),
                         np.concatenate(t_vals))
     return out
 
 
-def _batches(reach: np.ndarray, n_nodes, tol: float):
-    """Group terms by (psi nodes, amplitude nodes): yields (indices, m_psi, m_sigma).
+def _node_counts(reach: np.ndarray, n_nodes, tol: float):
+    """Psi and amplitude node counts of each term: (m_psi, m_sigma), int arrays.
 
     Amplitude nodes follow the term's phase bandwidth ``reach`` (|b.(r - r_c)| over the
     term's region, times the largest amplitude); psi nodes also resolve the slice
     geometry (at least :data:`_GEOMETRY_NODES`).
     """
     if n_nodes is not None:
-        yield np.arange(reach.size), int(n_nodes), int(n_nodes)
-        return
+        full = np.full(reach.size, int(n_nodes), dtype=np.int64)
+        return full, full
     need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
-    m_sig = face_nodes(np.maximum(need, 8))
-    m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES))
-    key = m_psi * 10000 + m_sig
-    for k in np.unique(key):
-        idx = np.nonzero(key == k)[0]
-        m_p, m_s = int(k // 10000), int(k % 10000)
-        # batches of ~100-200 kB per work array: the (2T, n M) phasors stay in cache
-        step = max(16, 150000 // (m_p * m_s * max(4, m_p // 4 + 2)))
-        for start in range(0, idx.size, step):
-            yield idx[start:start + step], m_p, m_s
+    m_sig = face_nodes(np.maximum(need, 8)).astype(np.int64)
+    m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES)).astype(np.int64)
+    return m_psi, m_sig
 
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
