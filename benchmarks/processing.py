@@ -33,6 +33,7 @@ import numpy as np
 from granmri_core.formats.hdf5 import PFGSignal
 from granmri_core.processing.process import process
 from granmri_core.signal import fitting, models
+from granmri_core.signal.cumulants import fit_even
 from granmri_core.signal.lmfit_models import reference_fit
 
 from ._common import (
@@ -68,6 +69,9 @@ def _speed(quick: bool) -> dict:
     y = _curves(n_vec, sigma, rng)
     w = np.full(y.shape, sigma**-2)
     t_vec = best_time(lambda: fitting.fit_curves("gaussian", P64, y, w), repeat=3, min_time=0.0)
+    # the cumulant model's kernel on the same curves and window: kappa_2 (+ kappa_4)
+    t_cum = [best_time(lambda o=o: fit_even(P64, y, w, o), repeat=3, min_time=0.0)
+             for o in (1, 2)]
     ys, ws = y[:n_ref], w[:n_ref]
     t_small, t_ref = best_times([lambda: fitting.fit_curves("gaussian", P64, ys, ws),
                                  lambda: reference_fit("gaussian", P64, ys, ws)], repeat=2)
@@ -80,11 +84,13 @@ def _speed(quick: bool) -> dict:
                     + rng.normal(size=(512, 64)) + 1j * rng.normal(size=(512, 64)),
                     p=P64, position=np.arange(512) * 1.5e-5)
     t_app = best_time(lambda: process(sig), repeat=5, min_time=0.0)
+    t_gauss = best_time(lambda: process(sig, model="gaussian"), repeat=5, min_time=0.0)
     t_rot = best_time(lambda: process(sig, model="rotation", radius=2.2e-4, joint=True),
                       repeat=1, min_time=0.0)
     return {"rate_vec": n_vec / t_vec, "rate_vec_small": n_ref / t_small,
             "rate_ref": n_ref / t_ref, "n_vec": n_vec, "n_ref": n_ref, "dv": dv, "de": de,
-            "t_app": t_app, "t_rot": t_rot}
+            "t_app": t_app, "t_gauss": t_gauss, "t_rot": t_rot,
+            "rate_cum1": n_vec / t_cum[0], "rate_cum2": n_vec / t_cum[1]}
 
 
 def _best_wall_cpu(func, repeat):
@@ -252,12 +258,22 @@ def run(quick: bool = False, baseline: str | None = "main") -> str:
         ["method", "voxels (64 p)", "voxels/s", "target", "meets"],
         [["vectorised LM (fit_curves)", sp["n_vec"], fmt(sp["rate_vec"]),
           f">= {RATE_TARGET:.0e}/s", "yes" if sp["rate_vec"] >= RATE_TARGET else "no"],
+         ["cumulant fit_even, kappa_2 (Gaussian order), same voxels", sp["n_vec"],
+          fmt(sp["rate_cum1"]), f">= {RATE_TARGET:.0e}/s",
+          "yes" if sp["rate_cum1"] >= RATE_TARGET else "no"],
+         ["cumulant fit_even, kappa_2 + kappa_4, same voxels", sp["n_vec"],
+          fmt(sp["rate_cum2"]), f">= {RATE_TARGET:.0e}/s",
+          "yes" if sp["rate_cum2"] >= RATE_TARGET else "no"],
          ["vectorised LM, same voxels as lmfit", sp["n_ref"], fmt(sp["rate_vec_small"]), "", ""],
          ["per-voxel lmfit loop (baseline)", sp["n_ref"], fmt(sp["rate_ref"]), "", ""],
          ["speed-up on the same voxels", "", f"{speedup:.0f}x", f">= {SPEEDUP_TARGET:.0f}x",
           "yes" if speedup >= SPEEDUP_TARGET else "no"],
-         ["process() 512 x 64, auto window (16 windows)", 512, f"{1e3 * sp['t_app']:.0f} ms",
-          f"<= {1e3 * APP_TARGET_S:.0f} ms", "yes" if sp["t_app"] <= APP_TARGET_S else "no"],
+         ["process() 512 x 64, cumulant (default), auto window", 512,
+          f"{1e3 * sp['t_app']:.0f} ms", f"<= {1e3 * APP_TARGET_S:.0f} ms",
+          "yes" if sp["t_app"] <= APP_TARGET_S else "no"],
+         ["process() 512 x 64, Gaussian model, auto window", 512,
+          f"{1e3 * sp['t_gauss']:.0f} ms", f"<= {1e3 * APP_TARGET_S:.0f} ms",
+          "yes" if sp["t_gauss"] <= APP_TARGET_S else "no"],
          ["process() 512 x 64, rotation joint fit", 512, f"{1e3 * sp['t_rot']:.0f} ms", "", ""]],
         align="lrrrc")
     agree = (f"Vectorised vs lmfit on the same {sp['n_ref']} voxels: max |Δ⟨u²⟩| = "
@@ -278,7 +294,8 @@ def run(quick: bool = False, baseline: str | None = "main") -> str:
     print(speed_table, agree, "", rot_table, rot_note, "", acc_table, "", z_table, sep="\n")
     return "\n\n".join([
         "## Processing",
-        "Gaussian-model fits of 64-point curves; baselines measured in the same run.",
+        "Gaussian-model and cumulant fits of 64-point curves; baselines measured in the same "
+        "run.",
         speed_table, agree,
         "Rotation-model fits, this tree against a baseline tree timed in the same run "
         "(best of 2-3 calls each):",
