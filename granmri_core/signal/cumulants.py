@@ -252,17 +252,20 @@ def _fit_even_block(p, y, w, order, start, s, iterations):
     powers = np.arange(k)
     # coefficients in each curve's own scale = shared ones * fac (fac <= 1)
     fac = (s[:, None] / big) ** (2 * powers[None, :])
-    # distinct |p| with any weight: the merged points
+    # distinct |p| with any weight: the merged points (columns grouped by |p|, then summed
+    # per group: a reduceat, cheaper than a product with the one-hot matrix)
     uniq, inv = abs_groups(p)
-    onehot = np.zeros((n_p, len(uniq)))
-    onehot[np.arange(n_p), inv] = 1.0
-    wsum = w @ onehot
-    keep = np.any(wsum > 0, axis=0)
-    onehot, wsum, uniq = onehot[:, keep], wsum[:, keep], uniq[keep]
+    order_p = np.argsort(inv, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(inv[order_p]) != 0])
     wy = w * y
-    ybar = np.divide(wy @ onehot, wsum, out=np.zeros_like(wsum), where=wsum > 0)
+    wsum = np.add.reduceat(w[:, order_p], starts, axis=1)
+    wysum = np.add.reduceat(wy[:, order_p], starts, axis=1)
+    keep = np.any(wsum > 0, axis=0)
+    if not keep.all():
+        wsum, wysum, uniq = wsum[:, keep], wysum[:, keep], uniq[keep]
+    ybar = np.divide(wysum, wsum, out=np.zeros_like(wsum), where=wsum > 0)
     # chi^2 = sum w (y - f)^2 = sum W (ybar - f)^2 + const
-    const = np.einsum("ij,ij->i", wy, y) - np.einsum("ij,ij->i", wsum * ybar, ybar)
+    const = np.einsum("ij,ij->i", wy, y) - np.einsum("ij,ij->i", wysum, ybar)
     basis = ((uniq / big) ** 2)[:, None] ** powers[None, :]            # (n_u, k)
     outer = (basis[:, :, None] * basis[:, None, :]).reshape(len(uniq), k * k)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
