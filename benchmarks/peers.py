@@ -4,18 +4,54 @@ Scene: 300 spheres (R = 0.22 mm) in a box (the whole box is the region of intere
 every voxel integral of the exact method is exact), one sample, 46 frames, the default
 bipolar sequence with 64 amplitudes, the rotation case (every sphere spins with its own
 constant angular velocity, ~30 rad/s fluctuations on a 50 rad/s mean spin). Truth: the
-exact method at ``quad_tol = 1e-14``. Rows: the exact method at its default tolerance and
-the satellites with 3500 points per sphere (the paper's count), time (best of 3, wall),
-isochromat-encodings per second (spheres x points x amplitudes / time; the exact method
-is counted with the satellites' 3500 points, the work it replaces) and the RMS error of
-S over voxels and amplitudes relative to the largest s0.
+exact method at ``quad_tol = 1e-14``. Rows: the exact method at its default tolerance, the
+satellites with 3500 points per sphere (the paper's count) and each peer that runs, with
+time (wall; granmri's the best of 3, a peer's of ``PEER_REPEAT`` runs), isochromat-encodings
+per second (spheres x points x amplitudes / time; the exact method is counted with the
+satellites' 3500 points, the work it replaces) and the RMS error of S over voxels and
+amplitudes relative to the largest s0.
 
-Peer simulators (optional, never CI dependencies): ``cmrsim`` (``pip install cmrsim``,
-TensorFlow; its ``PhaseTracking`` / Bloch modules) and ``MRzeroCore`` (``pip install
-MRzeroCore``, PyTorch). This module only detects them: an adapter that feeds them the same
-satellite points (``granmri_core.simulation.simulate._satellite_points``) and motion is not
-written yet, so an installed peer is reported as such and skipped; a missing one is skipped
-with a one-line note.
+Peer simulators (optional, never CI dependencies; a peer that is not importable is skipped
+with a one-line note):
+
+``MRzeroCore`` (adapter: :func:`mrzero_signal`)
+    Install into a venv of its own, beside granmri::
+
+        python3 -m venv peervenv
+        peervenv/bin/pip install -e .            # granmri itself (numpy, scipy, h5py, ...)
+        peervenv/bin/pip install MRzeroCore      # pulls PyTorch; run on the CPU here
+
+    and run ``peervenv/bin/python -m benchmarks.peers``. What the adapter feeds it
+    (:func:`peer_inputs`, the same for any peer):
+
+    - *points*: granmri's satellites of this scene, the very same ones as the satellite row
+      (``_satellite_points`` with the key that ``simulate(..., rng=1)`` draws), 3500 per
+      sphere, one MRzero "voxel" (isochromat) each, proton density 1/3500 (a sphere sums
+      to 1, granmri's unit);
+    - *motion*: each point's lab position at the 46 frames, its sphere's centre (frozen, the
+      rotation case) plus its offset turned by the sphere's spin, an exact rotation per frame
+      step (omega the mean of the two frames, granmri's ``omega_model="mean"``), given to
+      ``SimData(voxel_motion=...)`` as a function linear between frames (MRzero asks for
+      positions at the middle of each event);
+    - *waveform*: one single-repetition sequence per amplitude (``Sequence(normalized_grads=
+      False)``: SI gradient moments), an ideal 90 degree excitation, one event per frame
+      interval (split at the waveform's switching times) whose moment is
+      gamma / (2 pi) A int_event shape(t) dt in cycles/m, and one ADC sample at the end of
+      the waveform; executed with ``fid_graph`` (one transverse state: exact for a single
+      excitation). No relaxation (T1, T2, T2' = 1e6 s; D at MRzero's floor, an attenuation
+      below 1e-7), no B0, B1 = 1, no intra-voxel dephasing: pure phase accumulation;
+    - *voxels*: one receive coil per profile voxel, sensitivity 1 for the points binned in it
+      at the frame nearest the end of the waveform (the satellites' binning), 0 elsewhere,
+      so one run gives every voxel's signal.
+
+    MRzero's phase is exp(-2 pi i k.x) (its sign since 1.0), granmri's exp(+i gamma int g.x
+    dt): the adapter returns the complex conjugate. The event-midpoint rule on positions
+    linear between frames is the exact integral of the piecewise-constant waveform against
+    them (``Sequence.frame_weights``), so the peer's error against the truth is the points'
+    Monte-Carlo error (plus MRzero's float32); :func:`reference_signal` is the same sum in
+    float64 numpy, the check of what the peer was given.
+``cmrsim`` (``pip install cmrsim``, TensorFlow)
+    Detected only: no adapter yet.
 
 Run alone with ``python -m benchmarks.peers [--quick]``.
 """
@@ -27,21 +63,36 @@ import importlib.metadata
 import importlib.util
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from granmri_core.formats.hdf5 import Geometry, Trajectories
-from granmri_core.simulation.simulate import simulate
+from granmri_core.geometry.roi import particle_z_range
+from granmri_core.simulation.rotation import RotationPlan
+from granmri_core.simulation.satellites import satellite_voxels
+from granmri_core.simulation.sequence import Sequence
+from granmri_core.simulation.settings import SimulationOptions
+from granmri_core.simulation.simulate import _satellite_points, plan_simulation, simulate
+from granmri_core.units import GAMMA_PROTON
 
 from ._common import fmt, markdown_table
 
-__all__ = ["run", "peer_scene", "PEERS"]
+__all__ = ["run", "peer_scene", "peer_inputs", "reference_signal", "mrzero_signal",
+           "PeerInputs", "PEERS"]
 
 RADIUS = 0.22e-3
-N_SPHERES, N_POINTS = 300, 3500
-#: (display name, import name, how to install)
-PEERS = (("cmrsim", "cmrsim", "`pip install cmrsim`, needs TensorFlow"),
-         ("MRzeroCore", "MRzeroCore", "`pip install MRzeroCore`, needs PyTorch"))
+N_POINTS = 3500
+N_SPHERES = 300
+#: (display name, import name, how to install, adapter or None)
+PEERS = (("cmrsim", "cmrsim", "`pip install cmrsim`, needs TensorFlow", None),
+         ("MRzeroCore", "MRzeroCore", "`pip install MRzeroCore`, needs PyTorch",
+          "mrzero_signal"))
+#: runs per peer (its time is the best of them): a peer takes minutes on the full scene
+PEER_REPEAT = 1
+# "no relaxation" for MRzero: its tensors are float32, 1e6 s gives factors of exactly 1
+_NO_RELAXATION = 1e6
 
 
 def peer_scene(n_spheres: int = N_SPHERES, seed: int = 0) -> Trajectories:
@@ -58,6 +109,180 @@ def peer_scene(n_spheres: int = N_SPHERES, seed: int = 0) -> Trajectories:
                         geometry=Geometry("box", box_min=(0, 0, 0), box_max=tuple(size)))
 
 
+# --------------------------------------------------------------------------- peer inputs
+@dataclass(frozen=True)
+class PeerInputs:
+    """What an adapter feeds a peer: points, their motion, the waveform, the binning.
+
+    Attributes
+    ----------
+    frame_times : ndarray, shape (F,)
+        Frames up to the one holding the end of the waveform, s (from the first frame).
+    positions : ndarray, shape (F, M, 3)
+        Lab position of every point at every frame, m (points sphere-major: sphere i owns
+        points ``i * n_points ... (i + 1) * n_points - 1``).
+    weight : float
+        Weight of one point, 1 / n_points (a whole sphere sums to 1).
+    voxel : ndarray of int, shape (M,)
+        Profile voxel of each point at the binning frame, -1 outside the ROI.
+    n_voxel : int
+    event_edges : ndarray, shape (E + 1,)
+        Event boundaries, s: the frame times and the waveform's switching times, up to
+        its end.
+    event_moment : ndarray, shape (E,)
+        Integral of the unit waveform over each event, s (gradient moment per T/m).
+    amplitudes : ndarray, shape (n_amp,)
+        Gradient amplitudes, T/m (gradient along x).
+    """
+
+    frame_times: np.ndarray
+    positions: np.ndarray
+    weight: float
+    voxel: np.ndarray
+    n_voxel: int
+    event_edges: np.ndarray
+    event_moment: np.ndarray
+    amplitudes: np.ndarray
+
+    def frame_weights(self) -> np.ndarray:
+        """w (F,), s: the events' moments at their midpoints, linear between frames.
+
+        sum_k w_k x(t_k) is what a peer sampling each event at its middle computes; it
+        equals :meth:`Sequence.frame_weights` (the exact integral against positions linear
+        between frames).
+        """
+        t = self.frame_times
+        mid = 0.5 * (self.event_edges[:-1] + self.event_edges[1:])
+        j = np.clip(np.searchsorted(t, mid, side="right") - 1, 0, t.size - 2)
+        frac = (mid - t[j]) / (t[j + 1] - t[j])
+        w = np.zeros(t.size)
+        np.add.at(w, j, self.event_moment * (1.0 - frac))
+        np.add.at(w, j + 1, self.event_moment * frac)
+        return w
+
+
+def peer_inputs(traj: Trajectories, n_points: int = N_POINTS, sequence: Sequence | None = None,
+                rng=1) -> PeerInputs:
+    """The satellites of ``simulate(traj, case="rotation", method="satellites", rng=rng)``
+    and their motion, for a peer (one sample, box ROI, rotation case).
+
+    The points are the satellite row's own (same Philox streams); their positions at the
+    frames are the binning-frame centres plus the offsets turned by an exact rotation per
+    frame step (omega the mean of the step's two frames), not the satellites' first-order
+    Eq. 18 products.
+    """
+    if traj.n_sample != 1 or traj.geometry.kind != "box":
+        raise ValueError("peer_inputs: one sample in a box geometry")
+    seq = Sequence.bipolar() if sequence is None else sequence
+    plan = plan_simulation(traj.geometry, traj.radius, 1,
+                           SimulationOptions(sequence=seq, case="rotation", method="satellites",
+                                             n_satellites=n_points), rng,
+                           z_range=lambda: particle_z_range(traj.position))
+    n = traj.n_particle
+    t = traj.time[0] - traj.time[0, 0]
+    rplan = RotationPlan(t, seq)
+    last = rplan.n_interval  # the frame at or after the end of the waveform
+    t = t[: last + 1]
+    r0 = _satellite_points(traj.radius, n_points, plan.satellite_key, np.zeros(n, np.int64),
+                           np.arange(n))
+    centre = traj.position[0, rplan.near]  # rotation case: centres frozen at the binning frame
+    omega = traj.omega[0]
+    positions = np.empty((t.size, n, n_points, 3))
+    turn = Rotation.identity(n)
+    for k in range(t.size):
+        if k:
+            step = 0.5 * (omega[k - 1] + omega[k]) * (t[k] - t[k - 1])
+            turn = Rotation.from_rotvec(step) * turn  # lab-frame omega: left product
+        positions[k] = centre[:, None, :] + np.einsum("nij,nsj->nsi", turn.as_matrix(), r0)
+    positions = positions.reshape(t.size, n * n_points, 3)
+    voxel = satellite_voxels(positions[rplan.near], plan.roi)
+    edges = np.unique(np.concatenate([t[t < seq.end], seq.times[seq.times < seq.end],
+                                      [seq.end]]))
+    edges = edges[edges >= 0.0]
+    cum = np.concatenate([[0.0], np.cumsum(seq.shape * np.diff(seq.times))])
+    moment = np.diff(np.interp(edges, seq.times, cum, left=0.0, right=cum[-1]))
+    return PeerInputs(frame_times=t, positions=positions, weight=1.0 / n_points, voxel=voxel,
+                      n_voxel=plan.roi.n_voxel, event_edges=edges, event_moment=moment,
+                      amplitudes=seq.amplitudes.copy())
+
+
+def reference_signal(inputs: PeerInputs, weights: np.ndarray | None = None) -> np.ndarray:
+    """Signal (n_voxel, n_amp) of the inputs in float64 numpy, granmri's sign.
+
+    S_v(A) = weight sum over the points binned in v of exp(i gamma A sum_k w_k x_k), w the
+    events' midpoint rule (:meth:`PeerInputs.frame_weights`) unless ``weights`` is given
+    (e.g. ``Sequence.left_point_weights``, the satellites' rule).
+    """
+    w = inputs.frame_weights() if weights is None else np.asarray(weights, dtype=np.float64)
+    phase1 = GAMMA_PROTON * np.tensordot(w, inputs.positions[:, :, 0], axes=1)  # rad per T/m
+    keep = inputs.voxel >= 0
+    vox, phase1 = inputs.voxel[keep], phase1[keep]
+    out = np.empty((inputs.n_voxel, inputs.amplitudes.size), dtype=np.complex128)
+    for j, amp in enumerate(inputs.amplitudes):
+        z = np.exp(1j * amp * phase1)
+        out[:, j] = (np.bincount(vox, z.real, inputs.n_voxel)
+                     + 1j * np.bincount(vox, z.imag, inputs.n_voxel))
+    return inputs.weight * out
+
+
+# --------------------------------------------------------------------------- MRzeroCore
+def mrzero_signal(inputs: PeerInputs) -> np.ndarray:
+    """Signal (n_voxel, n_amp) of the inputs simulated by MRzeroCore (CPU), granmri's sign.
+
+    See the module docstring for what it is fed. Needs ``MRzeroCore`` (and so PyTorch).
+    """
+    import MRzeroCore as mr0
+    import torch
+
+    n_pt = inputs.positions.shape[1]
+    frames = torch.as_tensor(inputs.positions, dtype=torch.float32)  # (F, M, 3)
+    t_frames = torch.as_tensor(inputs.frame_times)
+    cache: dict[tuple, torch.Tensor] = {}
+
+    def voxel_motion(time: torch.Tensor) -> torch.Tensor:
+        """(E,) times -> (E, M, 3) positions, linear between frames."""
+        key = tuple(np.round(time.detach().cpu().double().numpy(), 12))
+        if key not in cache:
+            tt = time.detach().to(torch.float64).cpu()
+            j = torch.clamp(torch.searchsorted(t_frames, tt, right=True) - 1, 0,
+                            t_frames.numel() - 2)
+            frac = ((tt - t_frames[j]) / (t_frames[j + 1] - t_frames[j])).float()
+            cache[key] = (frames[j] * (1.0 - frac)[:, None, None]
+                          + frames[j + 1] * frac[:, None, None])
+        return cache[key]
+
+    inside = np.nonzero(inputs.voxel >= 0)[0]
+    coil = torch.zeros((inputs.n_voxel, n_pt), dtype=torch.float32)
+    coil[torch.as_tensor(inputs.voxel[inside]), torch.as_tensor(inside)] = 1.0
+    ones = torch.ones(n_pt, dtype=torch.float32)
+    data = mr0.SimData(
+        PD=ones * inputs.weight, T1=ones * _NO_RELAXATION, T2=ones * _NO_RELAXATION,
+        T2dash=ones * _NO_RELAXATION, D=torch.zeros(n_pt), B0=torch.zeros(n_pt),
+        B1=ones[None].clone(), coil_sens=coil,
+        size=torch.as_tensor(np.ptp(inputs.positions[0], axis=0), dtype=torch.float32),
+        affine=torch.eye(4), voxel_pos=frames[0].clone(),
+        nyquist=torch.full((3,), math.inf),
+        dephasing_func=lambda k, nyquist: torch.ones(k.shape[0]),  # point isochromats
+        voxel_motion=voxel_motion)
+    dt = torch.as_tensor(np.diff(inputs.event_edges), dtype=torch.float32)
+    out = np.empty((inputs.n_voxel, inputs.amplitudes.size), dtype=np.complex128)
+    for j, amp in enumerate(inputs.amplitudes):
+        seq = mr0.Sequence(normalized_grads=False)
+        rep = seq.new_rep(dt.numel())
+        rep.pulse.usage = mr0.PulseUsage.EXCIT
+        # excitation -i e^{i phase} (MRzero): phase pi/2 makes the transverse magnetisation 1
+        rep.pulse.angle = torch.tensor([0.5 * math.pi])
+        rep.pulse.phase = torch.tensor([0.5 * math.pi])
+        rep.event_time[:] = dt
+        rep.gradm[:, 0] = torch.as_tensor(GAMMA_PROTON / (2 * math.pi) * amp
+                                          * inputs.event_moment, dtype=torch.float32)
+        rep.adc_usage[-1] = 1  # sample at the end of the last event: the whole waveform
+        signal = mr0.execute_graph(mr0.fid_graph(seq), seq, data, print_progress=False)
+        out[:, j] = np.conj(signal[0].numpy().astype(np.complex128))
+    return out
+
+
+# --------------------------------------------------------------------------- benchmark
 def _best(func, repeat=3):
     best, out = math.inf, None
     for _ in range(repeat):
@@ -67,47 +292,82 @@ def _best(func, repeat=3):
     return best, out
 
 
+def _rms(signal: np.ndarray, ref) -> float:
+    return float(np.sqrt(np.mean(np.abs(signal - ref.signal) ** 2)) / ref.s0.max())
+
+
 def _err(sig, ref) -> float:
-    return float(np.sqrt(np.mean(np.abs(sig.signal - ref.signal) ** 2)) / ref.s0.max())
+    return _rms(sig.signal, ref)
 
 
-def _peer_status() -> list[tuple[str, str]]:
+def _peers() -> list[tuple[str, str, object]]:
+    """(name, status, adapter or None) of every peer: importable with an adapter or not."""
     out = []
-    for name, module, install in PEERS:
+    for name, module, install, adapter in PEERS:
         if importlib.util.find_spec(module) is None:
-            out.append((name, f"not installed ({install}): skipped"))
+            out.append((name, f"not installed ({install}): skipped", None))
             continue
         try:
             version = importlib.metadata.version(name)
         except importlib.metadata.PackageNotFoundError:
             version = "?"
-        out.append((name, f"{version} installed, but no adapter in this tree yet: skipped"))
+        if adapter is None:
+            out.append((name, f"{version} installed, but no adapter in this tree yet: skipped",
+                        None))
+            continue
+        try:
+            importlib.import_module(module)
+        except Exception as exc:  # noqa: BLE001 - any import failure skips the peer
+            out.append((name, f"{version} installed but not importable "
+                              f"({type(exc).__name__}: {exc}): skipped", None))
+            continue
+        out.append((name, version, globals()[adapter]))
     return out
 
 
 def run(quick: bool = False) -> str:
-    """Measure granmri's rows, report the peers' status; return a Markdown section."""
+    """Measure granmri's rows and every importable peer's; return a Markdown section."""
     n_spheres = 100 if quick else N_SPHERES
     traj = peer_scene(n_spheres)
     truth = simulate(traj, case="rotation", quad_tol=1e-14)
     n_amp = truth.signal.shape[-1]
+    n_enc = n_spheres * N_POINTS * n_amp
     rows = []
     for label, kwargs in (("granmri exact (default tol)", {}),
                           (f"granmri satellites N={N_POINTS}",
                            {"method": "satellites", "n_satellites": N_POINTS, "rng": 1})):
         elapsed, sig = _best(lambda kw=kwargs: simulate(traj, case="rotation", **kw))
-        rate = n_spheres * N_POINTS * n_amp / elapsed
-        rows.append([label, fmt(elapsed), fmt(rate), fmt(_err(sig, truth))])
+        rows.append([label, fmt(elapsed), fmt(n_enc / elapsed), fmt(_err(sig, truth))])
+    notes, inputs, ref = [], None, None
+    for name, status, adapter in _peers():
+        if adapter is None:
+            notes.append(f"- {name}: {status}")
+            continue
+        if inputs is None:  # the same inputs for every peer, not timed
+            start = time.perf_counter()
+            inputs = peer_inputs(traj, N_POINTS, rng=1)
+            prep = time.perf_counter() - start
+            ref = reference_signal(inputs)
+        elapsed, sig = _best(lambda a=adapter, x=inputs: a(x), repeat=PEER_REPEAT)
+        rows.append([f"{name} {status} N={N_POINTS}", fmt(elapsed), fmt(n_enc / elapsed),
+                     fmt(_rms(sig, truth))])
+        runs = "one run" if PEER_REPEAT == 1 else f"best of {PEER_REPEAT}"
+        notes.append(
+            f"- {name} {status} (CPU, float32, {runs}): the satellite row's points and "
+            f"their positions at the {inputs.frame_times.size} frames (built in {prep:.2g} s, "
+            f"not timed), {inputs.event_moment.size} gradient events, one run per amplitude "
+            f"(all {n_amp}, no conjugate symmetry). Against the float64 phase sum of the same "
+            f"inputs: {fmt(_rms(sig - ref + truth.signal, truth))}; that sum against the "
+            f"truth: {fmt(_rms(ref, truth))}.")
     table = markdown_table(["method", "time (s)", "isochromat-encodings/s",
                             "error vs truth (RMS / max s0)"], rows, align="lrrr")
-    notes = [f"- {name}: {status}" for name, status in _peer_status()]
     print(table)
     print("\n".join(notes))
     return "\n".join([
         "## Peers",
         "",
         f"{n_spheres} spinning spheres x {N_POINTS} points, {n_amp} amplitudes, one sample; "
-        "truth: the exact method at quad_tol = 1e-14. Wall times, best of 3.",
+        "truth: the exact method at quad_tol = 1e-14. Wall times, granmri best of 3.",
         "",
         table,
         "",
