@@ -5,15 +5,30 @@ No peer is needed, except for the last test (skipped unless MRzeroCore is import
 
 from __future__ import annotations
 
+import importlib
+import sys
+
 import numpy as np
 import pytest
+from conftest import REPO
 
-from benchmarks.peers import peer_inputs, peer_scene, reference_signal
 from granmri_core.formats.hdf5 import Trajectories
 from granmri_core.simulation.sequence import Sequence
 from granmri_core.simulation.simulate import simulate
 
 N = 300
+
+
+def _benchmark():
+    """benchmarks.peers (the benchmarks are not installed: import them from the tree)."""
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    return importlib.import_module("benchmarks.peers")
+
+
+peers = _benchmark()
+peer_inputs, peer_scene, reference_signal = (peers.peer_inputs, peers.peer_scene,
+                                             peers.reference_signal)
 
 
 def _scene(spin_z_only: bool) -> Trajectories:
@@ -70,10 +85,8 @@ def test_events_midpoint_rule_is_the_exact_frame_rule():
 
 def test_mrzero_adapter_matches_the_float64_sum():
     pytest.importorskip("MRzeroCore")
-    from benchmarks.peers import mrzero_signal
-
     traj = _scene(spin_z_only=False)
     inputs = peer_inputs(traj, 40, rng=1)
     ref = reference_signal(inputs)
-    got = mrzero_signal(inputs)
+    got = peers.mrzero_signal(inputs)
     assert _rel(got, ref, np.abs(ref[:, 0])) < 1e-5  # MRzero computes in float32
