@@ -45,7 +45,7 @@ STEP_TOL = 1e-11
 STEP_REL = 1e-4
 STEP_REL_DAMPING = 1e-2
 #: Curves per block of :func:`fit_even` (its per-iteration arrays stay in cache).
-FIT_BLOCK = 16384
+FIT_BLOCK = 4096
 
 
 @dataclass(frozen=True)
@@ -131,15 +131,16 @@ def _normal(w, jac, r):
                                                             r[..., None])[..., 0]
 
 
-def _spd_inverse(ms):
-    """Inverse and determinant of a batch of symmetric positive definite (B, k, k) matrices.
+def _spd_inverse(a):
+    """Inverse and determinant of a batch of symmetric positive definite matrices.
 
-    Cholesky written out over the (tiny) k with the batch as the last, contiguous axis: for
-    k <= 5 this is ~4x faster than LAPACK's per-matrix ``inv`` + ``det`` on large batches.
-    Pivots <= 0 (singular or indefinite) give det 0 and a garbage inverse (masked by the caller).
+    ``a`` is laid out (k, k, B), the batch last and contiguous, and so is the inverse: the
+    Cholesky factorisation is written out over the (tiny) k, every operation a contiguous
+    pass over the batch (for k <= 5 ~4x faster than LAPACK's per-matrix ``inv`` + ``det``
+    on large batches). Pivots <= 0 (singular or indefinite) give det 0 and a garbage inverse
+    (masked by the caller).
     """
-    k = ms.shape[-1]
-    a = np.ascontiguousarray(np.moveaxis(ms, (-2, -1), (0, 1)))     # (k, k, B)
+    k = a.shape[0]
     low = np.zeros_like(a)
     det = np.ones(a.shape[2:])
     for j in range(k):
@@ -154,7 +155,12 @@ def _spd_inverse(ms):
         li[i, i] = 1.0 / low[i, i]
         for j in range(i):
             li[i, j] = -np.sum(low[i, j:i] * li[j:i, j], axis=0) / low[i, i]
-    inv = np.einsum("ki...,kj...->...ij", li, li)
+    inv = np.empty_like(a)
+    for i in range(k):
+        for j in range(i + 1):
+            # (L^-1)^T L^-1: only rows >= max(i, j) of L^-1 are non-zero in columns i, j
+            inv[i, j] = np.sum(li[i:, i] * li[i:, j], axis=0)
+            inv[j, i] = inv[i, j]
     return inv, det
 
 
@@ -164,22 +170,32 @@ def solve_normal(m, g):
     ``m`` (B, k, k) must be symmetric positive semi-definite (a J^T W J with W >= 0);
     singular systems (determinant of the unit-diagonal scaled matrix <= 1e-14) give NaN.
     Returns x (B, k) and m^-1 (B, k, k).
+
+    Notes
+    -----
+    Everything runs in the (k, k, B) layout (one transposed copy in, one out), so each step
+    is a contiguous pass over the batch rather than a strided one over k.
     """
-    d = np.sqrt(np.abs(np.diagonal(m, axis1=1, axis2=2)))
-    good = np.all((d > 0) & np.isfinite(d), axis=1)
-    d = np.where(good[:, None], d, 1.0)
-    ms = m / (d[:, :, None] * d[:, None, :])
-    gs = g / d
-    ms = np.where(good[:, None, None] & np.isfinite(ms), ms, np.eye(m.shape[-1]))
-    gs = np.where(good[:, None] & np.isfinite(gs), gs, 0.0)
-    inv, det = _spd_inverse(ms)
-    cond_ok = det > 1e-14
-    x = np.matmul(inv, gs[..., None])[..., 0] / d
-    inv = inv / (d[:, :, None] * d[:, None, :])
-    ok = good & cond_ok
-    x[~ok] = np.nan
-    inv[~ok] = np.nan
-    return x, inv
+    k = m.shape[-1]
+    a = np.ascontiguousarray(np.moveaxis(m, 0, -1))                     # (k, k, B)
+    gs = np.ascontiguousarray(np.asarray(g, dtype=np.float64).T)        # (k, B)
+    d = np.sqrt(np.abs(a[np.arange(k), np.arange(k)]))                  # (k, B)
+    good = np.all((d > 0) & np.isfinite(d), axis=0)
+    d = np.where(good, d, 1.0)
+    a /= d[:, None, :] * d[None, :, :]
+    gs /= d
+    good &= np.all(np.isfinite(a), axis=(0, 1)) & np.all(np.isfinite(gs), axis=0)
+    if not good.all():
+        bad = ~good
+        a[:, :, bad] = np.eye(k)[:, :, None]
+        gs[:, bad] = 0.0
+    inv, det = _spd_inverse(a)
+    ok = good & (det > 1e-14)
+    x = np.einsum("ijb,jb->ib", inv, gs) / d
+    inv /= d[:, None, :] * d[None, :, :]
+    x[:, ~ok] = np.nan
+    inv[:, :, ~ok] = np.nan
+    return x.T, np.moveaxis(inv, -1, 0)
 
 
 @serial_blas
