@@ -177,8 +177,10 @@ def solve_normal(m, g):
     is a contiguous pass over the batch rather than a strided one over k.
     """
     k = m.shape[-1]
-    a = np.ascontiguousarray(np.moveaxis(m, 0, -1))                     # (k, k, B)
-    gs = np.ascontiguousarray(np.asarray(g, dtype=np.float64).T)        # (k, B)
+    # copies (scaled in place below): a (1, k, k) batch moved would still be contiguous, and
+    # the caller's arrays must not change
+    a = np.array(np.moveaxis(m, 0, -1), dtype=np.float64, order="C")    # (k, k, B)
+    gs = np.array(np.asarray(g).T, dtype=np.float64, order="C")         # (k, B)
     d = np.sqrt(np.abs(a[np.arange(k), np.arange(k)]))                  # (k, B)
     good = np.all((d > 0) & np.isfinite(d), axis=0)
     d = np.where(good, d, 1.0)

@@ -163,3 +163,18 @@ def test_solve_normal_matches_lapack_and_refuses_singular(k):
     np.testing.assert_allclose(x[2:], np.linalg.solve(m[2:], g[2:][..., None])[..., 0],
                                rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(inv[2:], np.linalg.inv(m[2:]), rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1, 2, 4])
+def test_solve_normal_leaves_its_inputs_unchanged(k):
+    """One system (a batch of one stays contiguous when moved): the caller's matrix and
+    right-hand side are not scaled in place; the solution is LAPACK's."""
+    rng = np.random.default_rng(k)
+    a = rng.normal(size=(1, 10, k))
+    m = np.einsum("bij,bik->bjk", a, a) * 1e6
+    g = rng.normal(size=(1, k))
+    m0, g0 = m.copy(), g.copy()
+    x, _ = solve_normal(m, g)
+    np.testing.assert_array_equal(m, m0)
+    np.testing.assert_array_equal(g, g0)
+    np.testing.assert_allclose(x[0], np.linalg.solve(m0[0], g0[0]), rtol=1e-12)
