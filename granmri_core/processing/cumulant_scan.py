@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..signal.cumulants import abs_groups, excess_kurtosis, fit_even, solve_normal
+from ..signal.cumulants import excess_kurtosis, fit_even, solve_normal, sum_by_abs
 from ..signal.fitting import plateau_index
 
 __all__ = ["CumulantScan", "scan_cumulants", "ORDERS"]
@@ -305,12 +305,8 @@ def _window_fits(p, data, inv_s0, weight, phase, phase_weight, masks, basis, s, 
     # pass B: one Gauss-Newton step of every (window, order) from its own pass-A fit, which
     # removes the log-transform bias (the normal equations of all windows are one matrix
     # product whatever their weights), on the distinct |p| (+-p merged: exact, half the work)
-    values, inverse = abs_groups(p)
-    onehot = np.zeros((len(p), len(values)))
-    onehot[np.arange(len(p)), inverse] = 1.0
-    w_g = wm @ onehot
-    with np.errstate(invalid="ignore", divide="ignore"):
-        y_g = np.where(w_g > 0, ((wm * y) @ onehot) / w_g, 0.0)
+    values, (w_g, wy_g) = sum_by_abs(p, wm, wm * y)
+    y_g = np.divide(wy_g, w_g, out=np.zeros_like(w_g), where=w_g > 0)
     basis_g = ((values / s) ** 2)[:, None] ** np.arange(basis.shape[1])[None, :]
     return y, _linear_fits_from(fits, w_g, y_g, basis_g, s, np.count_nonzero(wm > 0, axis=-1))
 
@@ -625,10 +621,7 @@ def _kurtosis_higher_order(p, y, w, fits, kurt, kurt_e, kwin, rows, s, order, po
         k4_, k4_e = excess_kurtosis(kf4.k2, kf4.k2_err, kf4.k4, kf4.k4_err, kf4.cov24)
     # the model depends on p^2 only: the order-4 fit (5 coefficients) needs spare distinct |p|
     # (in a window of 5 distinct |p| it interpolates, and its k4 is anything)
-    inv = abs_groups(p)[1]
-    onehot = np.zeros((len(p), inv.max() + 1))
-    onehot[np.arange(len(p)), inv] = 1.0
-    distinct = np.count_nonzero((w > 0) @ onehot, axis=1)
+    distinct = np.count_nonzero(sum_by_abs(p, w > 0)[1][0], axis=1)
     hi = (order >= 2) & kf4.ok & (distinct - 5 >= 2) & np.isfinite(k4_) & np.isfinite(k4_e)
     if stat_err is not None:
         # nested fits of the same points: the order-4 error cannot be below the order-2 one;

@@ -30,8 +30,8 @@ import numpy as np
 
 from .._blas import serial_blas
 
-__all__ = ["EvenFit", "OddFit", "abs_groups", "fit_even", "fit_odd", "excess_kurtosis",
-           "solve_normal"]
+__all__ = ["EvenFit", "OddFit", "abs_groups", "sum_by_abs", "fit_even", "fit_odd",
+           "excess_kurtosis", "solve_normal"]
 
 #: Signal-to-noise ratio below which a point does not enter the log-linear starting value.
 _START_SNR = 3.0
@@ -116,6 +116,19 @@ def abs_groups(p):
     key = np.round(ap / (top if top > 0 else 1.0) * 1e9)
     _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     return ap[first], inverse
+
+
+def sum_by_abs(p, *arrays):
+    """Sums of each array's last axis (the points ``p``) over the groups of equal |p|.
+
+    Returns the distinct |p| (:func:`abs_groups`) and the summed arrays, last axis n_groups:
+    a ``reduceat`` over the columns ordered by group (cheaper than a one-hot product).
+    """
+    values, inverse = abs_groups(p)
+    order = np.argsort(inverse, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(inverse[order]) != 0])
+    return values, [np.add.reduceat(np.asarray(a)[..., order], starts, axis=-1)
+                    for a in arrays]
 
 
 def _scale(p, w):
@@ -272,12 +285,8 @@ def _fit_even_block(p, y, w, order, start, s, iterations):
     fac = (s[:, None] / big) ** (2 * powers[None, :])
     # distinct |p| with any weight: the merged points (columns grouped by |p|, then summed
     # per group: a reduceat, cheaper than a product with the one-hot matrix)
-    uniq, inv = abs_groups(p)
-    order_p = np.argsort(inv, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(inv[order_p]) != 0])
     wy = w * y
-    wsum = np.add.reduceat(w[:, order_p], starts, axis=1)
-    wysum = np.add.reduceat(wy[:, order_p], starts, axis=1)
+    uniq, (wsum, wysum) = sum_by_abs(p, w, wy)
     keep = np.any(wsum > 0, axis=0)
     if not keep.all():
         wsum, wysum, uniq = wsum[:, keep], wysum[:, keep], uniq[keep]
