@@ -28,6 +28,7 @@ import numpy as np
 from scipy import special, stats
 
 from .._blas import serial_blas
+from .cumulants import abs_groups, sum_by_abs
 
 __all__ = [
     "MODELS",
@@ -394,6 +395,8 @@ def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False
     y = np.asarray(y, dtype=np.float64)
     w = np.asarray(weights, dtype=np.float64)
     n_b = y.shape[0]
+    n_pts = np.count_nonzero(w > 0, axis=1)
+    p, y, w, chi2_const = _merge_signs(p, y, w)
     free_idx = [i for i in range(3) if free[i]]
     radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n_b,))
     fixed_v = np.zeros((n_b, 3)) if fixed is None else np.broadcast_to(
@@ -429,12 +432,40 @@ def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False
     th = theta[order]
     _lm_batch(model, p, y[order], w[order], radius[order], free_idx, th,
               prec[order][:, free_idx], mu[order][:, free_idx], max_iter, tol, out, order,
-              total, chunk)
+              total, chunk, n_pts[order])
+    out.chi2 += chi2_const
     return out
 
 
+def _merge_signs(p, y, w):
+    """Merge the points of equal |p| into one: ``(|p|, ybar, W, chi2 constant)``.
+
+    Every model depends on p through p^2 only, so the points of one |p| (+p and -p) enter the
+    normal equations as one point of weight W = sum w at the weighted mean ybar = sum w y / W:
+    sum w (y - f)^2 = W (ybar - f)^2 + (sum w y^2 - W ybar^2), the same minimum, gradient
+    and curvature, at half the points on a symmetric grid. A non-finite y (which poisons its
+    curve, whatever its weight) makes its merged point non-finite.
+    """
+    n_p = p.shape[0]
+    uniq, inverse = abs_groups(p)
+    if len(uniq) == n_p:
+        return p, y, w, 0.0
+    _, (wsum, wysum) = sum_by_abs(p, w, w * y)
+    bad = ~np.isfinite(y)
+    if bad.any():
+        wysum = np.where(sum_by_abs(p, bad)[1][0] > 0, np.nan, wysum)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ybar = np.divide(wysum, wsum, out=np.zeros_like(wsum), where=wsum != 0)
+    ybar = np.where(np.isfinite(wysum), ybar, np.nan)
+    # the spread about the group means, summed as such (no cancellation against chi^2)
+    dev = y - ybar[:, inverse]
+    const = np.einsum("ij,ij->i", w, dev * dev)
+    const = np.where(np.isfinite(const), const, 0.0)
+    return uniq, ybar, wsum, const
+
+
 def _lm_batch(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, out, sl,
-              total=False, chunk=1024):
+              total=False, chunk=1024, n_pts=None):
     """Levenberg-Marquardt on a batch; writes into ``out[sl]`` (``theta`` in place).
 
     One iteration loop serves the whole batch (its bookkeeping is a few small arrays
@@ -447,7 +478,8 @@ def _lm_batch(model, p, y, w, radius, free_idx, theta, prec, mu, max_iter, tol, 
     """
     n_b = y.shape[0]
     k = len(free_idx)
-    n_pts = np.count_nonzero(w > 0, axis=1)
+    if n_pts is None:   # points before any merging (see _merge_signs)
+        n_pts = np.count_nonzero(w > 0, axis=1)
     dof = n_pts + np.count_nonzero(prec > 0, axis=1) - k
 
     # Gaussian and rotation: every Jacobian column is (per-curve scalar) x p^(2m) x (one of

@@ -261,5 +261,44 @@ def test_window_ordering_and_column_blocks_do_not_change_fits():
         one = fitting.fit_curves("rotation", P64, y[j:j + 1], w[j:j + 1], **kw)
         err = one.errors[0]
         assert np.all(np.abs(batch.params[i] - one.params[0]) <= 1e-9 * err)
-        assert np.allclose(batch.errors[i], err, rtol=1e-9)
+        # the errors to rounding; W's (at 80 s/m barely determined: err/W up to ~1e3) comes
+        # from an inverse whose condition number amplifies the summation order's rounding
+        assert np.allclose(batch.errors[i, :2], err[:2], rtol=1e-9)
+        assert np.allclose(batch.errors[i, 2], err[2], rtol=1e-7)
         assert batch.n_points[i] == one.n_points[0] and batch.ok[i] == one.ok[0]
+
+
+@pytest.mark.parametrize("model,free,total", [("gaussian", (True, True, False), False),
+                                              ("parabola", (True, True, False), False),
+                                              ("rotation", (True, False, True), False),
+                                              ("rotation", (True, True, True), True)])
+def test_plus_and_minus_p_merged_fit_the_unmerged_points(model, free, total):
+    """The points at +p and -p are merged into one (weights summed, data weighted-averaged;
+    every model is even in p): the fit equals that of the same points kept apart (the -p
+    side moved by 1e-8 of itself, so no two |p| coincide), with different data and weights
+    on the two sides, to 1e-4 standard errors; chi^2 includes the spread between the sides.
+    A NaN on either side still fails its curve."""
+    rng = np.random.default_rng(31)
+    n = 40
+    y = models.signal(P64, 0, rng.uniform(5e-6, 3e-5, (n, 1)), R,
+                      rng.uniform(200, 1500, (n, 1))).real + rng.normal(0, 0.01, (n, 64))
+    w = rng.uniform(0.5e4, 2e4, (n, 64)) * (np.abs(P64) <= 250.0)
+    apart = np.where(P64 < 0, P64 * (1 + 1e-8), P64)
+    kw = dict(radius=R, free=free, fixed=(1, 0, 0), total=total, tol=1e-6, max_iter=200)
+    merged = fitting.fit_curves(model, P64, y, w, **kw)
+    alone = fitting.fit_curves(model, apart, y, w, **kw)
+    assert merged.ok.all() and alone.ok.all()
+    # (a joint fit whose W is not determined ends where the creep along its flat valley
+    # stops, which depends on rounding: those curves are left out)
+    det = alone.errors[:, 2] < np.abs(alone.params[:, 2]) if total else np.ones(n, bool)
+    assert det.sum() >= 30
+    for k in np.flatnonzero(free):
+        assert np.all(np.abs(merged.params[det, k] - alone.params[det, k])
+                      <= 1e-4 * alone.errors[det, k])
+    assert np.allclose(merged.errors[det][:, free], alone.errors[det][:, free], rtol=1e-4)
+    assert np.allclose(merged.chi2[det], alone.chi2[det], rtol=1e-6)
+    assert np.array_equal(merged.dof, alone.dof)
+    assert np.array_equal(merged.n_points, alone.n_points)
+    y_nan = y.copy()
+    y_nan[3, 2] = np.nan
+    assert not fitting.fit_curves(model, P64, y_nan, w, **kw).ok[3]
