@@ -198,6 +198,11 @@ class DataStore(param.Parameterized):
         self._uploads: dict[str, str | None] = {}  # data set name -> uploaded content digest
         self._lock = threading.RLock()
         self._syncing = False
+        # a radius change then rescales the exact-Rot fit instead of re-fitting (the core
+        # keeps the radius-free fit: see granmri_core.processing.reuse_fits)
+        from granmri_core.processing import reuse_fits
+
+        reuse_fits(True)
         self._table: tuple | None = None  # (key, profile table): a voxel change reuses it
         self._table_rows: dict = {}  # each data set's rows of the table, per fit
         #: Context manager factory around a settings change and everything it triggers (the

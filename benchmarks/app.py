@@ -12,7 +12,11 @@ baseline is the core alone, ``process()`` with the same settings, timed in the s
 Browser-side drawing is not included (it runs in parallel on the client).
 
 Every timed change uses settings not seen before (the store caches fits), except the
-"revisit" row, which returns to cached settings. The target is 150 ms per change.
+"revisit" row, which returns to cached settings. The target is 150 ms per change. A radius
+change re-uses the exact-Rot window fits of the previous radius (the model depends on R and
+<omega^2> only through R^2 <omega^2>: :func:`granmri_core.processing.reuse_fits`, on in the
+dashboard), so its re-fit is a rescaling; "core alone" is ``process()`` with that off, the
+full fit.
 
 The browser table (:func:`browser_latency`, headless Debian chromium through playwright)
 measures a window and a model change on the first page from the widget to the last
@@ -136,13 +140,20 @@ def _apply(store, setup: dict) -> None:
 
 
 def _core_time(app) -> float:
+    """``process()`` alone with the shown data set's settings, kept fits off (a full fit)."""
     from granmri_app.store import compute_profile
+    from granmri_core.processing import reuse_fits
 
     store = app.store
     ds = store.datasets[store.state.dataset]
-    start = time.perf_counter()
-    compute_profile(ds.signal, translational=store.reference_for(ds.name), **store.settings())
-    return time.perf_counter() - start
+    was = reuse_fits(False)
+    try:
+        start = time.perf_counter()
+        compute_profile(ds.signal, translational=store.reference_for(ds.name),
+                        **store.settings())
+        return time.perf_counter() - start
+    finally:
+        reuse_fits(was)
 
 
 def _voxel_app():

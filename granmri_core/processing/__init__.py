@@ -5,10 +5,24 @@
 - :mod:`.decompose` - translational inputs and the rotational decomposition.
 - :mod:`.profile` - the :class:`Profile` result and its CSV.
 - :mod:`.process` - :func:`process`, the entry point.
+- :func:`reuse_fits` - keep the radius-free part of exact-Rot fits between calls (dashboard).
 """
 
 from .decompose import TranslationalProfile, read_translational_profile
+from . import _memo
 from .process import FLAGS, Profile, process, read_profile_csv
+
+
+def reuse_fits(on: bool = True) -> bool:
+    """Keep the window fits of the exact-Rot model between :func:`process` calls.
+
+    The model depends on the particle radius R and <omega^2> only through R^2 <omega^2>, so
+    calls that differ only in the radius share one fit (a new radius is then a rescaling,
+    not a re-fit). Off by default (each call fits); the dashboard switches it on. Returns
+    the previous state; ``reuse_fits(False)`` also forgets the kept fits.
+    """
+    return _memo.enable(on)
+
 
 __all__ = [
     "FLAGS",
@@ -17,4 +31,5 @@ __all__ = [
     "process",
     "read_profile_csv",
     "read_translational_profile",
+    "reuse_fits",
 ]

@@ -10,6 +10,7 @@ chosen by :func:`granmri_core.signal.fitting.plateau_index` (automatic) or fixed
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from scipy import stats
 from ..errors import InputError
 from ..signal import fitting
 from ..signal.cumulants import abs_groups
+from . import _memo
 
 __all__ = ["CHI2_PVALUE", "BLOCK_ELEMENTS", "WindowFit", "scan_grid", "fit_windows",
            "misfit_pvalue"]
@@ -98,6 +100,11 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
                 prior_sd=None, model=None):
     """Fit every window of ``grid`` for every curve; choose the window per curve.
 
+    The rotation model depends on R and W = <omega^2> only through R^2 W (and the
+    Marquardt-scaled iteration is invariant under the rescaling), so it is fitted at unit
+    radius in R^2 W and mapped back: fits that differ only in the radius are one fit, kept
+    in a small memo (:mod:`._memo`) keyed by the data and settings.
+
     Parameters
     ----------
     y, w : ndarray, shape (n, n_p)
@@ -114,6 +121,42 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
     WindowFit
     """
     model = model or cfg.model
+    radius = np.asarray(radius, dtype=np.float64)
+    if model != "rotation" or not np.all(radius > 0) or not np.all(np.isfinite(radius)):
+        return _fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean,
+                            prior_sd, model)
+    r2 = radius**2
+
+    def unit(a):   # the W column in units of R^2 W
+        if a is None:
+            return None
+        a = np.array(np.broadcast_to(a, (len(radius), 3)), dtype=np.float64)
+        a[:, 2] *= r2
+        return a
+
+    fixed_u, mean_u, sd_u = unit(fixed), unit(prior_mean), unit(prior_sd)
+    key = _memo.digest("fit_windows", model, cfg.v_mode, cfg.n_sigma, cfg.rel_tol,
+                       cfg.noise_dof, tuple(bool(f) for f in free), fixed_index, p, y, w,
+                       np.asarray(grid, dtype=np.float64), fixed_u, mean_u, sd_u)
+    fit = _memo.lookup(key)
+    if fit is None:
+        fit = _fit_windows(cfg, p, y, w, grid, fixed_index, np.ones_like(radius), free,
+                           fixed_u, mean_u, sd_u, model)
+        _memo.store(key, fit)
+    params = fit.params.copy()
+    params[:, 2] /= r2
+    cov = fit.cov.copy()
+    cov[:, 2, :] /= r2[:, None]
+    cov[:, :, 2] /= r2[:, None]
+    # copies throughout: the memo's entry is never handed out for modification
+    return dataclasses.replace(fit, params=params, cov=cov, **{
+        f.name: getattr(fit, f.name).copy() for f in dataclasses.fields(fit)
+        if f.name not in ("params", "cov") and isinstance(getattr(fit, f.name), np.ndarray)})
+
+
+def _fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean, prior_sd,
+                 model):
+    """:func:`fit_windows` itself (any model, the given radius)."""
     n, n_u = y.shape
     n_w = len(grid)
     masks = np.abs(p)[None, :] <= grid[:, None] * (1 + 1e-12)
