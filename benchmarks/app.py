@@ -146,7 +146,7 @@ def _core_time(app) -> float:
 
     store = app.store
     ds = store.datasets[store.state.dataset]
-    was = reuse_fits(False)
+    was = reuse_fits(False, forget=False)
     try:
         start = time.perf_counter()
         compute_profile(ds.signal, translational=store.reference_for(ds.name),

@@ -28,12 +28,13 @@ _entries: OrderedDict[bytes, object] = OrderedDict()
 _enabled = False
 
 
-def enable(on: bool = True) -> bool:
-    """Switch the memo on or off (off also forgets every entry); returns the old state."""
+def enable(on: bool = True, *, forget: bool = True) -> bool:
+    """Switch the memo on or off (off also forgets every entry unless not ``forget``);
+    returns the old state."""
     global _enabled
     with _lock:
         old, _enabled = _enabled, bool(on)
-        if not on:
+        if not on and forget:
             _entries.clear()
     return old
 

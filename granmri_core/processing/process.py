@@ -51,6 +51,7 @@ from .prepare import fit_line, prepare_signal, unwrap_against_line, wrap
 from .profile import FLAGS, OK, Profile, read_profile_csv
 from .settings import ProcessSettings
 from .windows import CHI2_PVALUE as _CHI2_PVALUE
+from . import _memo
 from .windows import fit_windows as _fit_windows
 from .windows import misfit_pvalue as _misfit_pvalue
 from .windows import scan_grid as _grid
@@ -545,10 +546,19 @@ def _analyse_cumulant(prep, cfg) -> VoxelFit:
         weight = mult[None, :] * (s0[idx, None] / sig) ** 2
         phase_w = np.where(mag * np.sqrt(mult) >= cfg.min_snr * sig,
                            mult * (mag / sig) ** 2, 0.0)
-    cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid,
-                        n_sigma=cfg.n_sigma_cumulant, rel_tol=cfg.model_tol,
-                        fixed_index=fixed_index, magnitude=cfg.fit_on == "magnitude",
-                        pool=cfg.truncation_pool)
+    scan_kw = dict(n_sigma=cfg.n_sigma_cumulant, rel_tol=cfg.model_tol,
+                   fixed_index=fixed_index, magnitude=cfg.fit_on == "magnitude",
+                   pool=cfg.truncation_pool)
+    # kept between calls when reuse_fits() is on: the model-free check of an exact-Rot fit
+    # is the same scan whatever the radius or the translational reference (nothing below
+    # modifies ``cs``: its values are copied into ``out``)
+    key = _memo.digest("scan_cumulants", p, data, s0[idx], weight, unw, phase_w, grid,
+                       sorted(scan_kw.items())) if _memo.enabled() else None
+    cs = None if key is None else _memo.lookup(key)
+    if cs is None:
+        cs = scan_cumulants(p, data, s0[idx], weight, unw, phase_w, grid, **scan_kw)
+        if key is not None:
+            _memo.store(key, cs)
     fail = ~cs.ok
     flags["fit_failed"][idx] = fail
     flags["truncation"][idx] = ~cs.admissible & ~fail

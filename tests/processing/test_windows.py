@@ -106,3 +106,39 @@ def test_kept_fits_give_the_same_numbers_and_are_never_modified(monkeypatch):
     assert _memo.lookup(next(iter(_memo._entries), b"")) is None
     process(sig, model="rotation", radius=R2, p_max=200.0)
     assert len(calls) == 3
+
+
+def test_kept_cumulant_check_of_a_decomposition_gives_fresh_numbers(monkeypatch):
+    """Ratio route with the exact Rot: its model-free cumulant check is kept across a radius
+    change, and the decomposition equals a fresh call's."""
+    import importlib
+
+    from granmri_core import PFGSignal
+
+    process_module = importlib.import_module("granmri_core.processing.process")
+    gen = np.random.default_rng(4)
+    n = 24
+    v = np.linspace(2e-6, 3e-5, n)[:, None]
+    w = np.linspace(300.0, 2000.0, n)[:, None]
+
+    def noisy(clean):
+        return 1000.0 * clean + 2.0 * (gen.standard_normal(clean.shape)
+                                       + 1j * gen.standard_normal(clean.shape))
+
+    pos = np.arange(n) * 1e-4
+    tot = PFGSignal(signal=noisy(model_signal(P, 0.0, v, R1, w)), p=P, position=pos)
+    tra = PFGSignal(signal=noisy(model_signal(P, 0.0, v) + 0 * w), p=P, position=pos)
+    fresh = process(tot, model="rotation", radius=R2, translational=tra)
+    reuse_fits(True)
+    scans = []
+    real = process_module.scan_cumulants
+    monkeypatch.setattr(process_module, "scan_cumulants",
+                        lambda *a, **k: scans.append(1) or real(*a, **k))
+    process(tot, model="rotation", radius=R1, translational=tra)
+    n_first = len(scans)
+    kept = process(tot, model="rotation", radius=R2, translational=tra)
+    assert len(scans) == n_first
+    for col in ("omega_variance", "omega_variance_err", "translational_variance"):
+        assert np.allclose(getattr(kept, col), getattr(fresh, col), rtol=1e-12,
+                           equal_nan=True), col
+    assert np.array_equal(kept.flag, fresh.flag)
