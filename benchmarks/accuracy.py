@@ -191,6 +191,7 @@ def _stats(est, err, truth):
     z = (est[zok] - truth[zok]) / err[zok]
     nan = float("nan")
     return {"bias": float(np.median(rel)) if rel.size else nan,
+            "abs_rel": float(np.median(np.abs(rel))) if rel.size else nan,
             "z_mean": float(np.mean(z)) if z.size else nan,
             "z_sd": float(np.std(z)) if z.size else nan,
             "rel_err": float(np.median(err[zok] / truth[zok])) if z.size else nan,
@@ -212,7 +213,8 @@ def _het_rows(het):
             ok = (f"{100 * np.mean(~a['flagged'][sel]):.0f} % / "
                   f"{100 * np.mean(a['would_ok'][sel]):.0f} %") if route == "joint" else ""
             rows.append([route, "κ₂" if route in KAPPA_ROUTES else "⟨ω²⟩", f"{sd:g}",
-                         f"{100 * st['bias']:+.1f} %", f"{st['z_mean']:+.2f}", f"{st['z_sd']:.2f}",
+                         f"{100 * st['bias']:+.1f} %", f"{100 * st['abs_rel']:.1f} %",
+                         f"{st['z_mean']:+.2f}", f"{st['z_sd']:.2f}",
                          f"{100 * st['rel_err']:.1f} %", flagged,
                          f"{100 * (1 - st['finite']):.0f} %", u_bias, ok,
                          fmt(het["rates"][route]) if sd == LOG_SD[0] else ""])
@@ -377,8 +379,9 @@ def run(quick: bool = False) -> str:
     rows, plot = _het_rows(het)
     image = _plot(plot)
     het_table = markdown_table(
-        ["route", "estimate", "log-sd", "bias", "z mean", "z sd", "med err/truth", "flagged",
-         "NaN", "⟨u²⟩ bias", "ok / ok if homog.", "voxels/s"], rows, align="lllrrrrrrrrr")
+        ["route", "estimate", "log-sd", "bias", "med |rel. error|", "z mean", "z sd",
+         "med err/truth", "flagged", "NaN", "⟨u²⟩ bias", "ok / ok if homog.", "voxels/s"], rows,
+        align="lllrrrrrrrrrr")
     kurt_table = markdown_table(
         ["log-sd", "S0/σ", "true excess kurtosis", "median recovered", "median error", "z mean",
          "z sd", "order ≥ 2 chosen"], _kurt_rows(het), align="llrrrrrr")
@@ -402,7 +405,9 @@ def run(quick: bool = False) -> str:
     legend = ("ratio: translational= the translation-only signal, default model (κ₂ "
               "difference); ratio/Rot: the same with model='rotation' (S_total/S_trans fitted "
               "with the exact Rot); DEM: translational= the known ⟨u²⟩ (TranslationalProfile). "
-              "bias: median (est/truth − 1); z = (est − truth)/err over finite values; flagged: "
+              "bias: median (est/truth − 1); med |rel. error|: median |est/truth − 1| (the issue's "
+              "accuracy measure); med err/truth: the median error bar, relative; "
+              "z = (est − truth)/err over finite values; flagged: "
               "flag ≠ ok; NaN: no estimate; ⟨u²⟩ bias: the route's translational_variance; ok if "
               "homog.: joint voxels that would be ok with homogeneous_translation=True.")
     dem_note = ("Cells: median signed / median |rel. diff| / fraction within 10 %, in voxels with "

@@ -294,3 +294,50 @@ def test_velocity_errors_cover_a_skewed_mixture_at_experiment_snr():
         z.append(((prof.velocity - k1) / prof.velocity_err)[band])
     z = np.concatenate(z)
     assert abs(np.mean(z)) < 0.3 and 0.8 < np.std(z) < 1.45
+
+
+# the issue's heterogeneous grid: (<u^2> m^2/s^2, <omega^2> rad^2/s^2, R m)
+GRID = ((5e-6, 200.0, 0.22e-3), (5e-6, 2500.0, 0.30e-3), (20e-6, 1000.0, 0.30e-3),
+        (20e-6, 2500.0, 0.22e-3), (100e-6, 200.0, 0.30e-3), (100e-6, 2500.0, 0.22e-3))
+
+
+@pytest.mark.parametrize("log_sd", [0.5, 1.0, 1.2])
+def test_omega_routes_on_the_heterogeneous_grid(log_sd):
+    """<omega^2> by the ratio route (translation-only signal) and the DEM route (known <u^2>)
+    on the issue's grid (6 scenes x S0/sigma 100, 300, 1000 x 40 realisations, exact ensemble
+    signals): median |relative error| <= 10 % and z-score sd <= 1.5 for both; the kappa2 of
+    the total signal with z-score sd in 0.8 ... 1.3. Measured (benchmarks/accuracy.py, 120
+    realisations): median |rel. error| 2.6 / 6.4 / 8.8 % (ratio) and 2.5 / 6.0 / 8.7 % (DEM),
+    z-sd 0.96 ... 1.05; the median |rel. error| is largest at S0/sigma 100 (13.9 / 15.1 % at
+    log-sd 1.2), where the pooled value has its margin from the higher SNRs."""
+    from granmri_core.processing import TranslationalProfile
+
+    gen = np.random.default_rng(17)
+    n = 40
+    rel = {"ratio": [], "DEM": []}
+    z = {"ratio": [], "DEM": [], "kappa2": []}
+    for u2, w2, r in GRID:
+        tot_c = heterogeneous_signal(P, 0.02, u2, r, w2, log_sd)
+        tra_c = heterogeneous_signal(P, 0.02, u2, r, 0.0, log_sd)
+        for snr in (100.0, 300.0, 1000.0):
+            def make(clean):
+                s = clean[None, :] + (gen.standard_normal((n, len(P)))
+                                      + 1j * gen.standard_normal((n, len(P)))) / snr
+                return PFGSignal(signal=s, p=P, position=np.arange(n) * 1e-2,
+                                 attrs={"particle_radius_m": r})
+            tot, tra = make(tot_c), make(tra_c)
+            known = TranslationalProfile(tot.position, np.full(n, u2), np.zeros(n),
+                                         source="known")
+            cum = process(tot)
+            z["kappa2"].append((cum.variance - (u2 + 0.4 * r * r * w2)) / cum.variance_err)
+            for route, trans in (("ratio", tra), ("DEM", known)):
+                prof = process(tot, translational=trans)
+                rel[route].append(prof.omega_variance / w2 - 1)
+                z[route].append((prof.omega_variance - w2) / prof.omega_variance_err)
+    for route in ("ratio", "DEM"):
+        r_all, z_all = np.concatenate(rel[route]), np.concatenate(z[route])
+        assert np.all(np.isfinite(r_all))
+        assert np.median(np.abs(r_all)) <= 0.10, route
+        assert np.std(z_all) <= 1.5, route
+    zk = np.concatenate(z["kappa2"])
+    assert 0.8 <= np.std(zk) <= 1.3
