@@ -433,8 +433,59 @@ def fit_curves(model: str, p, y, weights, *, radius=0.0, free=(True, True, False
     _lm_batch(model, p, y[order], w[order], radius[order], free_idx, th,
               prec[order][:, free_idx], mu[order][:, free_idx], max_iter, tol, out, order,
               total, chunk, n_pts[order])
+    if model == "rotation" and total and free[1] and free[2] and prior_sd is None \
+            and start is None:
+        _nested_check(p, y, w, radius, free, fixed_v, max_iter, tol, chunk, out)
     out.chi2 += chi2_const
     return out
+
+
+def _nested_check(p, y, w, radius, free, fixed, max_iter, tol, chunk, out):
+    """A joint (a, T, W) fit may not end above the Gaussian fit it contains (W = 0).
+
+    The joint model at W = 0 is the Gaussian one with V = T, so its minimum chi^2 is at most
+    the Gaussian fit's. Where the iteration stopped above it (it creeps along W's flat valley,
+    W entering only at second order, and the damping can end it with (a, T) still off),
+    the fit is restarted from the Gaussian (a, T) at its own W; where even that stays above,
+    the Gaussian fit is the joint minimum: W = 0, not determined (infinite variance,
+    ``resolved`` False), (a, T) with their covariance at W = 0. Modifies ``out`` (rows of the
+    merged problem; chi^2 without the merge constant).
+    """
+    gauss = fit_curves("gaussian", p, y, w, free=(free[0], True, False), fixed=fixed,
+                       max_iter=max_iter, tol=tol, chunk=chunk)
+    with np.errstate(invalid="ignore"):
+        above = np.isfinite(gauss.chi2) & ~(out.chi2 <= gauss.chi2 + tol**2)
+    idx = np.flatnonzero(above)
+    if len(idx) == 0:
+        return
+    start = out.params[idx].copy()
+    start[:, :2] = gauss.params[idx, :2]
+    start[:, 2] = np.where(np.isfinite(start[:, 2]), start[:, 2], 0.0)
+    again = fit_curves("rotation", p, y[idx], w[idx], radius=radius[idx], free=free,
+                       fixed=fixed[idx], start=start, max_iter=max_iter, tol=tol, chunk=chunk,
+                       total=True)
+    with np.errstate(invalid="ignore"):
+        better = np.isfinite(again.chi2) & (again.chi2 < out.chi2[idx])
+    rows = idx[better]
+    for name in ("params", "cov", "chi2", "resolved", "converged"):
+        getattr(out, name)[rows] = getattr(again, name)[better]
+    with np.errstate(invalid="ignore"):
+        nested = np.isfinite(gauss.chi2[idx]) & ~(out.chi2[idx] <= gauss.chi2[idx] + tol**2)
+    rows_g = idx[nested]
+    out.params[rows_g, :2] = gauss.params[rows_g, :2]
+    out.params[rows_g, 2] = 0.0
+    cov = np.zeros((len(rows_g), 3, 3))
+    cov[:, :2, :2] = gauss.cov[rows_g][:, :2, :2]
+    cov[:, 2, 2] = np.inf
+    out.cov[rows_g] = cov
+    out.chi2[rows_g] = gauss.chi2[rows_g]
+    out.resolved[rows_g] = False
+    out.converged[rows_g] = gauss.converged[rows_g]
+    changed = np.r_[rows, rows_g]
+    finite = np.all(np.isfinite(out.params[changed]), axis=1) & np.all(
+        np.isfinite(out.cov[changed][:, :2, :2]), axis=(1, 2))
+    out.ok[changed] = (finite & (out.dof[changed] >= 0) & out.converged[changed]
+                       & np.isfinite(out.chi2[changed]))
 
 
 def _merge_signs(p, y, w):

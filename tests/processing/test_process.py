@@ -301,7 +301,12 @@ def test_joint_fit_flags_unseparated_voxels():
                    model="rotation", radius=R, joint=True)
     assert prof.flagged("unseparated").mean() > 0.5   # no rotation: nothing to separate
     z = (prof.variance - 2e-5) / prof.variance_err   # the sum stays well determined
-    assert abs(z.mean()) < 0.4 and z.std() < 1.2
+    # measured z mean +0.39 ... +0.44, sd 0.63 ... 0.74 (seeds 4-6): W enters at second order,
+    # so noise with a positive p^4 curvature is taken up by W > 0 (and T with it) while the
+    # opposite sign ends at W = 0; the error (W free) covers it. (Before the nested check the
+    # iteration often stopped above the Gaussian fit's chi^2, nearer its start: 0.07 ... 0.24.)
+    assert abs(z.mean()) < 0.5 and 0.5 < z.std() < 1.2
+    assert np.mean(np.abs(z) < 2) > 0.95
 
 
 def test_read_translational_profile_and_interpolation(tmp_path):

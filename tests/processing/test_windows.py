@@ -87,9 +87,8 @@ def test_kept_fits_give_the_same_numbers_and_are_never_modified(monkeypatch):
     fresh = process(sig, model="rotation", radius=R2, p_max=200.0)
     reuse_fits(True)
     calls = []
-    real = fitting.fit_curves
-    monkeypatch.setattr(windows.fitting, "fit_curves",
-                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = windows._fit_windows
+    monkeypatch.setattr(windows, "_fit_windows", lambda *a, **k: calls.append(1) or real(*a, **k))
     first = process(sig, model="rotation", radius=R1, p_max=200.0)
     assert len(calls) == 1
     first.omega_variance[:] = -1.0       # a caller scribbling on its result

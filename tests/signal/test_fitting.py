@@ -302,3 +302,40 @@ def test_plus_and_minus_p_merged_fit_the_unmerged_points(model, free, total):
     y_nan = y.copy()
     y_nan[3, 2] = np.nan
     assert not fitting.fit_curves(model, P64, y_nan, w, **kw).ok[3]
+
+
+def test_joint_fit_never_ends_above_the_gaussian_fit_it_contains():
+    """The joint model at W = 0 is the Gaussian model with V = T: its least-squares minimum
+    cannot have a larger chi^2. Before the nested check the iteration stopped above it in 44 %
+    of the dashboard benchmark's window fits (by up to 66 in chi^2), creeping along W's flat
+    valley. Checked here on rotation-free and rotating curves, against an independent
+    optimiser (scipy least_squares, W >= 0, three starts) as well."""
+    from scipy.optimize import least_squares
+
+    rng = np.random.default_rng(41)
+    n = 60
+    w_true = np.r_[np.zeros(n // 2), rng.uniform(200, 1500, n - n // 2)][:, None]
+    y = models.signal(P64, 0, rng.uniform(5e-6, 3e-5, (n, 1)), R, w_true).real
+    y = y + rng.normal(0, 0.01, y.shape)
+    w = np.full(y.shape, 1e4) * (np.abs(P64) <= rng.uniform(120, 318, (n, 1)))
+    joint = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, True, True),
+                               total=True, max_iter=80)
+    gauss = fitting.fit_curves("gaussian", P64, y, w)
+    assert np.all(joint.chi2 <= gauss.chi2 + 1e-6)
+    assert joint.ok.all()
+    for i in range(0, n, 6):
+        m = w[i] > 0
+
+        def res(t, i=i, m=m):
+            f = fitting.model_curve("rotation", P64[m], t[0], t[1] * 1e-5, t[2], R, total=True)
+            return np.sqrt(w[i, m]) * (y[i, m] - f)
+
+        best = np.inf
+        for w0 in (1.0, 300.0, 1500.0):
+            # W >= 0: the model is nearly even in W (it enters at second order), and the
+            # continuation to W < 0 has a mirror minimum, unphysical
+            sol = least_squares(res, [gauss.params[i, 0], gauss.params[i, 1] * 1e5, w0],
+                                bounds=([-np.inf, -np.inf, 0.0], np.inf),
+                                xtol=1e-14, ftol=1e-14, gtol=1e-14)
+            best = min(best, 2 * sol.cost)
+        assert joint.chi2[i] <= best + 1e-4
