@@ -81,6 +81,9 @@ class CumulantScan:
         Excess kurtosis k4/k2^2 of the order-2 fit in the widest admissible order-2 window.
     k1, k1_err : ndarray
         First cumulant (mean spin velocity, m/s) in the chosen window.
+    k1_shift : ndarray
+        k1 of the cubic phase fit minus the line's, m/s (the statistic of the nonlinear-phase
+        test; NaN where the cubic cannot be fitted).
     k1_nonlinear : ndarray of bool
         The cubic phase term moved k1 significantly (reported k1 is from the cubic fit).
     offset : ndarray
@@ -106,6 +109,7 @@ class CumulantScan:
     k1: np.ndarray
     k1_err: np.ndarray
     k1_nonlinear: np.ndarray
+    k1_shift: np.ndarray
     offset: np.ndarray
     k3: np.ndarray
     amplitude: np.ndarray
@@ -490,7 +494,8 @@ def scan_cumulants(p, data, s0, weight, phase, phase_weight, grid, *, n_sigma: f
     # order 3: the order-2 window's k2 extrapolated over orders 1-3 (geometric tail)
     order = np.where(tail & ok, 3, order)
     return CumulantScan(order=order, index=index, admissible=admissible & ok,
-                        k1_nonlinear=cubic & np.isfinite(k1), offset=offset, k3=k3, chi2=chi2,
+                        k1_nonlinear=cubic & np.isfinite(k1), k1_shift=d1, offset=offset, k3=k3,
+                        chi2=chi2,
                         dof=dof,
                         ok=ok, scan_k2=scan_k2, scan_err=scan_err, **out)
 

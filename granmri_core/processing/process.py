@@ -240,7 +240,8 @@ def _cumulant_fields(res) -> dict:
     if res.kurtosis is None:
         return {}
     return {key: getattr(res, key) for key in ("kurtosis", "kurtosis_err", "cumulant_order",
-                                               "variance_truncation_err")}
+                                               "variance_truncation_err",
+                                               "velocity_cubic_shift")}
 
 
 # --------------------------------------------------------------------------- ensemble
@@ -284,7 +285,35 @@ def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
     full.settings["ensemble_errors"] = (f"jackknife over the file's {n} samples (leave one out, "
                                         "same settings): statistical error = max(fit, "
                                         "jackknife), truncation part added")
+    shift = full.velocity_cubic_shift
+    if shift is not None:
+        # the cubic phase term is tested against the ensemble's fluctuation of its own shift:
+        # a noise-free simulation resolves any cubic term, which a finite ensemble need not
+        # support (the velocity stays the cubic fit's, an unbiased value either way)
+        stack = np.stack([r.velocity_cubic_shift for r in reps])
+        with np.errstate(invalid="ignore"):
+            jack = np.sqrt((n - 1) / n * np.sum((stack - stack.mean(axis=0)) ** 2, axis=0))
+            within = np.isfinite(shift) & np.isfinite(jack) & (
+                np.abs(shift) <= _n_sigma_cumulant(kwargs) * jack)
+        drop = full.flagged("nonlinear_phase") & within
+        if drop.any():
+            full.flag = np.array([_without_flag(f, "nonlinear_phase") if d else f
+                                  for f, d in zip(full.flag, drop, strict=True)], dtype=object)
+        full.settings["ensemble_errors"] += (
+            "; nonlinear_phase kept only where the cubic term's shift of the velocity exceeds "
+            f"{_n_sigma_cumulant(kwargs):g} jackknife standard errors ({int(drop.sum())} "
+            "voxel(s) cleared)")
     return full
+
+
+def _n_sigma_cumulant(kwargs) -> float:
+    value = kwargs.get("n_sigma_cumulant")
+    return float(ProcessSettings.n_sigma_cumulant if value is None else value)
+
+
+def _without_flag(flag: str, name: str) -> str:
+    rest = [f for f in flag.split(";") if f != name]
+    return ";".join(rest) if rest else OK
 
 
 # --------------------------------------------------------------------------- validation
@@ -576,7 +605,7 @@ def _analyse_cumulant(prep, cfg) -> VoxelFit:
                        ("velocity", cs.k1), ("velocity_err", cs.k1_err), ("phase_offset", phi0),
                        ("kurtosis", cs.kurtosis), ("kurtosis_err", cs.kurtosis_err),
                        ("variance_truncation_err", cs.k2_trunc_err),
-                       ("cumulant_order", cs.order)):
+                       ("cumulant_order", cs.order), ("velocity_cubic_shift", cs.k1_shift)):
         getattr(out, key)[idx] = value
     out.scan_variance[idx] = cs.scan_k2
     out.scan_variance_err[idx] = cs.scan_err
@@ -653,6 +682,7 @@ class VoxelFit:
     kurtosis_err: np.ndarray | None = None
     variance_truncation_err: np.ndarray | None = None
     cumulant_order: np.ndarray | None = None
+    velocity_cubic_shift: np.ndarray | None = None
 
     @classmethod
     def empty(cls, n_vox, n_u, grid, flags, n_params, *, cumulant=False) -> VoxelFit:
@@ -665,7 +695,7 @@ class VoxelFit:
         extra = {}
         if cumulant:
             extra = dict(kurtosis=nan(), kurtosis_err=nan(), variance_truncation_err=nan(),
-                         cumulant_order=np.zeros(n_vox, dtype=int))
+                         cumulant_order=np.zeros(n_vox, dtype=int), velocity_cubic_shift=nan())
         return cls(grid=grid, flags=flags, n_params=n_params,
                    separated=np.zeros(n_vox, dtype=bool), variance=nan(), variance_err=nan(),
                    velocity=nan(), velocity_err=nan(), phase_offset=nan(), amplitude=nan(),

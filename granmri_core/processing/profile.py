@@ -159,6 +159,9 @@ class Profile:
         ``model="cumulant"``: even order chosen per voxel (1 Gaussian, 2 with k4).
     variance_truncation_err : (n_voxel,) m^2/s^2 or None
         ``model="cumulant"``: the truncation part of ``variance_err`` (next order's shift).
+    velocity_cubic_shift : (n_voxel,) m/s or None
+        ``model="cumulant"``: k1 of the cubic phase fit minus the line's, the statistic of the
+        ``nonlinear_phase`` test (not written to the CSV).
     settings : dict
         How the profile was made (JSON-serialisable).
     """
@@ -194,6 +197,7 @@ class Profile:
     kurtosis_err: np.ndarray | None = None
     cumulant_order: np.ndarray | None = None
     variance_truncation_err: np.ndarray | None = None
+    velocity_cubic_shift: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
 
     @property

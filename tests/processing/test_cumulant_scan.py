@@ -341,3 +341,29 @@ def test_omega_routes_on_the_heterogeneous_grid(log_sd):
         assert np.std(z_all) <= 1.5, route
     zk = np.concatenate(z["kappa2"])
     assert 0.8 <= np.std(zk) <= 1.3
+
+
+def test_nonlinear_phase_of_a_finite_ensemble_is_tested_against_its_jackknife():
+    """A noise-free finite ensemble of Gaussian grains (10 samples x 150 grains per voxel): its
+    phase has the cubic term of the finite sample's skewness, which the fit resolves (noise
+    free) but the ensemble does not support. With the per-sample sums (jackknife) the flag is
+    rare (measured 0 %); from the summed signal alone it is on most voxels (80 %). (Bundled
+    rotation-only cases, d060 / d044: 53 / 61 and 29 / 61 flagged before, 6 and 2 after.)"""
+    gen = np.random.default_rng(21)
+    n_vox, n_s, k = 40, 10, 150
+    # no mean flow, as in a rotation-only case: the line's relative tolerance gives no room
+    v = 0.003 * gen.standard_normal((n_s, n_vox, k))        # m/s
+    samples = np.exp(1j * P[None, None, None, :] * v[..., None]).sum(axis=2)
+    s0s = np.full((n_s, n_vox), float(k))
+    sig = PFGSignal(signal=samples.sum(axis=0), p=P, position=np.arange(n_vox) * 1e-3,
+                    samples=samples, s0_samples=s0s, s0=s0s.sum(axis=0),
+                    attrs={"noise_sigma": 0.0})
+    with_jack = process(sig)
+    alone = process(sig, ensemble_errors=False)
+    assert alone.flagged("nonlinear_phase").mean() > 0.5
+    assert with_jack.flagged("nonlinear_phase").mean() <= 0.1
+    assert "cleared" in with_jack.settings["ensemble_errors"]
+    # the velocity is unchanged by the flag decision and its error covers the ensemble mean
+    assert np.array_equal(with_jack.velocity, alone.velocity)
+    z = (with_jack.velocity - v.mean(axis=(0, 2))) / with_jack.velocity_err
+    assert np.all(np.abs(z) < 4)
