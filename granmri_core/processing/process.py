@@ -202,14 +202,16 @@ def process(signal: PFGSignal | str | os.PathLike, p_max: float | None = None,
         tin = _translational_input(sig, trans, _source_of(translational), cfg, min_snr,
                                    s0_points)
         res = _analyse(prep, cfg, prior=(tin.variance, tin.err) if v_mode == "prior" else None)
+        # the model-free second cumulant of the same signal: the check of the Rot shape (only
+        # its k2 is used, so a fixed window needs no scan beyond it)
         if v_mode == "zero":
-            tin = dataclasses.replace(tin, kappa=_analyse(
-                prep, dataclasses.replace(cfg, model="cumulant", v_mode="free")))
+            tin = dataclasses.replace(tin, kappa=_analyse_cumulant(
+                prep, dataclasses.replace(cfg, model="cumulant", v_mode="free"),
+                beyond_fixed=False))
         if v_mode == "prior":
-            # the model-free second cumulant of the same signal: the check of the Rot shape
             tin = dataclasses.replace(
-                tin, kappa=_analyse(prep, dataclasses.replace(cfg, model="cumulant",
-                                                              v_mode="free")),
+                tin, kappa=_analyse_cumulant(prep, dataclasses.replace(
+                    cfg, model="cumulant", v_mode="free"), beyond_fixed=False),
                 dwdu=_omega_sensitivity(cfg, res, tin.variance))
         flags = res.flags
         s0 = prep.s0.copy()
@@ -547,8 +549,13 @@ def _with_display_arrays(out: VoxelFit, prep) -> VoxelFit:
     return out
 
 
-def _analyse_cumulant(prep, cfg) -> VoxelFit:
-    """The cumulant estimator: k1 and k2 (+k4) per voxel, window and order by the rule."""
+def _analyse_cumulant(prep, cfg, beyond_fixed: bool = True) -> VoxelFit:
+    """The cumulant estimator: k1 and k2 (+k4) per voxel, window and order by the rule.
+
+    ``beyond_fixed=False``: with a fixed window, the windows beyond it are not fitted. Its k2
+    (window, order and truncation error) is the same, since the rule looks at the smaller
+    windows only; the kurtosis window, which may lie beyond, is then at most the fixed one.
+    """
     n_vox, n_u = prep.data.shape
     p, mult = prep.p, prep.mult
     flags = {name: np.zeros(n_vox, dtype=bool) for name in FLAGS}
@@ -560,6 +567,8 @@ def _analyse_cumulant(prep, cfg) -> VoxelFit:
         flags["low_snr"] = ~prep.empty & (~valid | (s0 < cfg.min_snr * sigma))
     # the smallest window holds >= 8 points: the order-3 check (4 parameters) keeps 4 spare
     grid, fixed_index = _grid(p, cfg, 6)
+    if fixed_index is not None and not beyond_fixed:
+        grid = grid[:fixed_index + 1]
     out = VoxelFit.empty(n_vox, n_u, grid, flags, 3, cumulant=True)
     idx = np.flatnonzero(valid)
     if len(grid) == 0:

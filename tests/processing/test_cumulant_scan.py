@@ -367,3 +367,27 @@ def test_nonlinear_phase_of_a_finite_ensemble_is_tested_against_its_jackknife():
     assert np.array_equal(with_jack.velocity, alone.velocity)
     z = (with_jack.velocity - v.mean(axis=(0, 2))) / with_jack.velocity_err
     assert np.all(np.abs(z) < 4)
+
+
+def test_model_free_check_at_a_fixed_window_needs_no_wider_windows():
+    """The k2 of the cumulant rule at a fixed window looks at the smaller windows only: fitted
+    without the windows beyond it (the exact-Rot decomposition's model-free check), window,
+    order, value and error are those of the full scan (to the basis scale's rounding)."""
+    import dataclasses
+    import importlib
+
+    from granmri_core.processing.prepare import prepare_signal
+
+    proc = importlib.import_module("granmri_core.processing.process")
+    sig = noisy(heterogeneous_signal(P, 0.02, 30e-6, 0.25e-3, 1200.0, 0.8), 300, 60, rng=9)
+    prep = prepare_signal(sig.p, sig.signal, s0=sig.s0, noise_sigma=None, min_snr=3.0,
+                          s0_points=4)
+    cfg = dataclasses.replace(proc.ProcessSettings(model="cumulant", p_max=180.0),
+                              noise_dof=prep.noise_dof)
+    full = proc._analyse_cumulant(prep, cfg)
+    cut = proc._analyse_cumulant(prep, cfg, beyond_fixed=False)
+    assert len(cut.grid) < len(full.grid)
+    assert np.all(np.abs(cut.variance - full.variance) <= 1e-6 * full.variance_err)
+    assert np.allclose(cut.variance_err, full.variance_err, rtol=1e-6)
+    assert np.array_equal(cut.cumulant_order, full.cumulant_order)
+    assert np.array_equal(cut.p_max, full.p_max)
