@@ -50,8 +50,39 @@ with a one-line note):
     them (``Sequence.frame_weights``), so the peer's error against the truth is the points'
     Monte-Carlo error (plus MRzero's float32); :func:`reference_signal` is the same sum in
     float64 numpy, the check of what the peer was given.
-``cmrsim`` (``pip install cmrsim``, TensorFlow)
-    Detected only: no adapter yet.
+``cmrsim`` (adapter: :func:`cmrsim_signal`)
+    Install into a venv of its own too (cmrsim 0.31 pins TensorFlow 2.15 and numpy < 2,
+    which pandas 3 refuses: take pandas 2)::
+
+        python3 -m venv cmrsimvenv               # Python 3.11 (TensorFlow 2.15 has wheels)
+        cmrsimvenv/bin/pip install -e .
+        cmrsimvenv/bin/pip install cmrsim        # pulls TensorFlow 2.15.1, numpy 1.26
+        cmrsimvenv/bin/pip install "pandas>=2.0,<3"
+
+    and run ``cmrsimvenv/bin/python -m benchmarks.peers`` (CPU, TensorFlow's default
+    threads). The adapter feeds it the same :func:`peer_inputs`:
+
+    - *points*: the same satellites, the points binned in a voxel only (a point outside the
+      ROI is not simulated), proton density 1/3500 as ``M0``;
+    - *motion*: each point's trajectory at the :func:`cmrsim_grid` times, linear between the
+      46 frames (interpolated in TensorFlow, per batch, inside the timed run);
+    - *waveform*: cmrsim's analytic ``PhaseTracking`` module (in a ``CompositeSignalModel``,
+      the forward model of cmrsim's ``AnalyticSimulation``), ``wave_form`` (64, T, [t, gx, gy,
+      gz]) in ms and mT/m, one repetition per amplitude, ``gamma`` in rad/ms/mT; the grid has
+      both ends of every event (T = 90: each frame between two events twice, an interval of
+      zero width), so the module's trapezoidal rule of g.r(t) is the exact integral of the
+      piecewise-constant waveform against positions linear between frames, the same sum as
+      MRzero's event midpoints (:meth:`CmrsimGrid.phase_weights` is
+      :meth:`PeerInputs.frame_weights`). ``PhaseTracking`` has no relaxation, B0 or
+      dephasing of its own: pure phase accumulation;
+    - *voxels*: instead of a coil per voxel, each batch's per-point transverse magnetisation
+      (complex64) is summed per voxel with ``tf.math.unsorted_segment_sum`` in complex128,
+      the satellites' binning; batches of :data:`CMRSIM_BATCH` points.
+
+    cmrsim's ``PhaseTracking`` factor is exp(+i gamma int G.r dt), granmri's sign: no
+    conjugate (the conjugate is 1.7 s0 away on the test scene). Its phases are float32 (a
+    lobe's phase is ~90 rad at the largest amplitude); against :func:`reference_signal` it
+    agrees to ~1e-7 of the largest s0.
 
 Run alone with ``python -m benchmarks.peers [--quick]``.
 """
@@ -80,13 +111,13 @@ from granmri_core.units import GAMMA_PROTON
 from ._common import fmt, markdown_table
 
 __all__ = ["run", "peer_scene", "peer_inputs", "reference_signal", "mrzero_signal",
-           "PeerInputs", "PEERS"]
+           "cmrsim_grid", "cmrsim_signal", "PeerInputs", "CmrsimGrid", "PEERS"]
 
 RADIUS = 0.22e-3
 N_POINTS = 3500
 N_SPHERES = 300
 #: (display name, import name, how to install, adapter or None)
-PEERS = (("cmrsim", "cmrsim", "`pip install cmrsim`, needs TensorFlow", None),
+PEERS = (("cmrsim", "cmrsim", "`pip install cmrsim`, needs TensorFlow", "cmrsim_signal"),
          ("MRzeroCore", "MRzeroCore", "`pip install MRzeroCore`, needs PyTorch",
           "mrzero_signal"))
 #: runs per peer (its time is the best of them): a peer takes minutes on the full scene
@@ -282,6 +313,116 @@ def mrzero_signal(inputs: PeerInputs) -> np.ndarray:
     return out
 
 
+# --------------------------------------------------------------------------- cmrsim
+@dataclass(frozen=True)
+class CmrsimGrid:
+    """The time grid :func:`cmrsim_signal` gives cmrsim's ``PhaseTracking``.
+
+    Every event contributes its two ends (a switching time or frame is repeated, the interval
+    between the copies of zero width), so the waveform is constant between consecutive grid
+    times of one event and the trapezoidal rule of ``PhaseTracking`` over positions linear
+    between frames is the exact integral: the events' midpoint rule, as for MRzero.
+
+    Attributes
+    ----------
+    times : ndarray, shape (T,)
+        Grid times, s (T = 2 x events).
+    gradient : ndarray, shape (T,)
+        Unit waveform at the grid times (the event's mean: constant over it), dimensionless;
+        the gradient is ``amplitude * gradient`` along x, T/m.
+    frame : ndarray of int, shape (T,)
+        Frame j with ``frame_times[j] <= times < frame_times[j + 1]`` (clipped).
+    frac : ndarray, shape (T,)
+        Position of the time between frames j and j + 1 (0 ... 1): the points' position there
+        is ``(1 - frac) positions[j] + frac positions[j + 1]``.
+    """
+
+    times: np.ndarray
+    gradient: np.ndarray
+    frame: np.ndarray
+    frac: np.ndarray
+
+    def phase_weights(self) -> np.ndarray:
+        """w (F,), s: ``PhaseTracking``'s trapezoidal rule on this grid as weights on the frames.
+
+        sum_k w_k x(t_k) is the phase per (gamma A) cmrsim computes; it equals
+        :meth:`PeerInputs.frame_weights`.
+        """
+        dt = np.diff(self.times)
+        gw = np.zeros(self.times.size)  # trapezoid weight of g(t_i) x(t_i)
+        gw[:-1] += 0.5 * dt
+        gw[1:] += 0.5 * dt
+        gw *= self.gradient
+        n_frame = int(self.frame.max()) + 2
+        w = np.zeros(n_frame)
+        np.add.at(w, self.frame, gw * (1.0 - self.frac))
+        np.add.at(w, self.frame + 1, gw * self.frac)
+        return w
+
+
+def cmrsim_grid(inputs: PeerInputs) -> CmrsimGrid:
+    """The grid of the inputs' events for cmrsim (numpy, no cmrsim needed)."""
+    edges = inputs.event_edges
+    dt = np.diff(edges)
+    times = np.stack([edges[:-1], edges[1:]], axis=1).ravel()
+    gradient = np.repeat(inputs.event_moment / dt, 2)
+    t = inputs.frame_times
+    frame = np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 2)
+    frac = (times - t[frame]) / (t[frame + 1] - t[frame])
+    return CmrsimGrid(times=times, gradient=gradient, frame=frame, frac=frac)
+
+
+#: points per cmrsim batch: its (points, amplitudes, grid) float32 product is ~0.4 GB
+CMRSIM_BATCH = 16384
+
+
+def cmrsim_signal(inputs: PeerInputs, batch: int = CMRSIM_BATCH) -> np.ndarray:
+    """Signal (n_voxel, n_amp) of the inputs simulated by cmrsim (CPU), granmri's sign.
+
+    cmrsim's analytic ``PhaseTracking`` module (inside a ``CompositeSignalModel``, as an
+    ``AnalyticSimulation`` calls it) on the :func:`cmrsim_grid` time grid, one repetition per
+    amplitude; the points binned per voxel (``tf.math.unsorted_segment_sum``) batch by batch.
+    See the module docstring. Needs ``cmrsim`` (and so TensorFlow).
+    """
+    import tensorflow as tf
+    from cmrsim.analytic import CompositeSignalModel
+    from cmrsim.analytic.contrast import PhaseTracking
+
+    grid = cmrsim_grid(inputs)
+    n_amp, n_t = inputs.amplitudes.size, grid.times.size
+    wave = np.zeros((n_amp, n_t, 4))
+    wave[..., 0] = grid.times * 1e3  # ms
+    wave[..., 1] = inputs.amplitudes[:, None] * grid.gradient[None] * 1e3  # mT/m
+    model = CompositeSignalModel(PhaseTracking(expand_repetitions=True,
+                                               wave_form=wave.astype(np.float32),
+                                               gamma=GAMMA_PROTON * 1e-6))  # rad/ms/mT
+    model.update()
+    inside = np.nonzero(inputs.voxel >= 0)[0]
+    frames = tf.constant(inputs.positions[:, inside].astype(np.float32))  # (F, M, 3)
+    voxel = tf.constant(inputs.voxel[inside].astype(np.int32))
+    j, j1 = tf.constant(grid.frame.astype(np.int32)), tf.constant(grid.frame.astype(np.int32) + 1)
+    frac = tf.constant(grid.frac.astype(np.float32))[:, None, None]
+    m0 = tf.constant(inputs.weight, tf.complex64)
+
+    @tf.function(input_signature=[tf.TensorSpec((None, None, 3), tf.float32),
+                                  tf.TensorSpec((None,), tf.int32)])
+    def voxel_sum(pos, vox):
+        """(F, B, 3) frame positions and voxels of B points -> (n_voxel, n_amp) sums."""
+        traj = tf.gather(pos, j) * (1.0 - frac) + tf.gather(pos, j1) * frac  # (T, B, 3)
+        traj = tf.transpose(traj, (1, 0, 2))[:, None, None]  # (B, 1, 1, T, 3)
+        m = model(tf.fill((tf.shape(pos)[1], 1, 1), m0), trajectory=traj)  # (B, n_amp, 1)
+        # the binning (ours, not cmrsim's) sums in float64: a float32 sum over a batch
+        # would add its own error, growing with the batch (3e-5 at 65536 points)
+        return tf.math.unsorted_segment_sum(tf.cast(m[..., 0], tf.complex128), vox,
+                                            inputs.n_voxel)
+
+    out = np.zeros((inputs.n_voxel, n_amp), dtype=np.complex128)
+    for start in range(0, inside.size, batch):
+        stop = min(start + batch, inside.size)
+        out += voxel_sum(frames[:, start:stop], voxel[start:stop]).numpy()
+    return out
+
+
 # --------------------------------------------------------------------------- benchmark
 def _best(func, repeat=3):
     best, out = math.inf, None
@@ -352,13 +493,18 @@ def run(quick: bool = False) -> str:
         rows.append([f"{name} {status} N={N_POINTS}", fmt(elapsed), fmt(n_enc / elapsed),
                      fmt(_rms(sig, truth))])
         runs = "one run" if PEER_REPEAT == 1 else f"best of {PEER_REPEAT}"
+        if adapter is cmrsim_signal:
+            how = (f"cmrsim's PhaseTracking on {cmrsim_grid(inputs).times.size} grid times "
+                   f"(both ends of each event), all {n_amp} amplitudes as repetitions of one "
+                   f"wave form, batches of {CMRSIM_BATCH} points")
+        else:
+            how = f"one run per amplitude (all {n_amp}, no conjugate symmetry)"
         notes.append(
             f"- {name} {status} (CPU, float32, {runs}): the satellite row's points and "
             f"their positions at the {inputs.frame_times.size} frames (built in {prep:.2g} s, "
-            f"not timed), {inputs.event_moment.size} gradient events, one run per amplitude "
-            f"(all {n_amp}, no conjugate symmetry). Against the float64 phase sum of the same "
-            f"inputs: {fmt(_rms(sig - ref + truth.signal, truth))}; that sum against the "
-            f"truth: {fmt(_rms(ref, truth))}.")
+            f"not timed), {inputs.event_moment.size} gradient events, {how}. Against the "
+            f"float64 phase sum of the same inputs: {fmt(_rms(sig - ref + truth.signal, truth))}"
+            f"; that sum against the truth: {fmt(_rms(ref, truth))}.")
     table = markdown_table(["method", "time (s)", "isochromat-encodings/s",
                             "error vs truth (RMS / max s0)"], rows, align="lrrr")
     print(table)
