@@ -1,6 +1,7 @@
 """The peer adapter's inputs (benchmarks.peers): granmri's own satellites and their motion.
 
-No peer is needed, except for the last test (skipped unless MRzeroCore is importable).
+No peer is needed, except for the two adapter tests (each skipped unless its peer,
+MRzeroCore or cmrsim, is importable).
 """
 
 from __future__ import annotations
@@ -90,3 +91,61 @@ def test_mrzero_adapter_matches_the_float64_sum():
     ref = reference_signal(inputs)
     got = peers.mrzero_signal(inputs)
     assert _rel(got, ref, np.abs(ref[:, 0])) < 1e-5  # MRzero computes in float32
+
+
+def _replica_phase_tracking(inputs, grid):
+    """cmrsim's PhaseTracking formula in float64 numpy: gamma sum_i dt_i (g.r_i + g.r_i+1)/2
+    over the grid, positions linear between frames; binned per voxel as the adapter does."""
+    from granmri_core.units import GAMMA_PROTON
+    r = ((1.0 - grid.frac)[:, None] * inputs.positions[grid.frame, :, 0]
+         + grid.frac[:, None] * inputs.positions[grid.frame + 1, :, 0])  # (T, M), x only
+    gr = grid.gradient[:, None] * r
+    dt = np.diff(grid.times)[:, None]
+    phase1 = GAMMA_PROTON * np.sum(dt * (gr[1:] + gr[:-1]) / 2, axis=0)  # rad per T/m
+    keep = inputs.voxel >= 0
+    z = np.exp(1j * inputs.amplitudes[None, :] * phase1[keep, None])
+    out = np.zeros((inputs.n_voxel, inputs.amplitudes.size), dtype=np.complex128)
+    np.add.at(out, inputs.voxel[keep], z)
+    return inputs.weight * out
+
+
+@pytest.mark.parametrize("sequence", [None, Sequence.bipolar(delta=0.95e-3, Delta=3.37e-3)],
+                         ids=["frames-aligned", "switching-off-frames"])
+def test_cmrsim_grid_trapezoid_is_the_events_midpoint_rule(sequence):
+    """The grid cmrsim is fed (both ends of every event, the unit waveform constant over
+    each): its trapezoidal rule is the events' midpoint rule, so PhaseTracking's sum over
+    it is reference_signal to rounding (float64), also with switching times between frames
+    (events of unequal width, positions interpolated inside frame intervals)."""
+    traj = _scene(spin_z_only=False)
+    inputs = peer_inputs(traj, N, sequence=sequence, rng=1)
+    grid = peers.cmrsim_grid(inputs)
+    e = inputs.event_moment.size
+    assert grid.times.shape == grid.gradient.shape == (2 * e,)
+    np.testing.assert_array_equal(grid.times[0::2], inputs.event_edges[:-1])
+    np.testing.assert_array_equal(grid.times[1::2], inputs.event_edges[1:])
+    np.testing.assert_array_equal(grid.gradient[0::2], grid.gradient[1::2])
+    seq = Sequence.bipolar() if sequence is None else sequence
+    mid = 0.5 * (inputs.event_edges[:-1] + inputs.event_edges[1:])
+    # the unit waveform over each event is the sequence's own there
+    np.testing.assert_allclose(grid.gradient[0::2], seq.gradient(mid), rtol=1e-12, atol=1e-12)
+    # positions at the grid times are inside the frame interval they are interpolated in
+    assert np.all((grid.frac >= 0) & (grid.frac <= 1))
+    np.testing.assert_allclose(
+        inputs.frame_times[grid.frame] * (1 - grid.frac)
+        + inputs.frame_times[grid.frame + 1] * grid.frac, grid.times, rtol=0, atol=1e-18)
+    np.testing.assert_allclose(grid.phase_weights(), inputs.frame_weights(), rtol=0,
+                               atol=1e-18)
+    ref = reference_signal(inputs)
+    assert _rel(_replica_phase_tracking(inputs, grid), ref, np.abs(ref[:, 0])) < 1e-12
+
+
+def test_cmrsim_adapter_matches_the_float64_sum():
+    pytest.importorskip("cmrsim")
+    traj = _scene(spin_z_only=False)
+    inputs = peer_inputs(traj, 40, sequence=Sequence.bipolar(delta=0.95e-3, Delta=3.37e-3),
+                         rng=1)
+    ref = reference_signal(inputs)
+    got = peers.cmrsim_signal(inputs, batch=64)  # several batches
+    s0 = np.abs(ref[:, 0])
+    assert _rel(got, ref, s0) < 1e-5  # cmrsim's phases are float32
+    assert _rel(np.conj(got), ref, s0) > 0.1  # the sign is granmri's: no conjugate
