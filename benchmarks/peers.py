@@ -80,9 +80,13 @@ with a one-line note):
       the satellites' binning; batches of :data:`CMRSIM_BATCH` points.
 
     cmrsim's ``PhaseTracking`` factor is exp(+i gamma int G.r dt), granmri's sign: no
-    conjugate (the conjugate is 1.7 s0 away on the test scene). Its phases are float32 (a
-    lobe's phase is ~90 rad at the largest amplitude); against :func:`reference_signal` it
-    agrees to ~1e-7 of the largest s0.
+    conjugate (the conjugate is 1.7 s0 away on the test scene). Its phases and the wave
+    form's times are float32 (a lobe's phase is ~90 rad at the largest amplitude): against
+    :func:`reference_signal` it agrees to 1e-8 RMS of the largest s0 on this scene (the lobe
+    ends, 0, 1, 3.5, 4.5 ms, are exact in float32), to ~1e-5 with lobe ends that are not
+    (tests/test_peers.py), so its error against the truth is the points' Monte-Carlo error.
+    Unlike MRzero it needs no run per amplitude: the 64 amplitudes are repetitions of one
+    call.
 
 Run alone with ``python -m benchmarks.peers [--quick]``.
 """
@@ -94,6 +98,7 @@ import importlib.metadata
 import importlib.util
 import math
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -417,9 +422,15 @@ def cmrsim_signal(inputs: PeerInputs, batch: int = CMRSIM_BATCH) -> np.ndarray:
                                             inputs.n_voxel)
 
     out = np.zeros((inputs.n_voxel, n_amp), dtype=np.complex128)
-    for start in range(0, inside.size, batch):
-        stop = min(start + batch, inside.size)
-        out += voxel_sum(frames[:, start:stop], voxel[start:stop]).numpy()
+    with warnings.catch_warnings():
+        # AutoGraph re-parses PhaseTracking's source, whose docstrings hold invalid escapes
+        # ("\*"): a DeprecationWarning that, as an error (-W error, pytest's filter here),
+        # would make AutoGraph give up and the untransformed module fail in the graph
+        warnings.simplefilter("ignore", DeprecationWarning)
+        warnings.simplefilter("ignore", SyntaxWarning)
+        for start in range(0, inside.size, batch):
+            stop = min(start + batch, inside.size)
+            out += voxel_sum(frames[:, start:stop], voxel[start:stop]).numpy()
     return out
 
 

@@ -139,13 +139,19 @@ def test_cmrsim_grid_trapezoid_is_the_events_midpoint_rule(sequence):
     assert _rel(_replica_phase_tracking(inputs, grid), ref, np.abs(ref[:, 0])) < 1e-12
 
 
-def test_cmrsim_adapter_matches_the_float64_sum():
+@pytest.mark.parametrize(("sequence", "tol"),
+                         [(None, 1e-5), (Sequence.bipolar(delta=0.95e-3, Delta=3.37e-3), 5e-5)],
+                         ids=["frames-aligned", "switching-off-frames"])
+def test_cmrsim_adapter_matches_the_float64_sum(sequence, tol):
+    """cmrsim's phases and its wave form's times are float32: seen 7e-7 of s0 with the
+    default lobes (their ends, 0, 1, 3.5 and 4.5 ms, exact in float32; the interior times'
+    rounding cancels between events), 1.5e-5 with ends at 0.95, 3.37, 4.32 ms (float32
+    spacing 2.4e-7 ms there: ~1e-5 rad at the largest amplitude)."""
     pytest.importorskip("cmrsim")
     traj = _scene(spin_z_only=False)
-    inputs = peer_inputs(traj, 40, sequence=Sequence.bipolar(delta=0.95e-3, Delta=3.37e-3),
-                         rng=1)
+    inputs = peer_inputs(traj, 40, sequence=sequence, rng=1)
     ref = reference_signal(inputs)
     got = peers.cmrsim_signal(inputs, batch=64)  # several batches
     s0 = np.abs(ref[:, 0])
-    assert _rel(got, ref, s0) < 1e-5  # cmrsim's phases are float32
+    assert _rel(got, ref, s0) < tol
     assert _rel(np.conj(got), ref, s0) > 0.1  # the sign is granmri's: no conjugate
