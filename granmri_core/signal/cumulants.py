@@ -121,12 +121,29 @@ def abs_groups(p):
 def sum_by_abs(p, *arrays):
     """Sums of each array's last axis (the points ``p``) over the groups of equal |p|.
 
-    Returns the distinct |p| (:func:`abs_groups`) and the summed arrays, last axis n_groups:
-    a ``reduceat`` over the columns ordered by group (cheaper than a one-hot product).
+    Returns the distinct |p| (:func:`abs_groups`) and the summed arrays, last axis n_groups.
+    Groups of one or two points (+p and -p: every merged grid) are two gathers and an add,
+    the same sums in the same order as a ``reduceat`` over the columns ordered by group, which
+    serves larger groups (~7x slower on (4096, 64) rows: it works across the fast axis).
     """
     values, inverse = abs_groups(p)
     order = np.argsort(inverse, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(inverse[order]) != 0])
+    sizes = np.diff(np.r_[starts, len(order)])
+    if sizes.size and sizes.max() <= 2:
+        first = order[starts]
+        pair = np.flatnonzero(sizes == 2)
+        second = order[starts[pair] + 1]
+        out = []
+        for a in arrays:
+            a = np.asarray(a)
+            if a.dtype == bool:   # counts, as reduceat gives
+                a = a.astype(np.intp)
+            total = np.take(a, first, axis=-1)
+            if len(pair):
+                total[..., pair] += np.take(a, second, axis=-1)
+            out.append(total)
+        return values, out
     return values, [np.add.reduceat(np.asarray(a)[..., order], starts, axis=-1)
                     for a in arrays]
 

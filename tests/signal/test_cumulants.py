@@ -178,3 +178,22 @@ def test_solve_normal_leaves_its_inputs_unchanged(k):
     np.testing.assert_array_equal(m, m0)
     np.testing.assert_array_equal(g, g0)
     np.testing.assert_allclose(x[0], np.linalg.solve(m0[0], g0[0]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("p", [np.linspace(-318.0, 318.0, 64), np.linspace(-318.0, 318.0, 63),
+                               np.r_[np.linspace(-300.0, 0.0, 20), np.linspace(10.0, 200.0, 7)],
+                               np.array([3.0, -3.0, 3.0, 1.0, -7.0])])
+def test_sum_by_abs_sums_each_group_of_equal_abs_p(p):
+    """Pairs (+p, -p), singletons and a group of three, on 3-D data and on booleans (counts),
+    against a loop over the groups written here."""
+    from granmri_core.signal.cumulants import abs_groups, sum_by_abs
+
+    rng = np.random.default_rng(3)
+    a = rng.random((4, 5, len(p)))
+    b = rng.random((4, 5, len(p))) > 0.5
+    values, inv = abs_groups(p)
+    assert np.allclose(values, np.unique(np.round(np.abs(p), 9)))
+    got_a, got_b = sum_by_abs(p, a, b)[1]
+    for g in range(len(values)):
+        assert np.allclose(got_a[..., g], a[..., inv == g].sum(axis=-1), rtol=1e-15)
+        assert np.array_equal(got_b[..., g], b[..., inv == g].sum(axis=-1))
