@@ -126,7 +126,7 @@ def rotation_timings(path: str, quick: int = 0) -> None:
         wall, cpu, res = _best_wall_cpu(fit, repeat)
         out.update({f"fit_{name}_wall": wall / n, f"fit_{name}_cpu": cpu / n,
                     f"fit_{name}_params": res.params, f"fit_{name}_errors": res.errors,
-                    f"fit_{name}_ok": res.ok})
+                    f"fit_{name}_ok": res.ok, f"fit_{name}_chi2": res.chi2})
     n_vox = 512
     sig = PFGSignal(signal=models.signal(P64, np.linspace(0, 0.041, n_vox)[:, None],
                                          np.linspace(1e-6, 4e-5, n_vox)[:, None]) * 50
@@ -155,6 +155,12 @@ def _rotation_speed(quick: bool, baseline: str | None) -> dict:
                 [np.abs(new[f"process_{k}"] - old[f"process_{k}"]) / old[f"process_{k}_err"]
                  for k in ("variance", "omega_variance")]))
         out["diff_se"] = diffs
+        # which tree's fit is nearer the least-squares minimum (the same data and model)
+        d_chi2 = new["fit_joint_chi2"] - old["fit_joint_chi2"]
+        out["joint_chi2"] = {"lower": int(np.sum(d_chi2 < -1e-6)),
+                             "higher": int(np.sum(d_chi2 > 1e-6)),
+                             "max_gain": float(-np.nanmin(d_chi2)),
+                             "max_loss": float(np.nanmax(d_chi2)), "n": int(d_chi2.size)}
     return out
 
 
@@ -184,6 +190,12 @@ def _rotation_table(rs: dict) -> tuple[str, str]:
         note = (f"Largest |Δparameter| against `{base}`, in `{base}`'s standard errors: "
                 f"joint fit {fmt(d['joint'])}, rotation-only fit {fmt(d['rotation'])}, "
                 f"process() ⟨u²⟩ and ⟨ω²⟩ {fmt(d['process'])}.")
+        c = rs.get("joint_chi2")
+        if c is not None:
+            note += (f" Joint fits with a lower χ² than `{base}`'s (by > 1e-6): {c['lower']} of "
+                     f"{c['n']} (up to {fmt(c['max_gain'])}); higher: {c['higher']} (up to "
+                     f"{fmt(max(c['max_loss'], 0.0))}) (the joint fit no longer stops above "
+                     "the Gaussian fit it contains: README, joint fit).")
     return table, note
 
 

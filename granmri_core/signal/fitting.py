@@ -448,8 +448,9 @@ def _nested_check(p, y, w, radius, free, fixed, max_iter, tol, chunk, out):
     W entering only at second order, and the damping can end it with (a, T) still off),
     the fit is restarted from the Gaussian (a, T) at its own W; where even that stays above,
     the Gaussian fit is the joint minimum: W = 0, not determined (infinite variance,
-    ``resolved`` False), (a, T) with their covariance at W = 0. Modifies ``out`` (rows of the
-    merged problem; chi^2 without the merge constant).
+    ``resolved`` False), (a, T) with their covariance in the limit W -> 0+
+    (:func:`_boundary_cov`). Modifies ``out`` (rows of the merged problem; chi^2 without the
+    merge constant).
     """
     gauss = fit_curves("gaussian", p, y, w, free=(free[0], True, False), fixed=fixed,
                        max_iter=max_iter, tol=tol, chunk=chunk)
@@ -474,10 +475,7 @@ def _nested_check(p, y, w, radius, free, fixed, max_iter, tol, chunk, out):
     rows_g = idx[nested]
     out.params[rows_g, :2] = gauss.params[rows_g, :2]
     out.params[rows_g, 2] = 0.0
-    cov = np.zeros((len(rows_g), 3, 3))
-    cov[:, :2, :2] = gauss.cov[rows_g][:, :2, :2]
-    cov[:, 2, 2] = np.inf
-    out.cov[rows_g] = cov
+    out.cov[rows_g] = _boundary_cov(p, w[rows_g], gauss.params[rows_g], radius[rows_g], free)
     out.chi2[rows_g] = gauss.chi2[rows_g]
     out.resolved[rows_g] = False
     out.converged[rows_g] = gauss.converged[rows_g]
@@ -486,6 +484,39 @@ def _nested_check(p, y, w, radius, free, fixed, max_iter, tol, chunk, out):
         np.isfinite(out.cov[changed][:, :2, :2]), axis=(1, 2))
     out.ok[changed] = (finite & (out.dof[changed] >= 0) & out.converged[changed]
                        & np.isfinite(out.chi2[changed]))
+
+
+def _boundary_cov(p, w, params, radius, free):
+    """Covariance of a joint fit whose minimum is at W = 0: its limit as W -> 0+.
+
+    W's Jacobian column is W q(p) (it enters at second order), so at W = 0 exactly the
+    information matrix leaves (a, T) their covariance with W held; for any W > 0 the
+    marginal covariance of (a, T) is that of a fit with the extra shape q free, whatever
+    the size of W. That limit is the honest one (it is what the neighbouring windows, fitted
+    at small W > 0, report, so the plateau rule compares like with like): evaluated at a W
+    whose Rot argument is 1e-3 at the window's largest p. W itself: infinite variance.
+    """
+    n = len(params)
+    cov = np.zeros((n, 3, 3))
+    cov[:, 2, 2] = np.inf
+    if n == 0:
+        return cov
+    pmax2 = np.max(np.where(w > 0, p[None, :] ** 2, 0.0), axis=1)
+    th = np.array(params, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        th[:, 2] = np.where((pmax2 > 0) & (radius > 0),
+                            2e-3 / (np.where(pmax2 > 0, pmax2, 1.0) * radius**2), 0.0)
+    p2 = p * p
+    pmat = np.asfortranarray(np.stack([np.ones_like(p2), p2, p2 * p2], axis=1))
+    with np.errstate(over="ignore", invalid="ignore"):
+        _, m, _ = _normal_sums("rotation", p2, pmat, np.zeros_like(w), w, th, radius, True,
+                               True)
+    fi = np.flatnonzero(free)
+    cov_free = _safe_inverse(m[:, fi[:, None], fi[None, :]])
+    cov[:, fi[:, None], fi[None, :]] = cov_free
+    cov[:, 2, :] = cov[:, :, 2] = 0.0
+    cov[:, 2, 2] = np.inf
+    return cov
 
 
 def _merge_signs(p, y, w):

@@ -339,3 +339,29 @@ def test_joint_fit_never_ends_above_the_gaussian_fit_it_contains():
                                 xtol=1e-14, ftol=1e-14, gtol=1e-14)
             best = min(best, 2 * sol.cost)
         assert joint.chi2[i] <= best + 1e-4
+
+
+def test_joint_fit_at_the_w_boundary_reports_the_limit_covariance():
+    """Where the joint minimum is the Gaussian one (W = 0), (a, T) get the covariance of the
+    limit W -> 0+: the same as a joint fit held at a small W > 0 reports (its value does not
+    depend on how small), not the smaller one with W held at 0. (4 of these 3000 rotation-free
+    curves end at W = 0; the others at small W > 0.)"""
+    rng = np.random.default_rng(43)
+    n = 3000
+    y = models.signal(P64, 0, 2e-5).real + rng.normal(0, 0.01, (n, 64))
+    w = np.full(y.shape, 1e4)
+    joint = fitting.fit_curves("rotation", P64, y, w, radius=R, free=(True, True, True),
+                               total=True, max_iter=80)
+    at_zero = np.flatnonzero(joint.params[:, 2] == 0.0)
+    assert len(at_zero) >= 3
+    assert not joint.resolved[at_zero].any()
+    gauss = fitting.fit_curves("gaussian", P64, y, w)
+    for w_small in (1e-2, 1.0):
+        th = np.c_[joint.params[at_zero, :2], np.full(len(at_zero), w_small)]
+        _, jac = fitting.model_curve("rotation", P64, *th.T, R, jacobian=True, total=True)
+        jm = np.stack(jac, axis=-1)                                   # (n, n_p, 3)
+        info = np.einsum("bpi,bp,bpj->bij", jm, w[at_zero], jm)
+        limit = np.linalg.inv(info)[:, :2, :2]
+        assert np.allclose(joint.cov[at_zero][:, :2, :2], limit, rtol=1e-3)
+    # wider than the error with W held at 0 (the Gaussian fit's)
+    assert np.all(joint.errors[at_zero, 1] > 1.5 * gauss.errors[at_zero, 1])
