@@ -212,8 +212,9 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
                            requests=None) -> np.ndarray:
     """Volume fraction to add to each slab piece for the part inside the bar: (n, k).
 
-    Closed-form slice areas (circular segments and corners) integrated over psi;
-    32 nodes give ~2e-10 (worst of 2000 random spheres against 256 nodes).
+    Segment terms in closed form (:func:`_segment_volume`, rounding only); corner terms by
+    their closed-form slice areas integrated over psi, where 32 nodes give ~2e-10 (worst of
+    2000 random spheres against 256 nodes).
     ``requests``: ``_requests(faces)`` if already at hand (shared with
     :func:`face_correction`).
     """
@@ -222,10 +223,8 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
     c_rows, _, _, _, _, c_a, c_c, c_coef = cor
     rows, coef, pieces = [], [], []
     if s_rows.size:
-        y_half, _, _, rho2, yc, theta_d = _segment_geometry(s_d, n_nodes)
-        area = rho2 * theta_d - s_d[:, None] * yc  # circular segment
-        vals = area * yc * (0.5 * math.pi * _NORM)
-        pieces.append(_psi_integrals(y_half, t_edges[s_rows.astype(np.int64)], n_nodes, vals))
+        cum = _segment_volume(s_d, t_edges[s_rows.astype(np.int64)])
+        pieces.append(cum[:, 1:] - cum[:, :-1])
         rows.append(s_rows)
         coef.append(s_coef)
     if c_rows.size:
@@ -240,6 +239,33 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
     if pieces:
         out += _scatter(n, np.concatenate(rows), np.concatenate(coef), np.concatenate(pieces))
     return out
+
+
+def _segment_volume(d: np.ndarray, t_edges: np.ndarray) -> np.ndarray:
+    """Volume fraction of the segment terms {x > d} of the unit ball below each edge: (n, k + 1).
+
+    Closed form of int_{-Y}^{t} A(eta) d eta, A = rho^2 acos(d / rho) - d sqrt(rho^2 - d^2) the
+    circular segment of the slice (rho^2 = 1 - eta^2, Y^2 = 1 - d^2), with w = sqrt(Y^2 - t^2):
+
+        V(t) = (t - t^3/3) atan2(w, d) - d (2 + Y^2)/3 atan2(t, w) - 2/3 d t w
+               + 2/3 atan2(t d, w),
+
+    every angle as an atan2 of well-scaled arguments (no acos near 1 at the segment's ends).
+    V(Y) - V(-Y) is the cap volume pi (1 - d)^2 (2 + d) / 3.
+    """
+    y2 = np.maximum(1.0 - d * d, 0.0)
+    y = np.sqrt(y2)
+    v_top = (math.pi / 3.0 - (math.pi / 6.0) * d * (2.0 + y2))[:, None]  # V(Y) = -V(-Y)
+    v = np.where(t_edges >= y[:, None], v_top, np.where(t_edges <= -y[:, None], -v_top, 0.0))
+    ri, ci = np.nonzero(np.abs(t_edges) < y[:, None])  # edges inside the segment's range
+    if ri.size:
+        t, dd, yy, yy2 = t_edges[ri, ci], d[ri], y[ri], y2[ri]
+        w = np.sqrt(np.maximum((yy - t) * (yy + t), 0.0))
+        # acos(d / rho); at d = 0 it is pi/2 also where rho = 0 (atan2(0, 0) would give 0)
+        theta = np.where(dd > 0.0, np.arctan2(w, dd), 0.5 * math.pi)
+        v[ri, ci] = ((t - t**3 / 3.0) * theta - dd * (2.0 + yy2) / 3.0 * np.arctan2(t, w)
+                     - (2.0 / 3.0) * dd * t * w + (2.0 / 3.0) * np.arctan2(t * dd, w))
+    return v * _NORM
 
 
 def _psi_integrals(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int, vals: np.ndarray
@@ -458,7 +484,7 @@ def _chord_sum_direct(base, phase, chord, svals):
     return e.sum(axis=-1)
 
 
-def _segment_terms(b_q, k_n, k_t, d, n_nodes):
+def _segment_terms(b_q, k_n, k_t, d, n_nodes, n_tau):
     """Node values of segment terms: base, phase, chord (T, n, M), Y, and the phase shift.
 
     The segment beyond n.r = d (0 <= d < 1, unit ball); b_q, k_n, k_t: b R along e_q, along
@@ -467,7 +493,7 @@ def _segment_terms(b_q, k_n, k_t, d, n_nodes):
     amplitude in the phasor applied after the psi integral (phases are taken about the
     segment's middle).
     """
-    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = _unit_rule(n_tau)
     tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
     theta = theta_d[None] * tau  # (T, n, M)
@@ -480,9 +506,9 @@ def _segment_terms(b_q, k_n, k_t, d, n_nodes):
     return base, phase, k_t[None, :, None] * c, y_half, k_n * x_c
 
 
-def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
+def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes, n_tau):
     """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
-    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
+    tau, w_tau = _unit_rule(n_tau)
     tau, w_tau = tau[:, None, None], w_tau[:, None, None]
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
@@ -501,7 +527,7 @@ def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
     return base, phase, 0.5 * k_c[None, :, None] * height, y_half, k_a * a_c + k_c * c_c
 
 
-def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
+def _terms_pieces(parts, t_edges, mags, n_nodes, n_tau, n_sigma):
     """Voxel pieces (n, k, n_mag) of face terms of one node-count group.
 
     ``parts``: (maker, arguments) pairs, ``maker`` one of :func:`_segment_terms` and
@@ -511,7 +537,7 @@ def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
     the terms at once.
     """
     svals, fold = _amplitudes(mags, n_sigma)
-    m, t = n_nodes, max(4, n_nodes // 4 + 2)
+    m, t = n_nodes, n_tau
     n = sum(args[0].size for _, args in parts)
     re, im = np.empty((n, m, svals.size)), np.empty((n, m, svals.size))  # psi-node values
     y_half, shift = np.empty(n), np.empty(n)
@@ -519,7 +545,7 @@ def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
     row = 0
     for maker, args in parts:
         for lo in range(0, args[0].size, step):
-            terms = maker(*(a[lo:lo + step] for a in args), n_nodes)
+            terms = maker(*(a[lo:lo + step] for a in args), n_nodes, n_tau)
             base, phase, chord = (a.transpose(1, 2, 0) for a in terms[:3])  # (n, M, T)
             sl = slice(row, row + base.shape[0])
             values = _chord_sum(base, phase, chord, svals).transpose(1, 2, 0)  # (n, M, S)
@@ -557,9 +583,11 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         The full-slice pieces (ball-slab integrals) of the same spheres.
     mags : ndarray, shape (n_mag,)
         Amplitude magnitudes multiplying b.
-    n_nodes : int, optional
-        Even Gauss-Legendre node count in psi and amplitude for every term; default
-        per term from its own phase bandwidth (:func:`_node_counts`).
+    n_nodes : int or tuple of 3 ints, optional
+        Even Gauss-Legendre node count in psi and amplitude for every term (and
+        ``max(4, n_nodes // 4 + 2)`` across the chords), or the three counts (psi, chord
+        position tau, amplitude); default per term from its own phase bandwidth
+        (:func:`_node_counts`).
     tol : float
         Target of the automatic node counts (absolute, units of one sphere).
     requests : tuple, optional
@@ -588,21 +616,22 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     f = s_f.astype(np.int64)
     kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
     y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
-    s_reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
+    # phase half-ranges over each term's region along eta, the normal and the face line
+    s_q = np.stack([np.abs(b_q[r]) * y, np.abs(kn) * 0.5 * (1.0 - s_d), np.abs(kt) * y]) * s_max
     c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
     rc = c_rows.astype(np.int64)
     fc, gc = c_f.astype(np.int64), c_g.astype(np.int64)
     ka, kc = c_sf * k_norm[fc, rc], c_sg * k_norm[gc, rc]
     y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
-    c_reach = (np.abs(b_q[rc]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
-               + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
-    s_psi, s_sig = _node_counts(s_reach * s_max, n_nodes, tol)
-    c_psi, c_sig = _node_counts(c_reach * s_max, n_nodes, tol)
-    s_key, c_key = s_psi * 10000 + s_sig, c_psi * 10000 + c_sig
+    c_q = np.stack([np.abs(b_q[rc]) * y, np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a),
+                    np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c)]) * s_max
+    s_counts = _node_counts(s_q, n_nodes, tol, "seg")
+    c_counts = _node_counts(c_q, n_nodes, tol, "cor")
+    s_key, c_key = _group_key(*s_counts), _group_key(*c_counts)
     # every term's pieces, scattered onto the spheres once at the end
     t_rows, t_coef, t_vals = [], [], []
     for key in np.unique(np.concatenate([s_key, c_key])):
-        m_p, m_s = int(key // 10000), int(key % 10000)
+        m_p, m_t, m_s = int(key // 1_000_000), int(key // 1000 % 1000), int(key % 1000)
         i = np.flatnonzero(s_key == key)
         j = np.flatnonzero(c_key == key)
         parts = []
@@ -611,7 +640,7 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         if j.size:
             parts.append((_corner_terms, (b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j])))
         rows = np.concatenate([r[i], rc[j]])
-        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_s))
+        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_t, m_s))
         t_rows.append(rows)
         t_coef.append(np.concatenate([s_coef[i], c_coef[j]]))
     if t_vals:
@@ -620,21 +649,28 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     return out
 
 
-def _node_counts(reach: np.ndarray, n_nodes, tol: float):
-    """Psi and amplitude node counts of each term: (m_psi, m_sigma), int arrays.
+def _group_key(m_psi, m_tau, m_sig):
+    return (m_psi * 1000 + m_tau) * 1000 + m_sig
 
-    Amplitude nodes follow the term's phase bandwidth ``reach`` (|b.(r - r_c)| over the
-    term's region, times the largest amplitude); psi nodes also resolve the slice
-    geometry (at least :data:`_GEOMETRY_NODES`).
+
+def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
+    """Psi, tau and amplitude node counts of each term: (m_psi, m_tau, m_sigma), int arrays.
+
+    ``q`` (3, n): phase half-ranges (times the largest amplitude) along eta, the normal
+    and the face line (segments) or the second normal (corners).
     """
+    reach = q.sum(axis=0)
+    if isinstance(n_nodes, tuple):
+        return tuple(np.full(reach.size, int(v), dtype=np.int64) for v in n_nodes)
     if n_nodes is not None:
         full = np.full(reach.size, int(n_nodes), dtype=np.int64)
-        return full, full
+        return full, np.maximum(4, full // 4 + 2), full
     need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
     m_sig = face_nodes(np.maximum(need, 8)).astype(np.int64)
     m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES)).astype(np.int64)
-    return m_psi, m_sig
+    return m_psi, np.maximum(4, m_psi // 4 + 2), m_sig
 
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
 _GEOMETRY_NODES = 14
+

@@ -83,3 +83,24 @@ def test_face_volume_psi_contraction_matches_the_weights():
     want = np.einsum("nkm,nm->nk", bar_faces._psi_weights(y_half, t_edges, 32), vals)
     got = bar_faces._psi_integrals(y_half, t_edges, 32, vals)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+
+
+def test_segment_volume_closed_form_matches_quadrature_and_the_cap():
+    # the segment terms' volumes in closed form against 256-node psi quadrature of the
+    # closed-form slice areas, and the whole cap pi (1 - d)^2 (2 + d) / 3, with edges at the
+    # segment's ends and d = 0 (a half ball) and d -> 1 (an empty cap)
+    rng = np.random.default_rng(8)
+    n = 2000
+    d = rng.uniform(0.0, 1.0, n)
+    d[:20], d[20:40], d[40:50] = 0.0, 1.0 - 1e-12, 1.0
+    edges = np.sort(np.c_[-np.ones(n), rng.uniform(-1, 1, (n, 3)), np.ones(n)], axis=1)
+    edges[:200, 2] = np.sqrt(1.0 - d[:200] ** 2)
+    edges[200:400, 1] = -np.sqrt(1.0 - d[200:400] ** 2)
+    cum = bar_faces._segment_volume(d, edges)
+    got = cum[:, 1:] - cum[:, :-1]
+    y_half, _, _, rho2, yc, theta_d = bar_faces._segment_geometry(d, 256)
+    vals = (rho2 * theta_d - d[:, None] * yc) * yc * (0.5 * np.pi * bar_faces._NORM)
+    want = bar_faces._psi_integrals(y_half, edges, 256, vals)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    cap = np.pi * (1.0 - d) ** 2 * (2.0 + d) / 3.0 * bar_faces._NORM
+    np.testing.assert_allclose(got.sum(axis=1), cap, rtol=0, atol=1e-15)
