@@ -425,17 +425,13 @@ def _chord_sum_split(base, phase, chord, svals):
         if j and arithmetic:
             e *= ratio
         else:
-            arg = svals[j] * z
-            np.cos(arg, out=e.real)
-            np.sin(arg, out=e.imag)
+            _expi(svals[j] * z, e)
             if arithmetic:
                 step = svals[1] - svals[0]
                 if abs(step - 2.0 * svals[0]) <= 1e-12 * step:  # midpoints: e^2
                     ratio = e * e
                 else:
-                    ratio = np.empty(z.shape, dtype=np.complex128)
-                    np.cos(step * z, out=ratio.real)
-                    np.sin(step * z, out=ratio.imag)
+                    ratio = _expi(step * z, np.empty(z.shape, dtype=np.complex128))
             e *= weight
         e.sum(axis=0, out=out[j])
     zero = svals == 0.0
@@ -443,6 +439,40 @@ def _chord_sum_split(base, phase, chord, svals):
     if zero.any():
         out[zero] = np.ascontiguousarray(base).sum(axis=-1).reshape(n * m)
     return out.reshape(svals.size, n, m)
+
+
+# Taylor coefficients of cos and sin; below |x| = 1 the series of exp(i x) is cheaper than
+# numpy's cos and sin (~10 against ~25 ns a value on this kind of machine) and as accurate.
+_COS_SERIES = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(12))
+_SIN_SERIES = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(12))
+
+
+def _expi(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """exp(i x) into the complex ``out`` (same shape as the real ``x``); returns ``out``.
+
+    For max |x| <= 1, the Taylor series of cos and sin in x^2 (Horner) to the first term
+    below 2e-17 (x^(2K) / (2K)! with K <= 10), else numpy's cos and sin.
+    """
+    x_max = float(np.max(np.abs(x))) if x.size else 0.0
+    if not x_max <= 1.0:
+        np.cos(x, out=out.real)
+        np.sin(x, out=out.imag)
+        return out
+    k = 1
+    while k < 10 and x_max ** (2 * k) / math.factorial(2 * k) >= 2e-17:
+        k += 1
+    x2 = x * x
+    c = np.full(x.shape, _COS_SERIES[k])
+    sn = np.full(x.shape, _SIN_SERIES[k])
+    for j in range(k - 1, -1, -1):
+        c *= x2
+        c += _COS_SERIES[j]
+        sn *= x2
+        sn += _SIN_SERIES[j]
+    sn *= x
+    out.real = c
+    out.imag = sn
+    return out
 
 
 # Largest chord phase s |chord| of the sinc series; 8 terms leave < 1e-19 there.
@@ -527,23 +557,23 @@ def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes, n_tau):
     return base, phase, 0.5 * k_c[None, :, None] * height, y_half, k_a * a_c + k_c * c_c
 
 
-def _terms_pieces(parts, t_edges, mags, n_nodes, n_tau, n_sigma):
-    """Voxel pieces (n, k, n_mag) of face terms of one node-count group.
+def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
+    """Voxel pieces (n, k, n_mag) of face terms of one (psi, amplitude) node-count group.
 
-    ``parts``: (maker, arguments) pairs, ``maker`` one of :func:`_segment_terms` and
-    :func:`_corner_terms` and ``arguments`` its per-term arrays; the rows of the result follow
-    the parts. Node values are made and summed over the chords in row blocks whose work arrays
+    ``parts``: (maker, arguments, n_tau) triples, ``maker`` one of :func:`_segment_terms` and
+    :func:`_corner_terms`, ``arguments`` its per-term arrays and ``n_tau`` their node count
+    across the chords; the rows of the result follow the parts. Node values are made and summed over the chords in row blocks whose work arrays
     stay in cache (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all
     the terms at once.
     """
     svals, fold = _amplitudes(mags, n_sigma)
-    m, t = n_nodes, n_tau
-    n = sum(args[0].size for _, args in parts)
+    m = n_nodes
+    n = sum(args[0].size for _, args, _ in parts)
     re, im = np.empty((n, m, svals.size)), np.empty((n, m, svals.size))  # psi-node values
     y_half, shift = np.empty(n), np.empty(n)
-    step = max(16, _CHORD_BLOCK // (m * t * svals.size))
     row = 0
-    for maker, args in parts:
+    for maker, args, n_tau in parts:
+        step = max(16, _CHORD_BLOCK // (m * n_tau * svals.size))
         for lo in range(0, args[0].size, step):
             terms = maker(*(a[lo:lo + step] for a in args), n_nodes, n_tau)
             base, phase, chord = (a.transpose(1, 2, 0) for a in terms[:3])  # (n, M, T)
@@ -627,30 +657,35 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
                     np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c)]) * s_max
     s_counts = _node_counts(s_q, n_nodes, tol, "seg")
     c_counts = _node_counts(c_q, n_nodes, tol, "cor")
-    s_key, c_key = _group_key(*s_counts), _group_key(*c_counts)
-    # every term's pieces, scattered onto the spheres once at the end
-    t_rows, t_coef, t_vals = [], [], []
+    # groups of equal psi and amplitude counts (psi weights and amplitude fold shared), in
+    # runs of equal tau counts (chord sums)
+    s_key, c_key = s_counts[0] * 1000 + s_counts[2], c_counts[0] * 1000 + c_counts[2]
+    t_rows, t_coef, t_vals = [], [], []  # every term's pieces, scattered once at the end
     for key in np.unique(np.concatenate([s_key, c_key])):
-        m_p, m_t, m_s = int(key // 1_000_000), int(key // 1000 % 1000), int(key % 1000)
+        m_p, m_s = int(key // 1000), int(key % 1000)
         i = np.flatnonzero(s_key == key)
+        i = i[np.argsort(s_counts[1][i], kind="stable")]
         j = np.flatnonzero(c_key == key)
+        j = j[np.argsort(c_counts[1][j], kind="stable")]
         parts = []
-        if i.size:
-            parts.append((_segment_terms, (b_q[r[i]], kn[i], kt[i], s_d[i])))
-        if j.size:
-            parts.append((_corner_terms, (b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j])))
+        for sel, tau, maker, args in ((i, s_counts[1], _segment_terms, (b_q[r], kn, kt, s_d)),
+                                      (j, c_counts[1], _corner_terms,
+                                       (b_q[rc], ka, kc, c_a, c_c))):
+            if sel.size == 0:
+                continue
+            taus = tau[sel]
+            cuts = np.flatnonzero(np.diff(taus)) + 1
+            for run in np.split(np.arange(sel.size), cuts):
+                pick = sel[run]
+                parts.append((maker, tuple(a[pick] for a in args), int(taus[run[0]])))
         rows = np.concatenate([r[i], rc[j]])
-        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_t, m_s))
+        t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_s))
         t_rows.append(rows)
         t_coef.append(np.concatenate([s_coef[i], c_coef[j]]))
     if t_vals:
         out += _scatter(n, np.concatenate(t_rows), np.concatenate(t_coef),
                         np.concatenate(t_vals))
     return out
-
-
-def _group_key(m_psi, m_tau, m_sig):
-    return (m_psi * 1000 + m_tau) * 1000 + m_sig
 
 
 def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
@@ -673,4 +708,5 @@ def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
 _GEOMETRY_NODES = 14
+
 

@@ -104,3 +104,11 @@ def test_segment_volume_closed_form_matches_quadrature_and_the_cap():
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
     cap = np.pi * (1.0 - d) ** 2 * (2.0 + d) / 3.0 * bar_faces._NORM
     np.testing.assert_allclose(got.sum(axis=1), cap, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("x_max", [0.0, 1e-6, 0.3, 1.0, 3.0])
+def test_expi_matches_numpy(x_max):
+    # the Taylor series below |x| = 1 (numpy's cos and sin above) against numpy's exp
+    x = np.random.default_rng(2).uniform(-x_max, x_max, (7, 300))
+    got = bar_faces._expi(x, np.empty(x.shape, dtype=np.complex128))
+    np.testing.assert_allclose(got, np.exp(1j * x), rtol=0, atol=3e-16)
