@@ -376,12 +376,12 @@ def _chord_sum(base, phase, chord, svals):
     # half-length): below ~2e-13 when s_min max|chord| >= _SPLIT_MIN (3 % of the terms fall back)
     k_eff = np.max(np.abs(chord), axis=(1, 2)) * positive.min()
     ok = k_eff >= _SPLIT_MIN
+    # the split form for every row (no copies of the ~97 % that take it); the rest are then
+    # replaced: the sinc's series where every chord phase is small, else direct products
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = _chord_sum_split(base, phase, chord, svals)
     if ok.all():
-        return _chord_sum_split(base, phase, chord, svals)
-    out = np.empty((svals.size,) + base.shape[:2], dtype=np.complex128)
-    if ok.any():
-        out[:, ok] = _chord_sum_split(base[ok], phase[ok], chord[ok], svals)
-    # the rest: the sinc's series where every chord phase is small, else direct products
+        return out
     rest = np.flatnonzero(~ok)
     small = np.max(np.abs(chord[rest]), axis=(1, 2)) * svals.max() <= _SERIES_MAX
     if _is_arithmetic(svals) and small.any():
@@ -524,12 +524,22 @@ def _segment_terms(b_q, k_n, k_t, d, n_nodes, n_tau):
     segment's middle).
     """
     tau, w_tau = _unit_rule(n_tau)
-    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
+    w_tau = w_tau[:, None, None]
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
-    theta = theta_d[None] * tau  # (T, n, M)
     x_c = 0.5 * (1.0 + d)  # phases about the segment's middle: smaller amplitude bandwidth
-    x = rho[None] * np.cos(theta) - x_c[None, :, None]
-    c = rho[None] * np.sin(theta)  # chord half-length
+    # rho exp(i theta) at theta = theta_d tau: the lower half of the symmetric tau nodes by the
+    # series (theta <= pi/4), the upper half theta_d (1 - tau) by rotating their conjugates by
+    # rho exp(i theta_d) = d + i Y cos(psi)
+    h = (n_tau + 1) // 2
+    low = _expi(theta_d[None] * tau[:h, None, None], np.empty((h,) + rho.shape, np.complex128))
+    x = np.empty((n_tau,) + rho.shape)
+    c = np.empty((n_tau,) + rho.shape)  # chord half-length
+    np.multiply(rho[None], low.real, out=x[:h])
+    np.multiply(rho[None], low.imag, out=c[:h])
+    up = low[n_tau - h - 1::-1] if n_tau > h else low[:0]
+    x[h:] = d[None, :, None] * up.real + yc[None] * up.imag
+    c[h:] = yc[None] * up.real - d[None, :, None] * up.imag
+    x -= x_c[None, :, None]
     # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
     base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[None] * w_tau
     phase = b_q[None, :, None] * eta[None] + k_n[None, :, None] * x
@@ -539,15 +549,27 @@ def _segment_terms(b_q, k_n, k_t, d, n_nodes, n_tau):
 def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes, n_tau):
     """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
     tau, w_tau = _unit_rule(n_tau)
-    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
+    w_tau = w_tau[:, None, None]
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
-    theta = th_lo[None] + span[None] * tau  # (T, n, M)
     # phases about the middle of the corner's bounding box
     a_c = 0.5 * (d_a + np.sqrt(np.maximum(1.0 - d_c * d_c, 0.0)))
     c_c = 0.5 * (d_c + np.sqrt(np.maximum(1.0 - d_a * d_a, 0.0)))
-    a = rho[None] * np.cos(theta) - a_c[None, :, None]
-    top = rho[None] * np.sin(theta)
+    # rho exp(i theta), theta = th_lo + span tau, as for the segments: the lower half of the
+    # tau nodes rotates rho exp(i th_lo) = sqrt(d_a^2 + Y^2 cos^2) + i d_c by exp(i span tau)
+    # (series), the upper half rho exp(i th_hi) = d_a + i sqrt(d_c^2 + Y^2 cos^2) back by the same
+    h = (n_tau + 1) // 2
+    rot = _expi(span[None] * tau[:h, None, None], np.empty((h,) + rho.shape, np.complex128))
+    da, dc = d_a[:, None], d_c[:, None]
+    lo_x, hi_y = np.sqrt(da * da + yc * yc), np.sqrt(dc * dc + yc * yc)
+    a = np.empty((n_tau,) + rho.shape)
+    top = np.empty((n_tau,) + rho.shape)
+    a[:h] = lo_x[None] * rot.real - dc[None] * rot.imag
+    top[:h] = lo_x[None] * rot.imag + dc[None] * rot.real
+    up = rot[n_tau - h - 1::-1] if n_tau > h else rot[:0]
+    a[h:] = da[None] * up.real + hi_y[None] * up.imag
+    top[h:] = hi_y[None] * up.real - da[None] * up.imag
+    a -= a_c[None, :, None]
     height = np.maximum(top - d_c[None, :, None], 0.0)  # c from d_c to the circle
     mid = 0.5 * (top + d_c[None, :, None])
     # height * (rho sin theta dtheta) * span w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
