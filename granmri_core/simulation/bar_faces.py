@@ -24,14 +24,22 @@ each a 2-D integral made analytic by two substitutions:
   exp(i s p) sinc(s c) = (exp(i s (p + c)) - exp(i s (p - c))) / (2 i s c), so that every
   amplitude s of an equispaced set costs one complex product per node (:func:`_chord_sum`).
 
-At b = 0 the slice areas are closed forms and only the psi integral remains
+At b = 0 the slice areas are closed forms; the segments' volumes are closed forms also
+after the eta integral (:func:`_segment_volume`), the corners' take the psi integral
 (:func:`face_volume_correction`). Negative distances (a centre outside the bar) are
 reduced to positive ones by complements, S(n, d) = D - S(-n, -d) and the analogous
 identities for corners. All integrals are normalised by the ball volume (volume
-fractions at b = 0). Accuracy against quasi-Monte-Carlo truth and convergence in the
-node count are tested in ``tests/test_simulate.py``; with the automatic node counts
-the worst error over 600 random spheres with one to four cut faces (|b| R <= 6, 32
-amplitudes) was 3e-5 of a sphere, the median 3e-7 (against 96 nodes).
+fractions at b = 0). No cos or sin is evaluated per chord node: the node angles and the
+first amplitude's phasors have arguments below 1 and take the Taylor series
+(:func:`_expi`).
+
+Accuracy against quasi-Monte-Carlo truth is tested in
+``tests/simulation/test_simulate.py``, convergence in the node count in
+``tests/simulation/test_bar_faces.py``; with the automatic node counts the worst error over
+600 random spheres with one to four cut faces (|b| R <= 6, 32 amplitudes) was 3e-5 of a
+sphere, the median 3e-7 (against 96 nodes); on the test's 600 spheres the worst is 1.1e-4,
+the median 3.3e-7. The psi direction (the voxel limits' partial ranges) dominates both;
+the tau and amplitude counts leave errors one to three orders below it.
 """
 
 from __future__ import annotations

@@ -112,3 +112,30 @@ def test_expi_matches_numpy(x_max):
     x = np.random.default_rng(2).uniform(-x_max, x_max, (7, 300))
     got = bar_faces._expi(x, np.empty(x.shape, dtype=np.complex128))
     np.testing.assert_allclose(got, np.exp(1j * x), rtol=0, atol=3e-16)
+
+
+def test_automatic_node_counts_against_96_nodes():
+    # the module docstring's accuracy statement: 600 random spheres with one to four cut faces,
+    # |b| R <= 6 at the largest of 32 midpoint amplitudes, automatic node counts (tol 1e-8, as
+    # simulate uses) against 64 psi, 20 tau and 48 amplitude nodes (5e-13 from 96 everywhere)
+    from granmri_core.simulation.sphere import _slab_pieces
+    mags = (2 * np.arange(32) + 1) / 63
+    errs = []
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        n = 200
+        faces = rng.uniform(-0.9, 0.95, (4, n))
+        faces[:, rng.random(n) < 0.3] = 4.0
+        faces[rng.integers(0, 4, n), np.arange(n)] = rng.uniform(-0.9, 0.95, n)
+        b = rng.normal(0.0, 1.0, (3, n))
+        b *= rng.uniform(0, 6, n) / np.linalg.norm(b, axis=0)
+        edges = np.sort(np.c_[-np.ones(n), rng.uniform(-1, 1, (n, 3)), np.ones(n)], axis=1)
+        full = _slab_pieces(b[0], np.hypot(b[1], b[2]), edges, mags, 64)
+        got = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags)
+        ref = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags,
+                                        n_nodes=(64, 20, 48))
+        errs.append(np.abs(got - ref).max(axis=(1, 2)))
+    errs = np.concatenate(errs)
+    # 1.064e-4 worst and 3.255e-7 median (also before the closed-form volumes and series)
+    assert errs.max() < 1.1e-4
+    assert np.median(errs) < 3.3e-7
