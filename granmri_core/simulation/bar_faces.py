@@ -39,7 +39,7 @@ Accuracy against quasi-Monte-Carlo truth is tested in
 600 random spheres with one to four cut faces (|b| R <= 6, 32 amplitudes) was 3e-5 of a
 sphere, the median 3e-7 (against 96 nodes); on the test's 600 spheres the worst is 1.1e-4,
 the median 3.3e-7. The psi direction (the voxel limits' partial ranges) dominates both;
-the tau and amplitude counts leave errors one to three orders below it.
+the tau and amplitude counts leave median errors one to five orders below it.
 """
 
 from __future__ import annotations
@@ -449,17 +449,17 @@ def _chord_sum_split(base, phase, chord, svals):
     return out.reshape(svals.size, n, m)
 
 
-# Taylor coefficients of cos and sin; below |x| = 1 the series of exp(i x) is cheaper than
-# numpy's cos and sin (~10 against ~25 ns a value on this kind of machine) and as accurate.
-_COS_SERIES = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(12))
+# Taylor coefficients of sin; below |x| = 1 the series (and cos from it) is cheaper than
+# numpy's cos and sin (~8 against ~25 ns a value on this kind of machine) and as accurate.
 _SIN_SERIES = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(12))
 
 
 def _expi(x: np.ndarray, out: np.ndarray) -> np.ndarray:
     """exp(i x) into the complex ``out`` (same shape as the real ``x``); returns ``out``.
 
-    For max |x| <= 1, the Taylor series of cos and sin in x^2 (Horner) to the first term
-    below 2e-17 (x^(2K) / (2K)! with K <= 10), else numpy's cos and sin.
+    For max |x| <= 1, sin x by its Taylor series in x^2 (Horner) to the first term below
+    2e-17 (x^(2K+1) / (2K+1)!, K <= 10) and cos x = sqrt(1 - sin^2 x) (positive there, and no
+    cancellation: cos^2 >= 0.29); else numpy's cos and sin.
     """
     x_max = float(np.max(np.abs(x))) if x.size else 0.0
     if not x_max <= 1.0:
@@ -467,19 +467,19 @@ def _expi(x: np.ndarray, out: np.ndarray) -> np.ndarray:
         np.sin(x, out=out.imag)
         return out
     k = 1
-    while k < 10 and x_max ** (2 * k) / math.factorial(2 * k) >= 2e-17:
+    while k < 10 and x_max ** (2 * k + 1) / math.factorial(2 * k + 1) >= 2e-17:
         k += 1
     x2 = x * x
-    c = np.full(x.shape, _COS_SERIES[k])
-    sn = np.full(x.shape, _SIN_SERIES[k])
+    sn = np.empty(x.shape)
+    sn.fill(_SIN_SERIES[k])
     for j in range(k - 1, -1, -1):
-        c *= x2
-        c += _COS_SERIES[j]
         sn *= x2
         sn += _SIN_SERIES[j]
     sn *= x
-    out.real = c
     out.imag = sn
+    np.multiply(sn, sn, out=x2)
+    np.subtract(1.0, x2, out=x2)
+    np.sqrt(x2, out=out.real)
     return out
 
 

@@ -108,10 +108,10 @@ def test_segment_volume_closed_form_matches_quadrature_and_the_cap():
 
 @pytest.mark.parametrize("x_max", [0.0, 1e-6, 0.3, 1.0, 3.0])
 def test_expi_matches_numpy(x_max):
-    # the Taylor series below |x| = 1 (numpy's cos and sin above) against numpy's exp
+    # the sine series and cos = sqrt(1 - sin^2) below |x| = 1 (numpy's cos and sin above)
     x = np.random.default_rng(2).uniform(-x_max, x_max, (7, 300))
     got = bar_faces._expi(x, np.empty(x.shape, dtype=np.complex128))
-    np.testing.assert_allclose(got, np.exp(1j * x), rtol=0, atol=3e-16)
+    np.testing.assert_allclose(got, np.exp(1j * x), rtol=0, atol=5e-16)  # cos by sqrt: 3.5e-16 at 1
 
 
 def test_automatic_node_counts_against_96_nodes():
