@@ -722,7 +722,16 @@ def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
     """Psi, tau and amplitude node counts of each term: (m_psi, m_tau, m_sigma), int arrays.
 
     ``q`` (3, n): phase half-ranges (times the largest amplitude) along eta, the normal
-    and the face line (segments) or the second normal (corners).
+    and the face line (segments) or the second normal (corners); ``kind``: "seg" or "cor".
+
+    All three follow need = reach + 3.2 sqrt(reach) + 9 + (log10(1/tol) - 10), reach the sum
+    of ``q`` (the slab rule of :func:`~granmri_core.simulation.sphere.nodes_for`); psi at
+    least :data:`_GEOMETRY_NODES`, tau ``m_psi // 4 + 2``. Segments take
+    :data:`_SEGMENT_SIGMA_OFFSET` fewer amplitude nodes: each direction alone (the others at 96
+    psi, 48 tau, 96 amplitude nodes; 400 random segments, |b| R <= 8, tol 1e-8), their
+    amplitude error is 1.4e-8 worst and 2e-11 median there, against 6.5e-8 median for psi;
+    corners keep the full count (their amplitude error is already the largest part of their
+    worst case).
     """
     reach = q.sum(axis=0)
     if isinstance(n_nodes, tuple):
@@ -731,12 +740,15 @@ def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
         full = np.full(reach.size, int(n_nodes), dtype=np.int64)
         return full, np.maximum(4, full // 4 + 2), full
     need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
-    m_sig = face_nodes(np.maximum(need, 8)).astype(np.int64)
+    sig_need = need - _SEGMENT_SIGMA_OFFSET if kind == "seg" else need
+    m_sig = face_nodes(np.maximum(sig_need, 8)).astype(np.int64)
     m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES)).astype(np.int64)
     return m_psi, np.maximum(4, m_psi // 4 + 2), m_sig
 
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
 _GEOMETRY_NODES = 14
+#: Amplitude nodes fewer than ``need`` for segment terms (:func:`_node_counts`).
+_SEGMENT_SIGMA_OFFSET = 3.0
 
 
