@@ -592,9 +592,10 @@ def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
 
     ``parts``: (maker, arguments, n_tau) triples, ``maker`` one of :func:`_segment_terms` and
     :func:`_corner_terms`, ``arguments`` its per-term arrays and ``n_tau`` their node count
-    across the chords; the rows of the result follow the parts. Node values are made and summed over the chords in row blocks whose work arrays
-    stay in cache (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all
-    the terms at once.
+    across the chords; the rows of the result follow the parts. Node values are made and
+    summed over the chords in row blocks whose work arrays stay in cache
+    (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all the terms at
+    once.
     """
     svals, fold = _amplitudes(mags, n_sigma)
     m = n_nodes
