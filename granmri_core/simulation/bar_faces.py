@@ -24,14 +24,22 @@ each a 2-D integral made analytic by two substitutions:
   exp(i s p) sinc(s c) = (exp(i s (p + c)) - exp(i s (p - c))) / (2 i s c), so that every
   amplitude s of an equispaced set costs one complex product per node (:func:`_chord_sum`).
 
-At b = 0 the slice areas are closed forms and only the psi integral remains
+At b = 0 the slice areas are closed forms; the segments' volumes are closed forms also
+after the eta integral (:func:`_segment_volume`), the corners' take the psi integral
 (:func:`face_volume_correction`). Negative distances (a centre outside the bar) are
 reduced to positive ones by complements, S(n, d) = D - S(-n, -d) and the analogous
 identities for corners. All integrals are normalised by the ball volume (volume
-fractions at b = 0). Accuracy against quasi-Monte-Carlo truth and convergence in the
-node count are tested in ``tests/test_simulate.py``; with the automatic node counts
-the worst error over 600 random spheres with one to four cut faces (|b| R <= 6, 32
-amplitudes) was 3e-5 of a sphere, the median 3e-7 (against 96 nodes).
+fractions at b = 0). No cos or sin is evaluated per chord node: the node angles and the
+first amplitude's phasors have arguments below 1 and take the Taylor series
+(:func:`_expi`).
+
+Accuracy against quasi-Monte-Carlo truth is tested in
+``tests/simulation/test_simulate.py``, convergence in the node count in
+``tests/simulation/test_bar_faces.py``; with the automatic node counts the worst error over
+600 random spheres with one to four cut faces (|b| R <= 6, 32 amplitudes) was 3e-5 of a
+sphere, the median 3e-7 (against 96 nodes); on the test's 600 spheres the worst is 1.1e-4,
+the median 3.3e-7. The psi direction (the voxel limits' partial ranges) dominates both;
+the tau and amplitude counts leave median errors one to five orders below it.
 """
 
 from __future__ import annotations
@@ -212,8 +220,9 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
                            requests=None) -> np.ndarray:
     """Volume fraction to add to each slab piece for the part inside the bar: (n, k).
 
-    Closed-form slice areas (circular segments and corners) integrated over psi;
-    32 nodes give ~2e-10 (worst of 2000 random spheres against 256 nodes).
+    Segment terms in closed form (:func:`_segment_volume`, rounding only); corner terms by
+    their closed-form slice areas integrated over psi, where 32 nodes give ~2e-10 (worst of
+    2000 random spheres against 256 nodes).
     ``requests``: ``_requests(faces)`` if already at hand (shared with
     :func:`face_correction`).
     """
@@ -222,10 +231,8 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
     c_rows, _, _, _, _, c_a, c_c, c_coef = cor
     rows, coef, pieces = [], [], []
     if s_rows.size:
-        y_half, _, _, rho2, yc, theta_d = _segment_geometry(s_d, n_nodes)
-        area = rho2 * theta_d - s_d[:, None] * yc  # circular segment
-        vals = area * yc * (0.5 * math.pi * _NORM)
-        pieces.append(_psi_integrals(y_half, t_edges[s_rows.astype(np.int64)], n_nodes, vals))
+        cum = _segment_volume(s_d, t_edges[s_rows.astype(np.int64)])
+        pieces.append(cum[:, 1:] - cum[:, :-1])
         rows.append(s_rows)
         coef.append(s_coef)
     if c_rows.size:
@@ -240,6 +247,33 @@ def face_volume_correction(faces: np.ndarray, t_edges: np.ndarray, n_nodes: int 
     if pieces:
         out += _scatter(n, np.concatenate(rows), np.concatenate(coef), np.concatenate(pieces))
     return out
+
+
+def _segment_volume(d: np.ndarray, t_edges: np.ndarray) -> np.ndarray:
+    """Volume fraction of the segment terms {x > d} of the unit ball below each edge: (n, k + 1).
+
+    Closed form of int_{-Y}^{t} A(eta) d eta, A = rho^2 acos(d / rho) - d sqrt(rho^2 - d^2) the
+    circular segment of the slice (rho^2 = 1 - eta^2, Y^2 = 1 - d^2), with w = sqrt(Y^2 - t^2):
+
+        V(t) = (t - t^3/3) atan2(w, d) - d (2 + Y^2)/3 atan2(t, w) - 2/3 d t w
+               + 2/3 atan2(t d, w),
+
+    every angle as an atan2 of well-scaled arguments (no acos near 1 at the segment's ends).
+    V(Y) - V(-Y) is the cap volume pi (1 - d)^2 (2 + d) / 3.
+    """
+    y2 = np.maximum(1.0 - d * d, 0.0)
+    y = np.sqrt(y2)
+    v_top = (math.pi / 3.0 - (math.pi / 6.0) * d * (2.0 + y2))[:, None]  # V(Y) = -V(-Y)
+    v = np.where(t_edges >= y[:, None], v_top, np.where(t_edges <= -y[:, None], -v_top, 0.0))
+    ri, ci = np.nonzero(np.abs(t_edges) < y[:, None])  # edges inside the segment's range
+    if ri.size:
+        t, dd, yy, yy2 = t_edges[ri, ci], d[ri], y[ri], y2[ri]
+        w = np.sqrt(np.maximum((yy - t) * (yy + t), 0.0))
+        # acos(d / rho); at d = 0 it is pi/2 also where rho = 0 (atan2(0, 0) would give 0)
+        theta = np.where(dd > 0.0, np.arctan2(w, dd), 0.5 * math.pi)
+        v[ri, ci] = ((t - t**3 / 3.0) * theta - dd * (2.0 + yy2) / 3.0 * np.arctan2(t, w)
+                     - (2.0 / 3.0) * dd * t * w + (2.0 / 3.0) * np.arctan2(t * dd, w))
+    return v * _NORM
 
 
 def _psi_integrals(y_half: np.ndarray, t_edges: np.ndarray, n_nodes: int, vals: np.ndarray
@@ -350,12 +384,12 @@ def _chord_sum(base, phase, chord, svals):
     # half-length): below ~2e-13 when s_min max|chord| >= _SPLIT_MIN (3 % of the terms fall back)
     k_eff = np.max(np.abs(chord), axis=(1, 2)) * positive.min()
     ok = k_eff >= _SPLIT_MIN
+    # the split form for every row (no copies of the ~97 % that take it); the rest are then
+    # replaced: the sinc's series where every chord phase is small, else direct products
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = _chord_sum_split(base, phase, chord, svals)
     if ok.all():
-        return _chord_sum_split(base, phase, chord, svals)
-    out = np.empty((svals.size,) + base.shape[:2], dtype=np.complex128)
-    if ok.any():
-        out[:, ok] = _chord_sum_split(base[ok], phase[ok], chord[ok], svals)
-    # the rest: the sinc's series where every chord phase is small, else direct products
+        return out
     rest = np.flatnonzero(~ok)
     small = np.max(np.abs(chord[rest]), axis=(1, 2)) * svals.max() <= _SERIES_MAX
     if _is_arithmetic(svals) and small.any():
@@ -399,17 +433,13 @@ def _chord_sum_split(base, phase, chord, svals):
         if j and arithmetic:
             e *= ratio
         else:
-            arg = svals[j] * z
-            np.cos(arg, out=e.real)
-            np.sin(arg, out=e.imag)
+            _expi(svals[j] * z, e)
             if arithmetic:
                 step = svals[1] - svals[0]
                 if abs(step - 2.0 * svals[0]) <= 1e-12 * step:  # midpoints: e^2
                     ratio = e * e
                 else:
-                    ratio = np.empty(z.shape, dtype=np.complex128)
-                    np.cos(step * z, out=ratio.real)
-                    np.sin(step * z, out=ratio.imag)
+                    ratio = _expi(step * z, np.empty(z.shape, dtype=np.complex128))
             e *= weight
         e.sum(axis=0, out=out[j])
     zero = svals == 0.0
@@ -417,6 +447,40 @@ def _chord_sum_split(base, phase, chord, svals):
     if zero.any():
         out[zero] = np.ascontiguousarray(base).sum(axis=-1).reshape(n * m)
     return out.reshape(svals.size, n, m)
+
+
+# Taylor coefficients of sin; below |x| = 1 the series (and cos from it) is cheaper than
+# numpy's cos and sin (~8 against ~25 ns a value on this kind of machine) and as accurate.
+_SIN_SERIES = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(12))
+
+
+def _expi(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """exp(i x) into the complex ``out`` (same shape as the real ``x``); returns ``out``.
+
+    For max |x| <= 1, sin x by its Taylor series in x^2 (Horner) to the first term below
+    2e-17 (x^(2K+1) / (2K+1)!, K <= 10) and cos x = sqrt(1 - sin^2 x) (positive there, and no
+    cancellation: cos^2 >= 0.29); else numpy's cos and sin.
+    """
+    x_max = float(np.max(np.abs(x))) if x.size else 0.0
+    if not x_max <= 1.0:
+        np.cos(x, out=out.real)
+        np.sin(x, out=out.imag)
+        return out
+    k = 1
+    while k < 10 and x_max ** (2 * k + 1) / math.factorial(2 * k + 1) >= 2e-17:
+        k += 1
+    x2 = x * x
+    sn = np.empty(x.shape)
+    sn.fill(_SIN_SERIES[k])
+    for j in range(k - 1, -1, -1):
+        sn *= x2
+        sn += _SIN_SERIES[j]
+    sn *= x
+    out.imag = sn
+    np.multiply(sn, sn, out=x2)
+    np.subtract(1.0, x2, out=x2)
+    np.sqrt(x2, out=out.real)
+    return out
 
 
 # Largest chord phase s |chord| of the sinc series; 8 terms leave < 1e-19 there.
@@ -458,7 +522,7 @@ def _chord_sum_direct(base, phase, chord, svals):
     return e.sum(axis=-1)
 
 
-def _segment_terms(b_q, k_n, k_t, d, n_nodes):
+def _segment_terms(b_q, k_n, k_t, d, n_nodes, n_tau):
     """Node values of segment terms: base, phase, chord (T, n, M), Y, and the phase shift.
 
     The segment beyond n.r = d (0 <= d < 1, unit ball); b_q, k_n, k_t: b R along e_q, along
@@ -467,31 +531,53 @@ def _segment_terms(b_q, k_n, k_t, d, n_nodes):
     amplitude in the phasor applied after the psi integral (phases are taken about the
     segment's middle).
     """
-    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
-    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
+    tau, w_tau = _unit_rule(n_tau)
+    w_tau = w_tau[:, None, None]
     y_half, eta, rho, _, yc, theta_d = _segment_geometry(d, n_nodes)
-    theta = theta_d[None] * tau  # (T, n, M)
     x_c = 0.5 * (1.0 + d)  # phases about the segment's middle: smaller amplitude bandwidth
-    x = rho[None] * np.cos(theta) - x_c[None, :, None]
-    c = rho[None] * np.sin(theta)  # chord half-length
+    # rho exp(i theta) at theta = theta_d tau: the lower half of the symmetric tau nodes by the
+    # series (theta <= pi/4), the upper half theta_d (1 - tau) by rotating their conjugates by
+    # rho exp(i theta_d) = d + i Y cos(psi)
+    h = (n_tau + 1) // 2
+    low = _expi(theta_d[None] * tau[:h, None, None], np.empty((h,) + rho.shape, np.complex128))
+    x = np.empty((n_tau,) + rho.shape)
+    c = np.empty((n_tau,) + rho.shape)  # chord half-length
+    np.multiply(rho[None], low.real, out=x[:h])
+    np.multiply(rho[None], low.imag, out=c[:h])
+    up = low[n_tau - h - 1::-1] if n_tau > h else low[:0]
+    x[h:] = d[None, :, None] * up.real + yc[None] * up.imag
+    c[h:] = yc[None] * up.real - d[None, :, None] * up.imag
+    x -= x_c[None, :, None]
     # 2c (chord) * c dtheta (dx) * theta_d w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
     base = (2.0 * c * c) * (theta_d * yc * (0.5 * math.pi * _NORM))[None] * w_tau
     phase = b_q[None, :, None] * eta[None] + k_n[None, :, None] * x
     return base, phase, k_t[None, :, None] * c, y_half, k_n * x_c
 
 
-def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
+def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes, n_tau):
     """:func:`_segment_terms` of corners {a > d_a, c > d_c} (d_a, d_c >= 0, d_a^2 + d_c^2 < 1)."""
-    tau, w_tau = _unit_rule(max(4, n_nodes // 4 + 2))
-    tau, w_tau = tau[:, None, None], w_tau[:, None, None]
+    tau, w_tau = _unit_rule(n_tau)
+    w_tau = w_tau[:, None, None]
     y_half, eta, rho, _, yc, th_lo, th_hi = _corner_geometry(d_a, d_c, n_nodes)
     span = th_hi - th_lo
-    theta = th_lo[None] + span[None] * tau  # (T, n, M)
     # phases about the middle of the corner's bounding box
     a_c = 0.5 * (d_a + np.sqrt(np.maximum(1.0 - d_c * d_c, 0.0)))
     c_c = 0.5 * (d_c + np.sqrt(np.maximum(1.0 - d_a * d_a, 0.0)))
-    a = rho[None] * np.cos(theta) - a_c[None, :, None]
-    top = rho[None] * np.sin(theta)
+    # rho exp(i theta), theta = th_lo + span tau, as for the segments: the lower half of the
+    # tau nodes rotates rho exp(i th_lo) = sqrt(d_a^2 + Y^2 cos^2) + i d_c by exp(i span tau)
+    # (series), the upper half rho exp(i th_hi) = d_a + i sqrt(d_c^2 + Y^2 cos^2) back by the same
+    h = (n_tau + 1) // 2
+    rot = _expi(span[None] * tau[:h, None, None], np.empty((h,) + rho.shape, np.complex128))
+    da, dc = d_a[:, None], d_c[:, None]
+    lo_x, hi_y = np.sqrt(da * da + yc * yc), np.sqrt(dc * dc + yc * yc)
+    a = np.empty((n_tau,) + rho.shape)
+    top = np.empty((n_tau,) + rho.shape)
+    a[:h] = lo_x[None] * rot.real - dc[None] * rot.imag
+    top[:h] = lo_x[None] * rot.imag + dc[None] * rot.real
+    up = rot[n_tau - h - 1::-1] if n_tau > h else rot[:0]
+    a[h:] = da[None] * up.real + hi_y[None] * up.imag
+    top[h:] = hi_y[None] * up.real - da[None] * up.imag
+    a -= a_c[None, :, None]
     height = np.maximum(top - d_c[None, :, None], 0.0)  # c from d_c to the circle
     mid = 0.5 * (top + d_c[None, :, None])
     # height * (rho sin theta dtheta) * span w_tau * Y cos(psi) * pi/2 / (4 pi / 3)
@@ -502,24 +588,25 @@ def _corner_terms(b_q, k_a, k_c, d_a, d_c, n_nodes):
 
 
 def _terms_pieces(parts, t_edges, mags, n_nodes, n_sigma):
-    """Voxel pieces (n, k, n_mag) of face terms of one node-count group.
+    """Voxel pieces (n, k, n_mag) of face terms of one (psi, amplitude) node-count group.
 
-    ``parts``: (maker, arguments) pairs, ``maker`` one of :func:`_segment_terms` and
-    :func:`_corner_terms` and ``arguments`` its per-term arrays; the rows of the result follow
-    the parts. Node values are made and summed over the chords in row blocks whose work arrays
-    stay in cache (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all
-    the terms at once.
+    ``parts``: (maker, arguments, n_tau) triples, ``maker`` one of :func:`_segment_terms` and
+    :func:`_corner_terms`, ``arguments`` its per-term arrays and ``n_tau`` their node count
+    across the chords; the rows of the result follow the parts. Node values are made and
+    summed over the chords in row blocks whose work arrays stay in cache
+    (:data:`_CHORD_BLOCK`); psi weights and the amplitude fold are done for all the terms at
+    once.
     """
     svals, fold = _amplitudes(mags, n_sigma)
-    m, t = n_nodes, max(4, n_nodes // 4 + 2)
-    n = sum(args[0].size for _, args in parts)
+    m = n_nodes
+    n = sum(args[0].size for _, args, _ in parts)
     re, im = np.empty((n, m, svals.size)), np.empty((n, m, svals.size))  # psi-node values
     y_half, shift = np.empty(n), np.empty(n)
-    step = max(16, _CHORD_BLOCK // (m * t * svals.size))
     row = 0
-    for maker, args in parts:
+    for maker, args, n_tau in parts:
+        step = max(16, _CHORD_BLOCK // (m * n_tau * svals.size))
         for lo in range(0, args[0].size, step):
-            terms = maker(*(a[lo:lo + step] for a in args), n_nodes)
+            terms = maker(*(a[lo:lo + step] for a in args), n_nodes, n_tau)
             base, phase, chord = (a.transpose(1, 2, 0) for a in terms[:3])  # (n, M, T)
             sl = slice(row, row + base.shape[0])
             values = _chord_sum(base, phase, chord, svals).transpose(1, 2, 0)  # (n, M, S)
@@ -557,9 +644,11 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
         The full-slice pieces (ball-slab integrals) of the same spheres.
     mags : ndarray, shape (n_mag,)
         Amplitude magnitudes multiplying b.
-    n_nodes : int, optional
-        Even Gauss-Legendre node count in psi and amplitude for every term; default
-        per term from its own phase bandwidth (:func:`_node_counts`).
+    n_nodes : int or tuple of 3 ints, optional
+        Even Gauss-Legendre node count in psi and amplitude for every term (and
+        ``max(4, n_nodes // 4 + 2)`` across the chords), or the three counts (psi, chord
+        position tau, amplitude); default per term from its own phase bandwidth
+        (:func:`_node_counts`).
     tol : float
         Target of the automatic node counts (absolute, units of one sphere).
     requests : tuple, optional
@@ -588,28 +677,38 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     f = s_f.astype(np.int64)
     kn, kt = s_sign * k_norm[f, r], k_tan[f, r]
     y = np.sqrt(np.maximum(1.0 - s_d * s_d, 0.0))
-    s_reach = (np.abs(b_q[r]) + np.abs(kt)) * y + np.abs(kn) * 0.5 * (1.0 - s_d)
+    # phase half-ranges over each term's region along eta, the normal and the face line
+    s_q = np.stack([np.abs(b_q[r]) * y, np.abs(kn) * 0.5 * (1.0 - s_d), np.abs(kt) * y]) * s_max
     c_rows, c_f, c_g, c_sf, c_sg, c_a, c_c, c_coef = cor
     rc = c_rows.astype(np.int64)
     fc, gc = c_f.astype(np.int64), c_g.astype(np.int64)
     ka, kc = c_sf * k_norm[fc, rc], c_sg * k_norm[gc, rc]
     y = np.sqrt(np.maximum(1.0 - c_a * c_a - c_c * c_c, 0.0))
-    c_reach = (np.abs(b_q[rc]) * y + np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a)
-               + np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c))
-    s_psi, s_sig = _node_counts(s_reach * s_max, n_nodes, tol)
-    c_psi, c_sig = _node_counts(c_reach * s_max, n_nodes, tol)
-    s_key, c_key = s_psi * 10000 + s_sig, c_psi * 10000 + c_sig
-    # every term's pieces, scattered onto the spheres once at the end
-    t_rows, t_coef, t_vals = [], [], []
+    c_q = np.stack([np.abs(b_q[rc]) * y, np.abs(ka) * 0.5 * (np.sqrt(1.0 - c_c * c_c) - c_a),
+                    np.abs(kc) * 0.5 * (np.sqrt(1.0 - c_a * c_a) - c_c)]) * s_max
+    s_counts = _node_counts(s_q, n_nodes, tol, "seg")
+    c_counts = _node_counts(c_q, n_nodes, tol, "cor")
+    # groups of equal psi and amplitude counts (psi weights and amplitude fold shared), in
+    # runs of equal tau counts (chord sums)
+    s_key, c_key = s_counts[0] * 1000 + s_counts[2], c_counts[0] * 1000 + c_counts[2]
+    t_rows, t_coef, t_vals = [], [], []  # every term's pieces, scattered once at the end
     for key in np.unique(np.concatenate([s_key, c_key])):
-        m_p, m_s = int(key // 10000), int(key % 10000)
+        m_p, m_s = int(key // 1000), int(key % 1000)
         i = np.flatnonzero(s_key == key)
+        i = i[np.argsort(s_counts[1][i], kind="stable")]
         j = np.flatnonzero(c_key == key)
+        j = j[np.argsort(c_counts[1][j], kind="stable")]
         parts = []
-        if i.size:
-            parts.append((_segment_terms, (b_q[r[i]], kn[i], kt[i], s_d[i])))
-        if j.size:
-            parts.append((_corner_terms, (b_q[rc[j]], ka[j], kc[j], c_a[j], c_c[j])))
+        for sel, tau, maker, args in ((i, s_counts[1], _segment_terms, (b_q[r], kn, kt, s_d)),
+                                      (j, c_counts[1], _corner_terms,
+                                       (b_q[rc], ka, kc, c_a, c_c))):
+            if sel.size == 0:
+                continue
+            taus = tau[sel]
+            cuts = np.flatnonzero(np.diff(taus)) + 1
+            for run in np.split(np.arange(sel.size), cuts):
+                pick = sel[run]
+                parts.append((maker, tuple(a[pick] for a in args), int(taus[run[0]])))
         rows = np.concatenate([r[i], rc[j]])
         t_vals.append(_terms_pieces(parts, t_edges[rows], mags, m_p, m_s))
         t_rows.append(rows)
@@ -620,21 +719,37 @@ def face_correction(b_q, b_x, b_z, faces, t_edges, full, mags, n_nodes=None,
     return out
 
 
-def _node_counts(reach: np.ndarray, n_nodes, tol: float):
-    """Psi and amplitude node counts of each term: (m_psi, m_sigma), int arrays.
+def _node_counts(q: np.ndarray, n_nodes, tol: float, kind: str = "seg"):
+    """Psi, tau and amplitude node counts of each term: (m_psi, m_tau, m_sigma), int arrays.
 
-    Amplitude nodes follow the term's phase bandwidth ``reach`` (|b.(r - r_c)| over the
-    term's region, times the largest amplitude); psi nodes also resolve the slice
-    geometry (at least :data:`_GEOMETRY_NODES`).
+    ``q`` (3, n): phase half-ranges (times the largest amplitude) along eta, the normal
+    and the face line (segments) or the second normal (corners); ``kind``: "seg" or "cor".
+
+    All three follow need = reach + 3.2 sqrt(reach) + 9 + (log10(1/tol) - 10), reach the sum
+    of ``q`` (the slab rule of :func:`~granmri_core.simulation.sphere.nodes_for`); psi at
+    least :data:`_GEOMETRY_NODES`, tau ``m_psi // 4 + 2``. Segments take
+    :data:`_SEGMENT_SIGMA_OFFSET` fewer amplitude nodes: each direction alone (the others at 96
+    psi, 48 tau, 96 amplitude nodes; 400 random segments, |b| R <= 8, tol 1e-8), their
+    amplitude error is 1.4e-8 worst and 2e-11 median there, against 6.5e-8 median for psi;
+    corners keep the full count (their amplitude error is already the largest part of their
+    worst case).
     """
+    reach = q.sum(axis=0)
+    if isinstance(n_nodes, tuple):
+        return tuple(np.full(reach.size, int(v), dtype=np.int64) for v in n_nodes)
     if n_nodes is not None:
         full = np.full(reach.size, int(n_nodes), dtype=np.int64)
-        return full, full
+        return full, np.maximum(4, full // 4 + 2), full
     need = reach + 3.2 * np.sqrt(reach) + 9.0 + (math.log10(1.0 / tol) - 10.0)
-    m_sig = face_nodes(np.maximum(need, 8)).astype(np.int64)
+    sig_need = need - _SEGMENT_SIGMA_OFFSET if kind == "seg" else need
+    m_sig = face_nodes(np.maximum(sig_need, 8)).astype(np.int64)
     m_psi = face_nodes(np.maximum(need, _GEOMETRY_NODES)).astype(np.int64)
-    return m_psi, m_sig
+    return m_psi, np.maximum(4, m_psi // 4 + 2), m_sig
 
 
 #: Fewest psi nodes of a face term: the slice geometry alone needs them (b = 0).
 _GEOMETRY_NODES = 14
+#: Amplitude nodes fewer than ``need`` for segment terms (:func:`_node_counts`).
+_SEGMENT_SIGMA_OFFSET = 3.0
+
+

@@ -83,3 +83,59 @@ def test_face_volume_psi_contraction_matches_the_weights():
     want = np.einsum("nkm,nm->nk", bar_faces._psi_weights(y_half, t_edges, 32), vals)
     got = bar_faces._psi_integrals(y_half, t_edges, 32, vals)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+
+
+def test_segment_volume_closed_form_matches_quadrature_and_the_cap():
+    # the segment terms' volumes in closed form against 256-node psi quadrature of the
+    # closed-form slice areas, and the whole cap pi (1 - d)^2 (2 + d) / 3, with edges at the
+    # segment's ends and d = 0 (a half ball) and d -> 1 (an empty cap)
+    rng = np.random.default_rng(8)
+    n = 2000
+    d = rng.uniform(0.0, 1.0, n)
+    d[:20], d[20:40], d[40:50] = 0.0, 1.0 - 1e-12, 1.0
+    edges = np.sort(np.c_[-np.ones(n), rng.uniform(-1, 1, (n, 3)), np.ones(n)], axis=1)
+    edges[:200, 2] = np.sqrt(1.0 - d[:200] ** 2)
+    edges[200:400, 1] = -np.sqrt(1.0 - d[200:400] ** 2)
+    cum = bar_faces._segment_volume(d, edges)
+    got = cum[:, 1:] - cum[:, :-1]
+    y_half, _, _, rho2, yc, theta_d = bar_faces._segment_geometry(d, 256)
+    vals = (rho2 * theta_d - d[:, None] * yc) * yc * (0.5 * np.pi * bar_faces._NORM)
+    want = bar_faces._psi_integrals(y_half, edges, 256, vals)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)
+    cap = np.pi * (1.0 - d) ** 2 * (2.0 + d) / 3.0 * bar_faces._NORM
+    np.testing.assert_allclose(got.sum(axis=1), cap, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("x_max", [0.0, 1e-6, 0.3, 1.0, 3.0])
+def test_expi_matches_numpy(x_max):
+    # the sine series and cos = sqrt(1 - sin^2) below |x| = 1 (numpy's cos and sin above)
+    x = np.random.default_rng(2).uniform(-x_max, x_max, (7, 300))
+    got = bar_faces._expi(x, np.empty(x.shape, dtype=np.complex128))
+    np.testing.assert_allclose(got, np.exp(1j * x), rtol=0, atol=5e-16)  # cos by sqrt: 3.5e-16 at 1
+
+
+def test_automatic_node_counts_against_96_nodes():
+    # the module docstring's accuracy statement: 600 random spheres with one to four cut faces,
+    # |b| R <= 6 at the largest of 32 midpoint amplitudes, automatic node counts (tol 1e-8, as
+    # simulate uses) against 64 psi, 20 tau and 48 amplitude nodes (5e-13 from 96 everywhere)
+    from granmri_core.simulation.sphere import _slab_pieces
+    mags = (2 * np.arange(32) + 1) / 63
+    errs = []
+    for seed in (0, 1, 2):
+        rng = np.random.default_rng(seed)
+        n = 200
+        faces = rng.uniform(-0.9, 0.95, (4, n))
+        faces[:, rng.random(n) < 0.3] = 4.0
+        faces[rng.integers(0, 4, n), np.arange(n)] = rng.uniform(-0.9, 0.95, n)
+        b = rng.normal(0.0, 1.0, (3, n))
+        b *= rng.uniform(0, 6, n) / np.linalg.norm(b, axis=0)
+        edges = np.sort(np.c_[-np.ones(n), rng.uniform(-1, 1, (n, 3)), np.ones(n)], axis=1)
+        full = _slab_pieces(b[0], np.hypot(b[1], b[2]), edges, mags, 64)
+        got = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags)
+        ref = bar_faces.face_correction(b[0], b[1], b[2], faces, edges, full, mags,
+                                        n_nodes=(64, 20, 48))
+        errs.append(np.abs(got - ref).max(axis=(1, 2)))
+    errs = np.concatenate(errs)
+    # 1.064e-4 worst and 3.255e-7 median (also before the closed-form volumes and series)
+    assert errs.max() < 1.1e-4
+    assert np.median(errs) < 3.3e-7
