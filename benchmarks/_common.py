@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import os
 import subprocess
 import sys
@@ -174,14 +173,15 @@ def against_baseline(func: str, quick: bool, baseline: str | None):
     Returns the two saved npz files as dicts (``old`` None without a baseline) and the
     baseline actually used (None if it could not be extracted): both timed in the same run.
     """
-    module, name = func.rsplit(".", 1)
-    local = getattr(importlib.import_module(module), name)
+    repo = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory() as tmp:
         new_path, old_path = os.path.join(tmp, "new.npz"), os.path.join(tmp, "old.npz")
         tree = baseline_tree(baseline) if baseline else None
         if tree is not None:
             run_in_tree(tree, func, old_path, int(quick))
-        local(new_path, int(quick))
+        # this tree in a fresh process too: timed in the harness's own process (grown by every
+        # benchmark before it) the same code measured up to 15 % slower than in a new one
+        run_in_tree(repo, func, new_path, int(quick))
         new = dict(np.load(new_path))
         old = dict(np.load(old_path)) if tree is not None else None
     return new, old, (baseline if tree is not None else None)

@@ -130,18 +130,23 @@ def sum_by_abs(p, *arrays):
     order = np.argsort(inverse, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(inverse[order]) != 0])
     sizes = np.diff(np.r_[starts, len(order)])
-    if sizes.size and sizes.max() <= 2:
+    pair = np.flatnonzero(sizes == 2)
+    # the pairs as one slice of groups (a symmetric grid: all of them, or all but |p| = 0)
+    if sizes.size and sizes.max() <= 2 and (len(pair) == 0 or pair[-1] - pair[0] + 1 == len(pair)):
         first = order[starts]
-        pair = np.flatnonzero(sizes == 2)
         second = order[starts[pair] + 1]
+        cols = slice(pair[0], pair[-1] + 1) if len(pair) else slice(0, 0)
         out = []
         for a in arrays:
             a = np.asarray(a)
             if a.dtype == bool:   # counts, as reduceat gives
                 a = a.astype(np.intp)
-            total = np.take(a, first, axis=-1)
-            if len(pair):
-                total[..., pair] += np.take(a, second, axis=-1)
+            if len(pair) == len(first):
+                total = np.take(a, first, axis=-1)
+                total += np.take(a, second, axis=-1)
+            else:
+                total = np.take(a, first, axis=-1)
+                total[..., cols] += np.take(a, second, axis=-1)
             out.append(total)
         return values, out
     return values, [np.add.reduceat(np.asarray(a)[..., order], starts, axis=-1)
