@@ -135,14 +135,17 @@ def fit_windows(cfg, p, y, w, grid, fixed_index, radius, free, fixed, prior_mean
         return a
 
     fixed_u, mean_u, sd_u = unit(fixed), unit(prior_mean), unit(prior_sd)
+    # (the digest, ~1 ms at 512 voxels, only when fits are kept at all)
     key = _memo.digest("fit_windows", model, cfg.v_mode, cfg.n_sigma, cfg.rel_tol,
                        cfg.noise_dof, tuple(bool(f) for f in free), fixed_index, p, y, w,
-                       np.asarray(grid, dtype=np.float64), fixed_u, mean_u, sd_u)
-    fit = _memo.lookup(key)
+                       np.asarray(grid, dtype=np.float64), fixed_u, mean_u,
+                       sd_u) if _memo.enabled() else None
+    fit = None if key is None else _memo.lookup(key)
     if fit is None:
         fit = _fit_windows(cfg, p, y, w, grid, fixed_index, np.ones_like(radius), free,
                            fixed_u, mean_u, sd_u, model)
-        _memo.store(key, fit)
+        if key is not None:
+            _memo.store(key, fit)
     params = fit.params.copy()
     params[:, 2] /= r2
     cov = fit.cov.copy()
