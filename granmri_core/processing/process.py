@@ -276,7 +276,7 @@ def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
             continue
         stack = np.stack([getattr(r, value) for r in reps])
         with np.errstate(invalid="ignore"):
-            jack = np.sqrt((n - 1) / n * np.sum((stack - stack.mean(axis=0)) ** 2, axis=0))
+            jack = _jackknife_sd(stack)
             err = getattr(full, error)
             if value == "variance" and trunc is not None:
                 stat = np.sqrt(np.maximum(err**2 - trunc**2, 0.0))
@@ -294,7 +294,7 @@ def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
         # support (the velocity stays the cubic fit's, an unbiased value either way)
         stack = np.stack([r.velocity_cubic_shift for r in reps])
         with np.errstate(invalid="ignore"):
-            jack = np.sqrt((n - 1) / n * np.sum((stack - stack.mean(axis=0)) ** 2, axis=0))
+            jack = _jackknife_sd(stack)
             within = np.isfinite(shift) & np.isfinite(jack) & (
                 np.abs(shift) <= _n_sigma_cumulant(kwargs) * jack)
         drop = full.flagged("nonlinear_phase") & within
@@ -306,6 +306,12 @@ def _with_ensemble_errors(sig: PFGSignal, kwargs: dict) -> Profile:
             f"{_n_sigma_cumulant(kwargs):g} jackknife standard errors ({int(drop.sum())} "
             "voxel(s) cleared)")
     return full
+
+
+def _jackknife_sd(stack: np.ndarray) -> np.ndarray:
+    """Leave-one-out jackknife standard error over axis 0 (n replicates)."""
+    n = stack.shape[0]
+    return np.sqrt((n - 1) / n * np.sum((stack - stack.mean(axis=0)) ** 2, axis=0))
 
 
 def _n_sigma_cumulant(kwargs) -> float:
